@@ -1,0 +1,338 @@
+"""Typed robot and course configuration (TOML files under ``config/``).
+
+Units are in the field names (``_m``, ``_deg``, ``_rad``, ``_s``, ``_hz``, ``_nm``, ``_kg``).  Load with
+:func:`load_robot` and :func:`load_course`; both raise :class:`~shared.errors.ConfigError` naming the
+file, the field and the value.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from shared.errors import ConfigError
+from shared.typed_config import load_toml
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "config"
+DEFAULT_ROBOT = CONFIG_DIR / "robots" / "thesis_leg_v2.toml"
+DEFAULT_COURSE = CONFIG_DIR / "courses" / "seed_parkour.toml"
+
+
+def _pos(unit: str) -> dict[str, object]:
+    return {"gt": 0.0, "unit": unit}
+
+
+# --------------------------------------------------------------------------------------- robot
+@dataclass(frozen=True)
+class Geometry:
+    """Leg and boom geometry (ROBOT_FACTS §2-3)."""
+
+    thigh_length_m: float = field(metadata=_pos("m"))
+    shank_length_m: float = field(metadata=_pos("m"))
+    pitch_axis_height_m: float = field(metadata=_pos("m"))
+    boom_to_hip_m: float = field(metadata=_pos("m"))
+    leg_plane_offset_m: float
+    hip_tangential_offset_m: float
+    pitch_zero_deg: float = field(metadata={"min": -90.0, "max": 90.0, "unit": "deg"})
+    yaw_zero_deg: float = field(metadata={"min": -360.0, "max": 360.0, "unit": "deg"})
+    parkour_length_per_turn_m: float = field(metadata=_pos("m"))
+    pitch_limits_rad: tuple[float, float]
+
+    def validate(self) -> None:
+        lo, hi = self.pitch_limits_rad
+        if lo >= hi:
+            raise ConfigError("pitch_limits_rad", "lower limit must be below upper limit",
+                              list(self.pitch_limits_rad))
+
+    @property
+    def parkour_radius_m(self) -> float:
+        return self.parkour_length_per_turn_m / (2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class Link:
+    mass_kg: float = field(metadata=_pos("kg"))
+    com_m: tuple[float, float, float]
+    inertia_kgm2: tuple[float, float, float] = field(metadata={"gt": 0.0})
+
+
+@dataclass(frozen=True)
+class Masses:
+    """Masses and inertias (ROBOT_FACTS §4)."""
+
+    exertion_mass_kg: float = field(metadata=_pos("kg"))
+    hip_bracket: Link
+    thigh: Link
+    shank: Link
+    foot_radius_m: float = field(metadata=_pos("m"))
+    boom_mass_kg: float = field(metadata=_pos("kg"))
+
+
+@dataclass(frozen=True)
+class Servo:
+    id: int = field(metadata={"min": 1, "max": 127})
+    gear_ratio: float = field(metadata=_pos(""))
+    sign: int = field(metadata={"min": -1, "max": 1})
+    zero_offset_rad: float = 0.0
+
+    def validate(self) -> None:
+        if self.sign not in (-1, 1):
+            raise ConfigError("sign", "must be 1 or -1", self.sign)
+
+
+@dataclass(frozen=True)
+class EncoderSource:
+    """A boom encoder read as a moteus auxiliary encoder of one servo."""
+
+    servo: Literal["hip", "knee"]
+    aux: Literal[1, 2]
+    sign: int = 1
+    zero_offset_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class Servos:
+    interface: str
+    channel: str
+    bus_id: int
+    torque_limit_nm: float = field(metadata=_pos("Nm"))
+    position_limits_rad: tuple[float, float]
+    watchdog_timeout_s: float = field(metadata=_pos("s"))
+    command_staleness_s: float = field(metadata=_pos("s"))
+    call_timeout_s: float = field(metadata=_pos("s"))
+    safe_mode: Literal["damping", "stop"]
+    damping_kd: float = field(metadata={"min": 0.0})
+    hip: Servo
+    knee: Servo
+    pitch_encoder: EncoderSource
+    yaw_encoder: EncoderSource
+
+    def validate(self) -> None:
+        if self.hip.id == self.knee.id:
+            raise ConfigError("knee.id", "must differ from hip.id", self.knee.id)
+        lo, hi = self.position_limits_rad
+        if lo >= hi:
+            raise ConfigError("position_limits_rad", "lower limit must be below upper limit",
+                              list(self.position_limits_rad))
+
+
+@dataclass(frozen=True)
+class StateGains:
+    """Joint PD gains (hip, knee) and polar target of one controller state."""
+
+    kp: tuple[float, float]
+    kd: tuple[float, float]
+    r_m: float | None = None
+    theta_deg: float | None = None
+
+    def validate(self) -> None:
+        for name in ("kp", "kd"):
+            for i, g in enumerate(getattr(self, name)):
+                if g < 0:
+                    raise ConfigError(f"{name}[{i}]", "gain must be >= 0", g)
+
+
+@dataclass(frozen=True)
+class States:
+    """Per-state gains and targets (ROBOT_FACTS §6). ``theta_deg`` unset means the plan's staging angle."""
+
+    staging: StateGains
+    exertion: StateGains
+    flight: StateGains
+    touchdown: StateGains
+    reposition: StateGains
+    final_staging_theta_deg: float
+    initial_touchdown_r_m: float
+    initial_touchdown_theta_deg: float
+
+
+@dataclass(frozen=True)
+class Triggers:
+    """Transition thresholds (ROBOT_FACTS §6)."""
+
+    launch_speed_max_mps: float = field(metadata={"min": 0.0})
+    launch_r_min_m: float = field(metadata=_pos("m"))
+    launch_r_max_m: float = field(metadata=_pos("m"))
+    launch_theta_tol_deg: float = field(metadata={"min": 0.0})
+    takeoff_r_m: float = field(metadata=_pos("m"))
+    touchdown_r_max_m: float = field(metadata=_pos("m"))
+    landed_speed_max_mps: float = field(metadata={"min": 0.0})
+    landed_r_max_m: float = field(metadata=_pos("m"))
+    align_speed_max_mps: float = field(metadata={"min": 0.0})
+    align_theta_tol_deg: float = field(metadata={"min": 0.0})
+
+    def validate(self) -> None:
+        if self.launch_r_min_m > self.launch_r_max_m:
+            raise ConfigError("launch_r_min_m", "must be <= launch_r_max_m", self.launch_r_min_m)
+
+
+@dataclass(frozen=True)
+class Contact:
+    """Touchdown detection from joint torques (ROBOT_FACTS §7)."""
+
+    threshold_nm: float = field(metadata=_pos("Nm"))
+    climb_threshold_nm: float = field(metadata=_pos("Nm"))
+    climb_height_m: float = field(metadata=_pos("m"))
+
+
+@dataclass(frozen=True)
+class Control:
+    rate_hz: float = field(metadata={"gt": 0.0, "max": 10000.0, "unit": "Hz"})
+    trigger: Literal["estimate", "rate"]
+    feedback: Literal["thesis", "replan", "off"]
+    backflip: bool
+    input_staleness_s: float = field(metadata=_pos("s"))
+    replan_timeout_s: float = field(metadata=_pos("s"))
+    g_feedback_mps2: float = field(metadata=_pos("m/s^2"))
+
+
+@dataclass(frozen=True)
+class Estimator:
+    velocity_window: int = field(metadata={"min": 3, "max": 101})
+    velocity_polyorder: int = field(metadata={"min": 1, "max": 5})
+    input_staleness_s: float = field(metadata=_pos("s"))
+
+    def validate(self) -> None:
+        if self.velocity_window % 2 == 0:
+            raise ConfigError("velocity_window", "must be odd", self.velocity_window)
+        if self.velocity_polyorder >= self.velocity_window:
+            raise ConfigError("velocity_polyorder", "must be < velocity_window", self.velocity_polyorder)
+
+
+@dataclass(frozen=True)
+class PlannerModel:
+    """Constants of the planning model (ROBOT_FACTS §10a) and the jump limits."""
+
+    g_mps2: float = field(metadata=_pos("m/s^2"))
+    takeoff_r_m: float = field(metadata=_pos("m"))
+    flight_r_m: float = field(metadata=_pos("m"))
+    flight_theta_deg: float
+    knee_l1_m: float = field(metadata=_pos("m"))
+    knee_l2_m: float = field(metadata=_pos("m"))
+    t_min_s: float = field(metadata=_pos("s"))
+    t_max_s: float = field(metadata=_pos("s"))
+    v_min_mps: float = field(metadata=_pos("m/s"))
+    v_max_mps: float = field(metadata=_pos("m/s"))
+    theta_min_deg: float = field(metadata={"gt": 0.0, "max": 90.0})
+    theta_max_deg: float = field(metadata={"gt": 0.0, "max": 90.0})
+
+    def validate(self) -> None:
+        for lo, hi in (("t_min_s", "t_max_s"), ("v_min_mps", "v_max_mps"), ("theta_min_deg", "theta_max_deg")):
+            if getattr(self, lo) > getattr(self, hi):
+                raise ConfigError(lo, f"must be <= {hi} ({getattr(self, hi)})", getattr(self, lo))
+
+
+@dataclass(frozen=True)
+class Sim:
+    rate_hz: float = field(metadata={"gt": 0.0, "max": 10000.0, "unit": "Hz"})
+    substeps: int = field(metadata={"min": 1, "max": 100})
+    boom_inertia_kgm2: float = field(metadata={"min": 0.0})
+    counterweight_kg: float = field(metadata={"min": 0.0})
+    counterweight_arm_m: float = field(metadata={"min": 0.0})
+    friction: float = field(metadata={"min": 0.0})
+    servo_watchdog_s: float = field(metadata=_pos("s"))
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    name: str
+    geometry: Geometry
+    masses: Masses
+    servos: Servos
+    states: States
+    triggers: Triggers
+    contact: Contact
+    control: Control
+    estimator: Estimator
+    planner: PlannerModel
+    sim: Sim
+
+
+# --------------------------------------------------------------------------------------- course
+@dataclass(frozen=True)
+class Obstacle:
+    """A box on the course: front edge ``x_m - width_m/2``, back edge ``x_m + width_m/2``."""
+
+    x_m: float
+    height_m: float = field(metadata=_pos("m"))
+    width_m: float = field(metadata=_pos("m"))
+
+    @property
+    def front_m(self) -> float:
+        return self.x_m - self.width_m / 2.0
+
+    @property
+    def back_m(self) -> float:
+        return self.x_m + self.width_m / 2.0
+
+
+@dataclass(frozen=True)
+class RestrictedArea:
+    """No landing where ``abs(x - x_m) < half_width_m``."""
+
+    x_m: float
+    half_width_m: float = field(metadata=_pos("m"))
+
+
+@dataclass(frozen=True)
+class Course:
+    name: str
+    start_x_m: float
+    goal_x_m: float
+    edge_margin_m: float = field(metadata={"min": 0.0, "unit": "m"})
+    clearance_margin_m: float = field(metadata={"min": 0.0, "unit": "m"})
+    n_jumps: int | None = field(default=None, metadata={"min": 1, "max": 200})
+    obstacles: list[Obstacle] = field(default_factory=list)
+    restricted: list[RestrictedArea] = field(default_factory=list)
+
+    def validate(self) -> None:
+        if self.goal_x_m <= self.start_x_m:
+            raise ConfigError("goal_x_m", f"must be beyond start_x_m ({self.start_x_m})", self.goal_x_m)
+        order = sorted(range(len(self.obstacles)), key=lambda i: self.obstacles[i].x_m)
+        for a, b in zip(order, order[1:]):
+            oa, ob = self.obstacles[a], self.obstacles[b]
+            if ob.front_m < oa.back_m:
+                raise ConfigError(f"obstacles[{b}].x_m", f"overlaps obstacle {a} (back edge {oa.back_m:.3f} m)",
+                                  ob.x_m)
+        for i, o in enumerate(self.obstacles):
+            if o.width_m <= 2.0 * self.edge_margin_m:
+                raise ConfigError(f"obstacles[{i}].width_m",
+                                  f"must be wider than twice edge_margin_m ({self.edge_margin_m} m)", o.width_m)
+            if o.front_m <= self.start_x_m + self.edge_margin_m:
+                raise ConfigError(f"obstacles[{i}].x_m", "the start lies on or too close to this obstacle", o.x_m)
+            if o.front_m - self.edge_margin_m < self.goal_x_m < o.back_m + self.edge_margin_m:
+                raise ConfigError("goal_x_m", f"lies on or within edge_margin_m of obstacle {i}", self.goal_x_m)
+        for i, r in enumerate(self.restricted):
+            if abs(self.goal_x_m - r.x_m) < r.half_width_m:
+                raise ConfigError("goal_x_m", f"lies in restricted area {i}", self.goal_x_m)
+            if abs(self.start_x_m - r.x_m) < r.half_width_m:
+                raise ConfigError("start_x_m", f"lies in restricted area {i}", self.start_x_m)
+
+
+def load_robot(path: str | Path = DEFAULT_ROBOT) -> RobotConfig:
+    """Load and validate a robot TOML file."""
+    return load_toml(RobotConfig, path)
+
+
+def load_course(path: str | Path = DEFAULT_COURSE) -> Course:
+    """Load and validate a course TOML file."""
+    return load_toml(Course, path)
+
+
+def resolve_robot_path(name_or_path: str | Path) -> Path:
+    """``thesis_leg_v2`` or a path -> the TOML path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    return CONFIG_DIR / "robots" / f"{name_or_path}.toml"
+
+
+def resolve_course_path(name_or_path: str | Path) -> Path:
+    """``seed_parkour`` or a path -> the TOML path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    return CONFIG_DIR / "courses" / f"{name_or_path}.toml"
