@@ -1,0 +1,459 @@
+"""Every message type on the bus, and its strict msgpack codec.
+
+A message is a frozen dataclass deriving from :class:`Message`.  On the wire it is one msgpack map::
+
+    {"type": "<ClassName>", "v": <schema version>, "stamp_ns": <monotonic ns>, "seq": <n>, <fields>...}
+
+:func:`decode` is strict: an unknown type, a wrong schema version, a missing or extra field, a wrong
+type, an over-long array or NaN/inf in a field that does not allow it raises
+:class:`~shared.errors.DecodeError` naming the field, and never anything else.
+
+Field annotations drive the codec.  Allowed: ``float``, ``int``, ``bool``, ``str``, ``bytes``,
+``tuple[float, ...]``, ``tuple[<Message part>, ...]`` (nested :class:`Part` dataclasses) and
+``dict[str, float]``.  ``field(metadata=NAN_OK)`` allows NaN/inf in a float field (raw sensor
+readings may be NaN; consumers decide what that means).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, TypeVar, get_args, get_origin, get_type_hints
+
+import msgpack
+
+from shared.errors import DecodeError
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 1 << 20
+MAX_ARRAY_LEN = 4096
+MAX_STR_LEN = 65536
+NAN_OK: dict[str, Any] = {"nan": True}
+
+M = TypeVar("M", bound="Message")
+
+
+@dataclass(frozen=True, slots=True)
+class Part:
+    """A nested record inside a message (no envelope of its own)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """Base of every bus message: ``stamp_ns`` is CLOCK_MONOTONIC (or sim time) in ns, ``seq`` counts per publisher."""
+
+    stamp_ns: int
+    seq: int
+
+
+# ----------------------------------------------------------------------------------- bridge / sim
+@dataclass(frozen=True, slots=True)
+class JointState(Message):
+    """One motor-bridge tick: leg joints (joint side, after the gear stage) and boom encoders.
+
+    Boom angles follow the thesis logging convention: ``pitch_pos_rad`` + = hip up, zeroed at the start
+    pose; ``yaw_pos_rad`` + = direction of travel, zeroed at the start.
+    """
+
+    hip_pos_rad: float = field(metadata=NAN_OK)
+    hip_vel_radps: float = field(metadata=NAN_OK)
+    hip_tau_nm: float = field(metadata=NAN_OK)
+    knee_pos_rad: float = field(metadata=NAN_OK)
+    knee_vel_radps: float = field(metadata=NAN_OK)
+    knee_tau_nm: float = field(metadata=NAN_OK)
+    pitch_pos_rad: float = field(metadata=NAN_OK)
+    yaw_pos_rad: float = field(metadata=NAN_OK)
+    pitch_vel_radps: float = field(metadata=NAN_OK)
+    yaw_vel_radps: float = field(metadata=NAN_OK)
+    hip_mode: int
+    knee_mode: int
+    hip_fault: int
+    knee_fault: int
+
+
+@dataclass(frozen=True, slots=True)
+class JointTarget(Part):
+    """PD target and feedforward for one joint: tau = kp (q_des - q) + kd (qd_des - qd) + tau_ff."""
+
+    q_des_rad: float
+    qd_des_radps: float
+    kp_nm_per_rad: float
+    kd_nms_per_rad: float
+    tau_ff_nm: float
+
+
+@dataclass(frozen=True, slots=True)
+class JointCommand(Message):
+    """Controller output for both joints. ``source_seq`` is the seq of the estimate it answers."""
+
+    hip: JointTarget
+    knee: JointTarget
+    state: str
+    jump: int
+    source_seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyEvent(Message):
+    """Bridge (or sim) safety/lifecycle event: ``kind`` in ready, safe_state, fault, clamp, recovered, shutdown."""
+
+    source: str
+    kind: str
+    reason: str
+    safe_state: str
+    hip_mode: int
+    knee_mode: int
+
+
+@dataclass(frozen=True, slots=True)
+class SimTruth(Message):
+    """Simulator ground truth, in the parkour frame (x along the unrolled circle, z up)."""
+
+    sim_time_s: float
+    foot_x_m: float
+    foot_z_m: float
+    hip_z_m: float
+    contact: bool
+    pitch_rad: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class SimTick(Message):
+    """Lockstep clock: published by the sim after it advanced to ``tick``."""
+
+    tick: int
+    sim_time_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class CanFrame(Message):
+    """One CAN(-FD) frame carried between processes over zenoh (the ``hopper_zenoh`` python-can interface)."""
+
+    sender: str
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool
+    is_fd: bool
+    bitrate_switch: bool
+
+
+# ----------------------------------------------------------------------------------- estimator
+@dataclass(frozen=True, slots=True)
+class FootState(Message):
+    """Estimator output, one per JointState, with the input's stamp and seq.
+
+    Position in the parkour frame; polar leg state (r, theta) as the controller uses it
+    (theta = arccos(-b / r), 90 deg = foot under the hip).  The raw joint values ride along so the
+    controller needs this one input only.
+    """
+
+    valid: bool
+    foot_x_m: float
+    foot_z_m: float
+    hip_x_m: float
+    hip_z_m: float
+    knee_x_m: float
+    knee_z_m: float
+    vx_mps: float
+    vz_mps: float
+    foot_speed_mps: float
+    r_m: float
+    theta_rad: float
+    contact: bool
+    contact_source: str
+    hip_pos_rad: float
+    knee_pos_rad: float
+    hip_vel_radps: float
+    knee_vel_radps: float
+    hip_tau_nm: float
+    knee_tau_nm: float
+    yaw_pos_rad: float
+
+
+# ----------------------------------------------------------------------------------- planner
+@dataclass(frozen=True, slots=True)
+class PlanJump(Part):
+    t_s: float
+    v_mps: float
+    theta_deg: float
+    x_takeoff_m: float
+    z_takeoff_m: float
+    x_land_m: float
+    z_land_m: float
+    surface: int
+    surface_height_m: float
+    staging_theta_deg: float
+
+
+@dataclass(frozen=True, slots=True)
+class Plan(Message):
+    """A plan for the (rest of the) course. ``first_jump`` is the global index of ``jumps[0]``."""
+
+    plan_id: int
+    course_name: str
+    status: str
+    objective_s: float
+    bound_s: float
+    gap: float
+    solve_time_s: float
+    start_x_m: float
+    start_z_m: float
+    first_jump: int
+    jumps: tuple[PlanJump, ...]
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class ObstacleSpec(Part):
+    x_m: float
+    height_m: float
+    width_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class AreaSpec(Part):
+    x_m: float
+    half_width_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class CourseSpec(Message):
+    """A course on the bus (live course updates). ``n_jumps`` 0 = let the planner choose."""
+
+    name: str
+    start_x_m: float
+    goal_x_m: float
+    n_jumps: int
+    edge_margin_m: float
+    clearance_margin_m: float
+    obstacles: tuple[ObstacleSpec, ...]
+    restricted: tuple[AreaSpec, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class ReplanRequest(Message):
+    """Ask the planner for the rest of the course from a measured landing."""
+
+    request_id: int
+    x_m: float
+    z_m: float
+    next_jump: int
+
+
+# ----------------------------------------------------------------------------------- controller
+@dataclass(frozen=True, slots=True)
+class ControllerEvent(Message):
+    """A state transition or notable controller event, with the values that triggered it."""
+
+    event: str
+    from_state: str
+    to_state: str
+    jump: int
+    values: dict[str, float]
+
+
+@dataclass(frozen=True, slots=True)
+class StopRequest(Message):
+    reason: str
+
+
+# ----------------------------------------------------------------------------------- runtime
+@dataclass(frozen=True, slots=True)
+class ServiceStatus(Message):
+    """Answer of every service's status queryable."""
+
+    service: str
+    uptime_s: float
+    received: dict[str, float]
+    published: dict[str, float]
+    dropped_bad: int
+    last_error: str
+    info: dict[str, float]
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.__name__: cls
+    for cls in (JointState, JointCommand, SafetyEvent, SimTruth, SimTick, CanFrame, FootState, Plan,
+                CourseSpec, ReplanRequest, ControllerEvent, StopRequest, ServiceStatus)
+}
+
+
+# ----------------------------------------------------------------------------------- codec
+@dataclass(frozen=True)
+class _Spec:
+    name: str
+    kind: str  # float|int|bool|str|bytes|floats|parts|fdict|part
+    nan_ok: bool
+    part: type | None
+
+
+_SPECS: dict[type, tuple[_Spec, ...]] = {}
+
+
+def _specs(cls: type) -> tuple[_Spec, ...]:
+    cached = _SPECS.get(cls)
+    if cached is not None:
+        return cached
+    hints = get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        origin = get_origin(tp)
+        part: type | None = None
+        if tp in (float, int, bool, str, bytes):
+            kind = tp.__name__
+        elif origin is tuple and get_args(tp)[0] is float:
+            kind = "floats"
+        elif origin is tuple:
+            kind, part = "parts", get_args(tp)[0]
+        elif origin is dict:
+            kind = "fdict"
+        elif isinstance(tp, type) and issubclass(tp, Part):
+            kind, part = "part", tp
+        else:  # pragma: no cover - a programming error in this module
+            raise TypeError(f"unsupported message field type {tp!r} in {cls.__name__}.{f.name}")
+        out.append(_Spec(f.name, kind, bool(f.metadata.get("nan")), part))
+    _SPECS[cls] = tuple(out)
+    return _SPECS[cls]
+
+
+def _to_plain(obj: Any) -> dict[str, Any]:
+    d: dict[str, Any] = {}
+    for s in _specs(type(obj)):
+        v = getattr(obj, s.name)
+        if s.kind == "part":
+            v = _to_plain(v)
+        elif s.kind == "parts":
+            v = [_to_plain(p) for p in v]
+        elif s.kind == "floats":
+            v = list(v)
+        d[s.name] = v
+    return d
+
+
+def to_dict(msg: Message) -> dict[str, Any]:
+    """The message as a plain dict with its envelope (``type``, ``v``), as it goes on the wire."""
+    d = {"type": type(msg).__name__, "v": SCHEMA_VERSION}
+    d.update(_to_plain(msg))
+    return d
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise a message to msgpack bytes."""
+    return msgpack.packb(to_dict(msg), use_bin_type=True)
+
+
+def _float(v: Any, path: str, nan_ok: bool) -> float:
+    if isinstance(v, bool) or not isinstance(v, (float, int)):
+        raise DecodeError(path, f"expected a number, got {type(v).__name__}")
+    f = float(v)
+    if not nan_ok and not math.isfinite(f):
+        raise DecodeError(path, f"must be finite, got {f}")
+    return f
+
+
+def _from_plain(cls: type, d: Any, path: str, skip: tuple[str, ...] = ()) -> Any:
+    if not isinstance(d, dict):
+        raise DecodeError(path or "<payload>", f"expected a map, got {type(d).__name__}")
+    specs = _specs(cls)
+    names = {s.name for s in specs}
+    for k in d:
+        if k not in names and k not in skip:
+            raise DecodeError(f"{path}{k}" if isinstance(k, str) else f"{path}<key>", "unexpected field")
+    kwargs: dict[str, Any] = {}
+    for s in specs:
+        p = f"{path}{s.name}"
+        if s.name not in d:
+            raise DecodeError(p, "missing field")
+        v = d[s.name]
+        if s.kind == "float":
+            kwargs[s.name] = _float(v, p, s.nan_ok)
+        elif s.kind == "int":
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise DecodeError(p, f"expected an integer, got {type(v).__name__}")
+            if not -(1 << 63) <= v < (1 << 64):
+                raise DecodeError(p, "integer out of range")
+            kwargs[s.name] = v
+        elif s.kind == "bool":
+            if not isinstance(v, bool):
+                raise DecodeError(p, f"expected a bool, got {type(v).__name__}")
+            kwargs[s.name] = v
+        elif s.kind == "str":
+            if not isinstance(v, str):
+                raise DecodeError(p, f"expected a string, got {type(v).__name__}")
+            if len(v) > MAX_STR_LEN:
+                raise DecodeError(p, f"string longer than {MAX_STR_LEN}")
+            kwargs[s.name] = v
+        elif s.kind == "bytes":
+            if not isinstance(v, bytes):
+                raise DecodeError(p, f"expected bytes, got {type(v).__name__}")
+            kwargs[s.name] = v
+        elif s.kind in ("floats", "parts"):
+            if not isinstance(v, (list, tuple)):
+                raise DecodeError(p, f"expected an array, got {type(v).__name__}")
+            if len(v) > MAX_ARRAY_LEN:
+                raise DecodeError(p, f"array longer than {MAX_ARRAY_LEN}")
+            if s.kind == "floats":
+                kwargs[s.name] = tuple(_float(x, f"{p}[{i}]", s.nan_ok) for i, x in enumerate(v))
+            else:
+                kwargs[s.name] = tuple(_from_plain(s.part, x, f"{p}[{i}].") for i, x in enumerate(v))  # type: ignore[arg-type]
+        elif s.kind == "fdict":
+            if not isinstance(v, dict):
+                raise DecodeError(p, f"expected a map, got {type(v).__name__}")
+            if len(v) > MAX_ARRAY_LEN:
+                raise DecodeError(p, f"map larger than {MAX_ARRAY_LEN}")
+            out = {}
+            for k, x in v.items():
+                if not isinstance(k, str):
+                    raise DecodeError(f"{p}.<key>", f"expected string keys, got {type(k).__name__}")
+                out[k] = _float(x, f"{p}.{k}", s.nan_ok)
+            kwargs[s.name] = out
+        elif s.kind == "part":
+            kwargs[s.name] = _from_plain(s.part, v, f"{p}.")  # type: ignore[arg-type]
+    return cls(**kwargs)
+
+
+def from_dict(d: Any, expected: type[M] | None = None) -> Any:
+    """Strictly rebuild a message from its plain-dict form (see :func:`to_dict`)."""
+    if not isinstance(d, dict):
+        raise DecodeError("<payload>", f"expected a map, got {type(d).__name__}")
+    name = d.get("type")
+    if not isinstance(name, str):
+        raise DecodeError("type", "missing or not a string")
+    cls = MESSAGE_TYPES.get(name)
+    if cls is None:
+        raise DecodeError("type", f"unknown message type {name[:64]!r}")
+    if expected is not None and cls is not expected:
+        raise DecodeError("type", f"expected {expected.__name__}, got {name}")
+    ver = d.get("v")
+    if isinstance(ver, bool) or not isinstance(ver, int):
+        raise DecodeError("v", "missing or not an integer")
+    if ver != SCHEMA_VERSION:
+        raise DecodeError("v", f"unsupported schema version {ver} (this build speaks {SCHEMA_VERSION})")
+    return _from_plain(cls, d, "", skip=("type", "v"))
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = None) -> Any:
+    """Decode msgpack bytes into a message; raises only :class:`DecodeError` on bad input.
+
+    :param expected: if given, the message must be of this type.
+    """
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError("<payload>", f"larger than {MAX_PAYLOAD_BYTES} bytes")
+    try:
+        d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False,
+                            max_array_len=MAX_ARRAY_LEN, max_map_len=MAX_ARRAY_LEN,
+                            max_str_len=MAX_STR_LEN, max_bin_len=MAX_PAYLOAD_BYTES, max_ext_len=0)
+    except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, TypeError) as exc:
+        raise DecodeError("<payload>", f"not valid msgpack: {type(exc).__name__}: {str(exc)[:100]}") from None
+    except Exception as exc:  # msgpack raises a few undocumented types on hostile input
+        raise DecodeError("<payload>", f"not valid msgpack: {type(exc).__name__}") from None
+    try:
+        return from_dict(d, expected)
+    except DecodeError:
+        raise
+    except (TypeError, ValueError, RecursionError) as exc:
+        raise DecodeError("<payload>", f"malformed: {type(exc).__name__}") from None
+

@@ -1,0 +1,338 @@
+"""The service runtime every process shell uses.
+
+:class:`Service` opens the zenoh session (through :mod:`shared.zenoh_config`), declares the liveliness
+token ``hopper/alive/<service>``, answers ``hopper/status/<service>`` with a :class:`ServiceStatus`,
+turns SIGINT/SIGTERM into a stop event and hands out typed publishers and subscriptions that decode
+strictly: a bad payload is dropped, counted and logged, never raised into the service.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from types import FrameType, TracebackType
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from shared import messages as m
+from shared import topics as t
+from shared.errors import DecodeError
+from shared.zenoh_config import ZenohSettings, open_session
+
+M = TypeVar("M", bound=m.Message)
+log = logging.getLogger("hopper")
+
+
+def setup_logging(service: str, level: str = "INFO") -> logging.Logger:
+    """Timestamped log lines on stderr: ``2026-12-13 04:40:01.123 planner INFO message``."""
+    root = logging.getLogger()
+    if not any(getattr(h, "_hopper", False) for h in root.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter(f"%(asctime)s.%(msecs)03d {service} %(levelname)s %(message)s",
+                                         "%Y-%m-%d %H:%M:%S"))
+        h._hopper = True  # type: ignore[attr-defined]
+        root.addHandler(h)
+    root.setLevel(level.upper())
+    return logging.getLogger(f"hopper.{service}")
+
+
+def _cc(topic: t.Topic) -> zenoh.CongestionControl:
+    return zenoh.CongestionControl.BLOCK if topic.block else zenoh.CongestionControl.DROP
+
+
+class Counters:
+    """Thread-safe message counters for the status queryable."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.received: collections.Counter[str] = collections.Counter()
+        self.published: collections.Counter[str] = collections.Counter()
+        self.dropped_bad = 0
+        self.last_error = ""
+
+    def rx(self, name: str) -> None:
+        with self._lock:
+            self.received[name] += 1
+
+    def tx(self, name: str) -> None:
+        with self._lock:
+            self.published[name] += 1
+
+    def bad(self, error: str) -> None:
+        with self._lock:
+            self.dropped_bad += 1
+            self.last_error = error
+
+
+class Publisher(Generic[M]):
+    """A declared zenoh publisher for one registry topic; ``put`` encodes and counts."""
+
+    def __init__(self, service: Service, topic: t.Topic, key: str) -> None:
+        self.topic = topic
+        self.key = key
+        self._service = service
+        self._seq = 0
+        self._pub = service.session.declare_publisher(
+            key, encoding="application/msgpack", congestion_control=_cc(topic),
+            priority=getattr(zenoh.Priority, topic.priority), express=topic.express)
+
+    def next_seq(self) -> int:
+        """The next sequence number of this publisher (0, 1, 2, ...)."""
+        s = self._seq
+        self._seq += 1
+        return s
+
+    def put(self, msg: m.Message) -> None:
+        self._pub.put(m.encode(msg))
+        self._service.counters.tx(self.topic.name)
+
+    def put_raw(self, payload: bytes) -> None:
+        """Publish already-encoded bytes (replay)."""
+        self._pub.put(payload)
+        self._service.counters.tx(self.topic.name)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Latest(Generic[M]):
+    """Latest-value holder for a state topic, with the monotonic receive time for freshness checks."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._msg: M | None = None
+        self._rx_ns = 0
+        self.count = 0
+
+    def _set(self, msg: M) -> None:
+        with self._cond:
+            self._msg = msg
+            self._rx_ns = time.monotonic_ns()
+            self.count += 1
+            self._cond.notify_all()
+
+    def get(self) -> M | None:
+        with self._lock:
+            return self._msg
+
+    def age_s(self) -> float:
+        """Seconds since the last message arrived (inf if none yet)."""
+        with self._lock:
+            return float("inf") if self._msg is None else (time.monotonic_ns() - self._rx_ns) * 1e-9
+
+    def wait(self, timeout: float, after: int = 0) -> M | None:
+        """Wait until more than ``after`` messages arrived; return the latest (None on timeout)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.count > after, timeout)
+            return self._msg if self.count > after else None
+
+
+class Service:
+    """A hopper process on the bus.  Use as a context manager::
+
+        with Service("planner", settings) as svc:
+            pub = svc.publisher(topics.PLAN)
+            svc.subscribe(topics.COURSE, on_course)
+            svc.wait()
+    """
+
+    def __init__(self, name: str, settings: ZenohSettings, info: Callable[[], dict[str, float]] | None = None) -> None:
+        self.name = name
+        self.settings = settings
+        self.ns = settings.namespace
+        self.counters = Counters()
+        self.stop_event = threading.Event()
+        self.log = logging.getLogger(f"hopper.{name}")
+        self._info = info
+        self._t0 = time.monotonic()
+        self._declared: list[Any] = []
+        self._session: zenoh.Session | None = None
+        self._bad_log_next = 0.0
+
+    # lifecycle -------------------------------------------------------------------------------
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError(f"service {self.name} is not open")
+        return self._session
+
+    def __enter__(self) -> Service:
+        self._session = open_session(self.settings)
+        self._declared.append(self.session.declare_queryable(t.STATUS.key(self.ns, service=self.name),
+                                                             self._on_status))
+        self._token = self.session.liveliness().declare_token(t.ALIVE.key(self.ns, service=self.name))
+        self.log.info("up (zenoh %s, connect=%s listen=%s)", self.settings.mode,
+                      ",".join(self.settings.connect), ",".join(self.settings.listen))
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        if self._session is None:
+            return
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception as exc:  # already gone with the session
+                self.log.debug("undeclare failed: %s", exc)
+        self._declared.clear()
+        try:
+            self._token.undeclare()
+        except Exception as exc:
+            self.log.debug("token undeclare failed: %s", exc)
+        self._session.close()
+        self._session = None
+        self.log.info("down")
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT and SIGTERM set :attr:`stop_event` (main thread only)."""
+
+        def _handler(signum: int, frame: FrameType | None) -> None:
+            self.log.info("signal %s: stopping", signal.Signals(signum).name)
+            self.stop_event.set()
+
+        signal.signal(signal.SIGINT, _handler)
+        signal.signal(signal.SIGTERM, _handler)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until stopped; True if the stop event fired."""
+        return self.stop_event.wait(timeout)
+
+    # status ----------------------------------------------------------------------------------
+    def status(self) -> m.ServiceStatus:
+        c = self.counters
+        info = self._info() if self._info else {}
+        return m.ServiceStatus(stamp_ns=time.monotonic_ns(), seq=0, service=self.name,
+                               uptime_s=time.monotonic() - self._t0,
+                               received={k: float(v) for k, v in c.received.items()},
+                               published={k: float(v) for k, v in c.published.items()},
+                               dropped_bad=c.dropped_bad, last_error=c.last_error,
+                               info={k: float(v) for k, v in info.items()})
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(query.key_expr, m.encode(self.status()), encoding="application/msgpack")
+
+    # pub / sub -------------------------------------------------------------------------------
+    def publisher(self, topic: t.Topic, **params: str) -> Publisher[Any]:
+        pub: Publisher[Any] = Publisher(self, topic, topic.key(self.ns, **params))
+        self._declared.append(pub)
+        return pub
+
+    def _decode(self, topic: t.Topic, sample: zenoh.Sample) -> m.Message | None:
+        try:
+            msg = m.decode(sample.payload.to_bytes(), topic.msg)
+        except DecodeError as exc:
+            err = f"{sample.key_expr}: {exc}"
+            self.counters.bad(err)
+            now = time.monotonic()
+            if now >= self._bad_log_next:  # at most one log line per second
+                self.log.warning("dropped bad message (%d so far): %s", self.counters.dropped_bad, err)
+                self._bad_log_next = now + 1.0
+            return None
+        self.counters.rx(topic.name)
+        return msg
+
+    def subscribe(self, topic: t.Topic, callback: Callable[[Any], None], key: str | None = None,
+                  **params: str) -> None:
+        """FIFO subscription: ``callback(msg)`` for every valid message, in order (own thread).
+
+        Exceptions in the callback are logged and counted, never propagated.
+        """
+
+        def _cb(sample: zenoh.Sample) -> None:
+            msg = self._decode(topic, sample)
+            if msg is None:
+                return
+            try:
+                callback(msg)
+            except Exception as exc:
+                self.counters.bad(f"handler error on {topic.name}: {exc!r}")
+                self.log.exception("handler error on %s", topic.name)
+
+        k = key or (topic.pattern(self.ns) if "{" in topic.suffix and not params else topic.key(self.ns, **params))
+        self._declared.append(self.session.declare_subscriber(k, _cb))
+
+    def latest(self, topic: t.Topic, **params: str) -> Latest[Any]:
+        """Latest-value subscription for a state topic."""
+        holder: Latest[Any] = Latest()
+        self.subscribe(topic, holder._set, **params)
+        return holder
+
+    def fifo(self, topic: t.Topic, maxsize: int = 0, **params: str) -> queue.Queue[Any]:
+        """FIFO queue subscription for commands and events."""
+        q: queue.Queue[Any] = queue.Queue(maxsize)
+        self.subscribe(topic, q.put, **params)
+        return q
+
+    def queryable(self, topic: t.Topic, handler: Callable[[zenoh.Query], m.Message | None], **params: str) -> None:
+        """Answer queries on ``topic`` with ``handler(query)`` (None = no reply)."""
+
+        def _on_query(query: zenoh.Query) -> None:
+            with query:
+                try:
+                    reply = handler(query)
+                except Exception as exc:
+                    self.counters.bad(f"query handler error on {topic.name}: {exc!r}")
+                    self.log.exception("query handler error on %s", topic.name)
+                    query.reply_err(f"{type(exc).__name__}: {exc}")
+                    return
+                if reply is not None:
+                    query.reply(query.key_expr, m.encode(reply), encoding="application/msgpack")
+
+        self._declared.append(self.session.declare_queryable(topic.key(self.ns, **params), _on_query))
+
+    # discovery -------------------------------------------------------------------------------
+    def alive(self, timeout: float = 1.0) -> set[str]:
+        """Names of the services whose liveliness token is present now."""
+        return alive_services(self.session, self.ns, timeout)
+
+    def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
+        """``callback(service, is_alive)`` whenever a token appears (True) or goes (False)."""
+
+        def _cb(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            callback(name, sample.kind == zenoh.SampleKind.PUT)
+
+        self._declared.append(self.session.liveliness().declare_subscriber(t.ALIVE.pattern(self.ns), _cb,
+                                                                           history=True))
+
+
+def alive_services(session: zenoh.Session, namespace: str | None = None, timeout: float = 1.0) -> set[str]:
+    names = set()
+    for rep in session.liveliness().get(t.ALIVE.pattern(namespace), timeout=timeout):
+        if rep.ok is not None:
+            names.add(str(rep.ok.key_expr).rsplit("/", 1)[-1])
+    return names
+
+
+def wait_alive(session: zenoh.Session, services: set[str], timeout: float, namespace: str | None = None) -> set[str]:
+    """Wait until every service in ``services`` is alive; returns the missing ones (empty on success)."""
+    deadline = time.monotonic() + timeout
+    missing = set(services)
+    while missing and time.monotonic() < deadline:
+        missing = services - alive_services(session, namespace, timeout=min(0.5, max(0.05, deadline - time.monotonic())))
+        if missing:
+            time.sleep(0.02)  # poll interval of a condition wait, bounded by the deadline
+    return missing
+
+
+def query_status(session: zenoh.Session, namespace: str | None = None, timeout: float = 1.0) -> Iterator[Any]:
+    """Every service's :class:`ServiceStatus` (bad replies are skipped)."""
+    for rep in session.get(t.STATUS.pattern(namespace), target=zenoh.QueryTarget.ALL, timeout=timeout):
+        if rep.ok is None:
+            continue
+        try:
+            yield m.decode(rep.ok.payload.to_bytes(), m.ServiceStatus)
+        except DecodeError:
+            continue

@@ -1,0 +1,124 @@
+"""The only place where zenoh configs are built and sessions opened.
+
+Multicast and gossip scouting are always off and every endpoint is explicit (loopback by default),
+because this network forbids multicast and the default config would scout 224.0.0.224.
+
+Topology (star): ``hopper router`` runs a Python session in router mode listening on
+``tcp/127.0.0.1:7447``; every service connects to it as a client.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import zenoh
+
+from shared.errors import ConfigError
+
+DEFAULT_PORT = 7447
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+Mode = Literal["peer", "client", "router"]
+_LOOPBACK_HOSTS = ("127.", "localhost", "[::1]")
+
+
+def _check_endpoint(ep: str, what: str) -> str:
+    proto, sep, addr = ep.partition("/")
+    if not sep or proto not in ("tcp", "tls", "quic", "unixsock-stream", "ws") or not addr:
+        raise ConfigError(what, "must look like tcp/127.0.0.1:7447", ep)
+    if proto != "unixsock-stream" and ":" not in addr:
+        raise ConfigError(what, "must include a port", ep)
+    return ep
+
+
+def is_loopback(ep: str) -> bool:
+    proto, _, addr = ep.partition("/")
+    return proto == "unixsock-stream" or addr.startswith(_LOOPBACK_HOSTS)
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How a process joins the bus.
+
+    :param mode: ``client`` (default for services), ``peer`` or ``router``.
+    :param connect: endpoints to connect to (default: the router on loopback).
+    :param listen: endpoints to listen on (routers and peers).
+    """
+
+    mode: Mode = "client"
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    listen: tuple[str, ...] = ()
+    namespace: str | None = None
+    extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ConfigError("zenoh.mode", "must be peer, client or router", self.mode)
+        for ep in self.connect:
+            _check_endpoint(ep, "zenoh.connect")
+        for ep in self.listen:
+            _check_endpoint(ep, "zenoh.listen")
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("zenoh.connect", "a client needs at least one endpoint", [])
+        if self.mode == "router" and not self.listen:
+            raise ConfigError("zenoh.listen", "a router needs at least one endpoint", [])
+        if self.namespace is not None and (not self.namespace or "/" in self.namespace or "*" in self.namespace):
+            raise ConfigError("zenoh.namespace", "must be one non-empty key chunk", self.namespace)
+
+    @classmethod
+    def router(cls, port: int = DEFAULT_PORT, host: str = "127.0.0.1") -> ZenohSettings:
+        return cls(mode="router", connect=(), listen=(f"tcp/{host}:{port}",))
+
+    @classmethod
+    def client(cls, port: int = DEFAULT_PORT, host: str = "127.0.0.1") -> ZenohSettings:
+        return cls(mode="client", connect=(f"tcp/{host}:{port}",))
+
+
+def config_dict(settings: ZenohSettings) -> dict[str, Any]:
+    """The JSON form of the zenoh config for ``settings`` (scouting always off)."""
+    cfg: dict[str, Any] = {
+        "mode": settings.mode,
+        "connect": {"endpoints": list(settings.connect)},
+        "listen": {"endpoints": list(settings.listen)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    if settings.mode == "router":
+        cfg["adminspace"] = {"enabled": True, "permissions": {"read": True, "write": False}}
+    return cfg
+
+
+def make_config(settings: ZenohSettings) -> zenoh.Config:
+    cfg = zenoh.Config.from_json5(json.dumps(config_dict(settings)))
+    for path, value in settings.extra:
+        if path.startswith("scouting"):
+            raise ConfigError("zenoh.extra", "scouting settings cannot be overridden", path)
+        cfg.insert_json5(path, value)
+    return cfg
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a zenoh session; the only call site of ``zenoh.open`` in the project."""
+    return zenoh.open(make_config(settings))
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: Mode = "client") -> None:
+    """Add ``--connect/--listen/--mode/--namespace`` to a CLI."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT}, or $HOPPER_ZENOH_CONNECT)")
+    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
+    g.add_argument("--mode", choices=["client", "peer", "router"], default=default_mode,
+                   help=f"zenoh mode (default {default_mode})")
+    g.add_argument("--namespace", default=None, help="robot namespace: keys become hopper/<ns>/...")
+
+
+def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
+    connect = args.connect
+    if not connect:
+        env = os.environ.get("HOPPER_ZENOH_CONNECT")
+        connect = [e for e in env.split(",") if e] if env else ([DEFAULT_ENDPOINT] if args.mode != "router" else [])
+    listen = args.listen or ([DEFAULT_ENDPOINT] if args.mode == "router" else [])
+    return ZenohSettings(mode=args.mode, connect=tuple(connect), listen=tuple(listen), namespace=args.namespace)
