@@ -329,7 +329,8 @@ def wait_alive(session: zenoh.Session, services: set[str], timeout: float, names
 
 def query_status(session: zenoh.Session, namespace: str | None = None, timeout: float = 1.0) -> Iterator[Any]:
     """Every service's :class:`ServiceStatus` (bad replies are skipped)."""
-    for rep in session.get(t.STATUS.pattern(namespace), target=zenoh.QueryTarget.ALL, timeout=timeout):
+    for rep in session.get(t.STATUS.pattern(namespace), target=zenoh.QueryTarget.ALL,
+                           consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
         if rep.ok is None:
             continue
         try:
