@@ -7,6 +7,7 @@ file, the field and the value.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -292,7 +293,7 @@ class Course:
         if self.goal_x_m <= self.start_x_m:
             raise ConfigError("goal_x_m", f"must be beyond start_x_m ({self.start_x_m})", self.goal_x_m)
         order = sorted(range(len(self.obstacles)), key=lambda i: self.obstacles[i].x_m)
-        for a, b in zip(order, order[1:]):
+        for a, b in itertools.pairwise(order):
             oa, ob = self.obstacles[a], self.obstacles[b]
             if ob.front_m < oa.back_m:
                 raise ConfigError(f"obstacles[{b}].x_m", f"overlaps obstacle {a} (back edge {oa.back_m:.3f} m)",

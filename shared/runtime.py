@@ -321,7 +321,8 @@ def wait_alive(session: zenoh.Session, services: set[str], timeout: float, names
     deadline = time.monotonic() + timeout
     missing = set(services)
     while missing and time.monotonic() < deadline:
-        missing = services - alive_services(session, namespace, timeout=min(0.5, max(0.05, deadline - time.monotonic())))
+        remaining = max(0.05, deadline - time.monotonic())
+        missing = services - alive_services(session, namespace, timeout=min(0.5, remaining))
         if missing:
             time.sleep(0.02)  # poll interval of a condition wait, bounded by the deadline
     return missing

@@ -19,8 +19,18 @@ import numpy as np
 from shared.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-ENCODER_COLUMNS = ("time", "phase", "pitch_pos", "yaw_pos", "Hip", "Knee", "pitch_vel", "yaw_vel", "Hip_vel",
-                   "Knee_vel")
+ENCODER_COLUMNS = (
+    "time",
+    "phase",
+    "pitch_pos",
+    "yaw_pos",
+    "Hip",
+    "Knee",
+    "pitch_vel",
+    "yaw_vel",
+    "Hip_vel",
+    "Knee_vel",
+)
 
 
 def shared_dir() -> Path | None:
@@ -93,8 +103,16 @@ def load_encoder_csv(path: str | Path) -> EncoderLog:
     def num(i: int) -> np.ndarray:
         return np.array([float(v) for v in cols[i]])
 
-    return EncoderLog(time=num(0), phase=list(cols[1]), pitch_pos=num(2), yaw_pos=num(3), hip=num(4), knee=num(5),
-                      hip_vel=num(8), knee_vel=num(9))
+    return EncoderLog(
+        time=num(0),
+        phase=list(cols[1]),
+        pitch_pos=num(2),
+        yaw_pos=num(3),
+        hip=num(4),
+        knee=num(5),
+        hip_vel=num(8),
+        knee_vel=num(9),
+    )
 
 
 def load_record_csv(path: str | Path) -> MotorRecord:
@@ -103,13 +121,22 @@ def load_record_csv(path: str | Path) -> MotorRecord:
     header, rows = _read_rows(p)
     idx = {h: i for i, h in enumerate(header)}
     try:
+
         def num(name: str) -> np.ndarray:
             return np.array([float(r[idx[name]]) for r in rows])
 
-        return MotorRecord(t=num("t"), hip_pos=num("Hip_pos_msr"), hip_vel=num("Hip_vel_msr"), hip_tau=num("Hip_tau_msr"),
-                           knee_pos=num("Knee_pos_msr"), knee_vel=num("Knee_vel_msr"),
-                           knee_tau=num("Knee_tau_msr"), hip_tau_des=num("Hip_tau_des"),
-                           knee_tau_des=num("Knee_tau_des"), phase=[r[idx["phase::i"]] for r in rows])
+        return MotorRecord(
+            t=num("t"),
+            hip_pos=num("Hip_pos_msr"),
+            hip_vel=num("Hip_vel_msr"),
+            hip_tau=num("Hip_tau_msr"),
+            knee_pos=num("Knee_pos_msr"),
+            knee_vel=num("Knee_vel_msr"),
+            knee_tau=num("Knee_tau_msr"),
+            hip_tau_des=num("Hip_tau_des"),
+            knee_tau_des=num("Knee_tau_des"),
+            phase=[r[idx["phase::i"]] for r in rows],
+        )
     except KeyError as exc:
         raise ConfigError(str(p), f"missing column {exc.args[0]}") from None
 
@@ -126,9 +153,11 @@ def load_run(run_dir: str | Path) -> ThesisRun:
     enc_path = d / f"{d.name}.csv"
     if not enc_path.exists() and encoders:
         enc_path = encoders[0]
-    return ThesisRun(name=d.name,
-                     encoder=load_encoder_csv(enc_path) if enc_path.exists() else None,
-                     record=load_record_csv(record) if record.exists() else None)
+    return ThesisRun(
+        name=d.name,
+        encoder=load_encoder_csv(enc_path) if enc_path.exists() else None,
+        record=load_record_csv(record) if record.exists() else None,
+    )
 
 
 def load_plans(path: str | Path) -> dict[str, Any]:

@@ -49,7 +49,7 @@ def _convert(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> 
         if origin is tuple and args and args[-1] is not Ellipsis and len(args) != len(value):
             raise ConfigError(path, f"must have exactly {len(args)} elements", value)
         if origin is tuple and args and args[-1] is not Ellipsis:
-            items = [_convert(a, v, _join(path, i), meta) for i, (a, v) in enumerate(zip(args, value))]
+            items: list[Any] = [_convert(a, v, _join(path, i), meta) for i, (a, v) in enumerate(zip(args, value))]
         else:
             elem = args[0] if args else Any
             items = [_convert(elem, v, _join(path, i), meta) for i, v in enumerate(value)]
