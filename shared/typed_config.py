@@ -30,10 +30,10 @@ def _join(path: str, name: str | int) -> str:
 def _convert(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> Any:
     origin = get_origin(tp)
     if origin is typing.Union or origin is types.UnionType:
-        args = [a for a in get_args(tp) if a is not type(None)]
+        members = [a for a in get_args(tp) if a is not type(None)]
         if value is None:
             return None
-        return _convert(args[0], value, path, meta)
+        return _convert(members[0], value, path, meta)
     if origin is typing.Literal:
         if value not in get_args(tp):
             raise ConfigError(path, f"must be one of {list(get_args(tp))}", value)
