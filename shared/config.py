@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Literal
 
 from shared.errors import ConfigError
-from shared.typed_config import load_toml
+from shared.messages import AreaSpec, CourseSpec, ObstacleSpec
+from shared.typed_config import build, load_toml
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
@@ -337,3 +338,24 @@ def resolve_course_path(name_or_path: str | Path) -> Path:
     if p.suffix == ".toml" or p.exists():
         return p
     return CONFIG_DIR / "courses" / f"{name_or_path}.toml"
+
+
+# --------------------------------------------------------------------------------------- bus form
+def course_to_spec(course: Course, stamp_ns: int = 0, seq: int = 0) -> CourseSpec:
+    """The course as a :class:`~shared.messages.CourseSpec` bus message (``n_jumps`` None -> 0)."""
+    return CourseSpec(stamp_ns=stamp_ns, seq=seq, name=course.name, start_x_m=course.start_x_m,
+                      goal_x_m=course.goal_x_m, n_jumps=course.n_jumps or 0, edge_margin_m=course.edge_margin_m,
+                      clearance_margin_m=course.clearance_margin_m,
+                      obstacles=tuple(ObstacleSpec(o.x_m, o.height_m, o.width_m) for o in course.obstacles),
+                      restricted=tuple(AreaSpec(r.x_m, r.half_width_m) for r in course.restricted))
+
+
+def course_from_spec(spec: CourseSpec) -> Course:
+    """Validate a bus course like a course file (raises ConfigError naming the field)."""
+    data = {"name": spec.name, "start_x_m": spec.start_x_m, "goal_x_m": spec.goal_x_m,
+            "edge_margin_m": spec.edge_margin_m, "clearance_margin_m": spec.clearance_margin_m,
+            "obstacles": [{"x_m": o.x_m, "height_m": o.height_m, "width_m": o.width_m} for o in spec.obstacles],
+            "restricted": [{"x_m": r.x_m, "half_width_m": r.half_width_m} for r in spec.restricted]}
+    if spec.n_jumps:
+        data["n_jumps"] = spec.n_jumps
+    return build(Course, data)
