@@ -1,0 +1,122 @@
+"""Start, watch and stop the stack's service processes (used by ``hopper up`` and ``hopper run``)."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+log = logging.getLogger("hopper.procs")
+
+# service name -> console script (see [project.scripts] in pyproject.toml)
+SCRIPTS: dict[str, str] = {
+    "router": "hopper-router",
+    "recorder": "hopper-recorder",
+    "sim": "hopper-sim",
+    "motor_bridge": "hopper-motor-bridge",
+    "estimator": "hopper-estimator",
+    "planner": "hopper-planner",
+    "controller": "hopper-controller",
+}
+
+
+def script_path(script: str) -> str:
+    """The console script next to the running interpreter (the venv's bin), else on PATH."""
+    cand = Path(sys.executable).parent / script
+    return str(cand) if cand.exists() else script
+
+
+@dataclass
+class Proc:
+    name: str
+    argv: list[str]
+    popen: subprocess.Popen[bytes]
+    log_file: IO[bytes] | None = None
+    stopped: bool = False
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+
+@dataclass
+class ProcessGroup:
+    """A set of service processes, stopped in reverse start order (SIGTERM, then SIGKILL after a grace)."""
+
+    log_dir: Path | None = None
+    procs: list[Proc] = field(default_factory=list)
+
+    def start(self, name: str, args: list[str]) -> Proc:
+        argv = [script_path(SCRIPTS[name]), *args]
+        out: IO[bytes] | None = None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            out = (self.log_dir / f"{name}.log").open("wb")
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        popen = subprocess.Popen(argv, stdout=out or subprocess.DEVNULL, stderr=subprocess.STDOUT if out else None,
+                                 stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        proc = Proc(name, argv, popen, out)
+        self.procs.append(proc)
+        log.debug("started %s (pid %d): %s", name, popen.pid, " ".join(argv))
+        return proc
+
+    def dead(self) -> list[Proc]:
+        """Processes that exited without being asked to."""
+        return [p for p in self.procs if not p.stopped and not p.alive()]
+
+    def stop(self, name: str, grace_s: float = 5.0) -> int | None:
+        for p in self.procs:
+            if p.name == name:
+                return self._stop(p, grace_s)
+        return None
+
+    def _stop(self, p: Proc, grace_s: float) -> int | None:
+        p.stopped = True
+        if p.alive():
+            with contextlib.suppress(ProcessLookupError):
+                p.popen.send_signal(signal.SIGTERM)
+            try:
+                p.popen.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within %.1f s; killing it", p.name, grace_s)
+                with contextlib.suppress(ProcessLookupError):
+                    p.popen.kill()
+                p.popen.wait(5.0)
+        if p.log_file is not None:
+            p.log_file.close()
+        return p.popen.returncode
+
+    def stop_all(self, grace_s: float = 5.0, keep_last: tuple[str, ...] = ("recorder", "router")) -> dict[str, int | None]:
+        """Stop every process, newest first, but ``keep_last`` ones at the very end (in that order)."""
+        order = [p for p in reversed(self.procs) if p.name not in keep_last]
+        order += [p for name in keep_last for p in self.procs if p.name == name]
+        codes = {}
+        for p in order:
+            if not p.stopped or p.log_file is not None and not p.log_file.closed:
+                codes[p.name] = self._stop(p, grace_s)
+            else:
+                codes[p.name] = p.popen.returncode
+        return codes
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
+
+
+def wait_for(cond: object, timeout_s: float, interval_s: float = 0.05) -> bool:
+    """Poll ``cond()`` until true or timeout (a bounded condition wait)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():  # type: ignore[operator]
+            return True
+        time.sleep(interval_s)
+    return bool(cond())  # type: ignore[operator]
