@@ -89,21 +89,16 @@ class ProcessGroup:
                 with contextlib.suppress(ProcessLookupError):
                     p.popen.kill()
                 p.popen.wait(5.0)
-        if p.log_file is not None:
+        if p.log_file is not None and not p.log_file.closed:
             p.log_file.close()
         return p.popen.returncode
 
-    def stop_all(self, grace_s: float = 5.0, keep_last: tuple[str, ...] = ("recorder", "router")) -> dict[str, int | None]:
+    def stop_all(self, grace_s: float = 5.0,
+                 keep_last: tuple[str, ...] = ("recorder", "router")) -> dict[str, int | None]:
         """Stop every process, newest first, but ``keep_last`` ones at the very end (in that order)."""
         order = [p for p in reversed(self.procs) if p.name not in keep_last]
         order += [p for name in keep_last for p in self.procs if p.name == name]
-        codes = {}
-        for p in order:
-            if not p.stopped or p.log_file is not None and not p.log_file.closed:
-                codes[p.name] = self._stop(p, grace_s)
-            else:
-                codes[p.name] = p.popen.returncode
-        return codes
+        return {p.name: self._stop(p, grace_s) for p in order}
 
     def __enter__(self) -> ProcessGroup:
         return self
