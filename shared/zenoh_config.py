@@ -90,12 +90,23 @@ def config_dict(settings: ZenohSettings) -> dict[str, Any]:
     return cfg
 
 
+# config sections that only the typed fields above may set (``extra`` cannot reach them)
+_PROTECTED_SECTIONS = ("scouting", "mode", "connect", "listen")
+
+
 def make_config(settings: ZenohSettings) -> zenoh.Config:
     cfg = zenoh.Config.from_json5(json.dumps(config_dict(settings)))
     for path, value in settings.extra:
-        if path.startswith("scouting"):
-            raise ConfigError("zenoh.extra", "scouting settings cannot be overridden", path)
-        cfg.insert_json5(path, value)
+        top = next((p for p in path.split("/") if p), "")
+        if not top or top.lower() in _PROTECTED_SECTIONS:
+            raise ConfigError("zenoh.extra", "scouting, mode and endpoints cannot be overridden", path)
+        try:
+            cfg.insert_json5(path, value)
+        except zenoh.ZError as exc:
+            raise ConfigError("zenoh.extra", f"rejected by zenoh: {exc}", f"{path}={value}") from None
+    for what in ("multicast", "gossip"):  # belt and braces: whatever the extras did, scouting stays off
+        if cfg.get_json(f"scouting/{what}/enabled") != "false":
+            raise ConfigError("zenoh.extra", f"{what} scouting must stay disabled", dict(settings.extra))
     return cfg
 
 
