@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("services.recorder.main", "record every hopper/** message to an MCAP file"),
     "router": ("hopper_cli.router", "run the zenoh router (a Python session in router mode)"),
     "log": ("hopper_cli.log", "log file tools: 'hopper log repair FILE'"),
+    "config": ("hopper_cli.config", "validate robot and course files: 'hopper config check FILE'"),
     "plan": ("services.planner.cli", "plan a course and print the jumps"),
     "import-csv": ("services.estimator.import_csv", "convert a thesis CSV run to an MCAP log"),
     "replay-estimator": ("services.estimator.replay", "run the estimator core over a log, write foot CSV"),
