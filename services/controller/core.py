@@ -1,0 +1,462 @@
+"""The controller's pure core: the thesis' extended state machine with energy-based exertion.
+
+No I/O, no clock, no globals: :meth:`ControllerCore.step` takes one :class:`Inputs` (the joint values
+of one estimate, plus what the shell knows about freshness, stop requests and new plans) and returns
+one :class:`Command` and a list of :class:`Event`.  Every gain, target, threshold and limit comes from
+the robot config (``states.*``, ``triggers.*``, ``contact.*``, ``control.*``, ``masses.exertion_mass_kg``,
+``servos.torque_limit_nm``).  ROBOT_FACTS §6-§9 give the semantics reproduced here:
+
+- The polar leg state (r, theta) and the foot speed ``|J q_dot|`` are computed here, from the raw
+  joint values of each tick (plain floats; J from the *measured* angles every tick), so a replay of
+  the recorded joint values reproduces the rig's commands exactly.  The estimator's foot x/z is only
+  used by the ``replan`` feedback mode.
+- Targets are set on entry to a state; the jump index k goes up on entry to FLIGHT; the touchdown
+  target uses the raised k; speed thresholds are strict (``<``), radius/angle windows inclusive.
+- Contact = any ``abs(measured joint torque) > threshold``; the threshold of a jump is the climb
+  threshold when it climbs more than ``contact.climb_height_m`` (strictly: the thesis' planner floats
+  put its exact 0.2 m climbs a hair below 0.2 m, which the recorded phases confirm).
+- Exertion: force ``F = m v^2 / (2 d)`` frozen on entry along the leg, ``tau = J(q)^T F`` every tick.
+
+Torques are in Nm, angles in rad unless a name says ``_deg``, lengths in m, speeds in m/s, times in s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+from shared.config import RobotConfig, StateGains
+from shared.kinematics import LegGeometry, leg_ik
+from shared.messages import JointTarget, Plan
+
+NAN = float("nan")
+TWO_PI = 2.0 * math.pi
+
+
+class State(Enum):
+    """Controller states (ROBOT_FACTS §6; the poster's "absorption" is TOUCHDOWN)."""
+
+    STAGING = "STAGING"
+    EXERTION = "EXERTION"
+    FLIGHT = "FLIGHT"
+    TOUCHDOWN = "TOUCHDOWN"
+    REPOSITION = "REPOSITION"
+
+
+HOLD_LABEL = "HOLD"
+
+
+@dataclass(frozen=True, slots=True)
+class Inputs:
+    """One tick of input.
+
+    :param t_s: time of this tick in s (monotonic or log time); only used for the replan deadline.
+    :param hip_pos_rad: joint angles (joint side), velocities (rad/s), measured torques (Nm), boom yaw (rad).
+    :param foot_x_m: the estimator's foot x/z in the parkour frame (m), used by the ``replan`` mode.
+    :param valid: False when the estimator marked the sample invalid.
+    :param age_s: age of the sample when this tick runs, measured by the shell (s).
+    :param stop: a stop request arrived (latched by the core).
+    :param plan: a Plan that arrived since the last tick, or None.
+    """
+
+    t_s: float
+    hip_pos_rad: float
+    knee_pos_rad: float
+    hip_vel_radps: float
+    knee_vel_radps: float
+    hip_tau_nm: float
+    knee_tau_nm: float
+    yaw_pos_rad: float
+    foot_x_m: float = NAN
+    foot_z_m: float = NAN
+    valid: bool = True
+    age_s: float = 0.0
+    stop: bool = False
+    plan: Plan | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ReplanAsk:
+    """A replan the core wants: the rest of the course from the measured foot position (m)."""
+
+    request_id: int
+    x_m: float
+    z_m: float
+    next_jump: int
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """Per-joint PD target + feedforward, and the torque it gives at the measured state.
+
+    ``tau_*_nm`` is the resulting torque before the limit (NaN when the measurement is unusable);
+    the targets are already limited (``clipped`` says whether that changed anything).
+    """
+
+    hip: JointTarget
+    knee: JointTarget
+    state: str
+    jump: int
+    tau_hip_nm: float
+    tau_knee_nm: float
+    clipped: bool
+    replan: ReplanAsk | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """A transition or notable happening, with the values that triggered it."""
+
+    event: str
+    from_state: str
+    to_state: str
+    jump: int
+    values: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class LegSample:
+    """Polar leg state of one tick: r (m), theta (rad), foot speed (m/s), Jacobian d(a, b)/d(q1, q2)."""
+
+    r_m: float
+    theta_rad: float
+    speed_mps: float
+    j00: float
+    j01: float
+    j10: float
+    j11: float
+
+
+def leg_sample(q1: float, q2: float, qd1: float, qd2: float, *, l1: float, l2: float) -> LegSample:
+    """r, theta = arccos(-b/r), |J q_dot| and J from joint angles (rad), velocities (rad/s), links (m)."""
+    s1, c1 = math.sin(q1), math.cos(q1)
+    q12 = q1 + q2
+    s12, c12 = math.sin(q12), math.cos(q12)
+    a = l1 * c1 + l2 * c12
+    b = l1 * s1 + l2 * s12
+    r = math.sqrt(a * a + b * b)
+    j01 = -l2 * s12
+    j00 = -l1 * s1 + j01
+    j11 = l2 * c12
+    j10 = l1 * c1 + j11
+    va = j00 * qd1 + j01 * qd2
+    vb = j10 * qd1 + j11 * qd2
+    cos_t = -b / r
+    theta = math.acos(1.0 if cos_t > 1.0 else -1.0 if cos_t < -1.0 else cos_t)
+    return LegSample(r, theta, math.sqrt(va * va + vb * vb), j00, j01, j10, j11)
+
+
+@dataclass(frozen=True, slots=True)
+class _Jump:
+    """One planned jump, in the units the tick path uses."""
+
+    v_mps: float
+    theta_s_deg: float
+    theta_s_rad: float
+    theta_f_rad: float
+    x_land_m: float
+    dz_m: float
+    contact_threshold_nm: float
+
+
+def _finite(*values: float) -> bool:
+    return all(v - v == 0.0 for v in values)  # False for NaN and +-inf
+
+
+class ControllerCore:
+    """The state machine.  Construct with the robot config; feed :meth:`step` once per tick.
+
+    Plans: the first plan (``first_jump`` 0) is adopted when the core has none or has not launched yet;
+    later a plan is adopted only when it answers the core's pending replan request (``first_jump`` =
+    the requested jump) before ``control.replan_timeout_s``; then it replaces the jumps from there on.
+    While a replan is pending the launch waits; on timeout the old plan stays.
+
+    :param robot: the robot config (``control.feedback`` and ``control.backflip`` choose the modes).
+    :param plan: an initial plan (else the first Plan passed in :class:`Inputs` is adopted).
+    """
+
+    def __init__(self, robot: RobotConfig, plan: Plan | None = None) -> None:
+        self.robot = robot
+        self._leg = LegGeometry.from_config(robot.geometry)
+        self._l1, self._l2 = self._leg.l1_m, self._leg.l2_m
+        self._tr = robot.triggers
+        st = robot.states
+        self._gains: dict[State, StateGains] = {
+            State.STAGING: st.staging, State.EXERTION: st.exertion, State.FLIGHT: st.flight,
+            State.TOUCHDOWN: st.touchdown, State.REPOSITION: st.reposition,
+        }
+        self._limit = robot.servos.torque_limit_nm
+        self.state = State.STAGING
+        self.k = 0
+        self.plan_id = -1
+        self.clip_count = 0
+        self._jumps: list[_Jump] = []
+        self._final_theta_s_deg = st.final_staging_theta_deg
+        self._target: tuple[float, float] | None = None
+        self._force = (0.0, 0.0)
+        self._feedback: tuple[int, float, float] | None = None
+        self._pending: tuple[int, int, float] | None = None  # (request id, jump, deadline s)
+        self._next_request = 0
+        self._stopped = False
+        self._hold_reason = ""
+        self._hold_q: tuple[float, float] | None = None
+        self._last_q: tuple[float, float] | None = None
+        self._clipping = False
+        self._events: list[Event] = []
+        if plan is not None:
+            self._offer_plan(plan, 0.0)
+
+    # ------------------------------------------------------------------------------ public API
+    @property
+    def n_jumps(self) -> int:
+        """Jumps in the current plan (N)."""
+        return len(self._jumps)
+
+    @property
+    def hold_reason(self) -> str:
+        """Why the core holds its safe posture ('' when running): stop, invalid, stale or no_plan."""
+        return self._hold_reason
+
+    def snapshot(self) -> dict[str, float]:
+        """Numbers for status and state queries."""
+        return {"jump": float(self.k), "n_jumps": float(len(self._jumps)), "plan_id": float(self.plan_id),
+                "clip_count": float(self.clip_count), "holding": float(bool(self._hold_reason)),
+                "stopped": float(self._stopped), "replan_pending": float(self._pending is not None)}
+
+    def step(self, inp: Inputs) -> tuple[Command, list[Event]]:
+        """Run one tick: returns the command for this tick and the events it produced."""
+        events: list[Event] = []
+        self._events = events
+        if inp.plan is not None:
+            self._offer_plan(inp.plan, inp.t_s)
+        if inp.stop and not self._stopped:
+            self._stopped = True
+            self._event("stop", HOLD_LABEL)
+        if self._pending is not None and inp.t_s > self._pending[2]:
+            self._event("replan_timeout", self.state.value, {"request_id": float(self._pending[0])})
+            self._pending = None
+        reason = self._hold_check(inp)
+        if reason:
+            return self._hold(reason, inp), events
+        if self._hold_reason:
+            self._event("resume", self.state.value, from_state=HOLD_LABEL)
+            self._hold_reason = ""
+            self._hold_q = None
+        q1, q2 = inp.hip_pos_rad, inp.knee_pos_rad
+        self._last_q = (q1, q2)
+        leg = leg_sample(q1, q2, inp.hip_vel_radps, inp.knee_vel_radps, l1=self._l1, l2=self._l2)
+        entered = self._transition(inp, leg)
+        cmd = self._command(inp, leg)
+        if entered is State.STAGING and self.robot.control.feedback == "replan":
+            ask = self._replan_ask(inp)
+            if ask is not None:
+                cmd = dataclasses.replace(cmd, replan=ask)
+        return cmd, events
+
+    def _event(self, name: str, to_state: str, values: dict[str, float] | None = None,
+               from_state: str | None = None) -> None:
+        self._events.append(Event(name, from_state or self.state.value, to_state, self.k, values or {}))
+
+    # ------------------------------------------------------------------------------ plans
+    def _theta_s_deg(self, k: int) -> float:
+        return self._jumps[k].theta_s_deg if k < len(self._jumps) else self._final_theta_s_deg
+
+    def _build_jumps(self, plan: Plan, keep: list[_Jump]) -> list[_Jump]:
+        c = self.robot.contact
+        theta_f = math.radians(self.robot.states.flight.theta_deg or 0.0)
+        jumps = keep[: plan.first_jump]
+        for pj in plan.jumps:
+            dz = pj.z_land_m - pj.z_takeoff_m
+            thr = c.climb_threshold_nm if dz > c.climb_height_m else c.threshold_nm
+            jumps.append(_Jump(pj.v_mps, pj.staging_theta_deg, math.radians(pj.staging_theta_deg), theta_f,
+                               pj.x_land_m, dz, thr))
+        self._final_theta_s_deg = self.robot.states.final_staging_theta_deg
+        if self.robot.control.backflip:  # the last flight and the final staging turn a full circle
+            jumps[-1] = dataclasses.replace(jumps[-1], theta_f_rad=jumps[-1].theta_f_rad - TWO_PI)
+            self._final_theta_s_deg -= 360.0
+        return jumps
+
+    @staticmethod
+    def _plan_usable(plan: Plan) -> bool:
+        return plan.first_jump >= 0 and bool(plan.jumps) and all(
+            _finite(j.v_mps, j.staging_theta_deg, j.x_land_m, j.z_land_m, j.z_takeoff_m) and j.v_mps > 0.0
+            for j in plan.jumps)
+
+    def _offer_plan(self, plan: Plan, t_s: float) -> None:
+        values = {"plan_id": float(plan.plan_id), "first_jump": float(plan.first_jump)}
+        here = self.state.value
+        if not self._plan_usable(plan):
+            self._event("plan_rejected", here, values)
+            return
+        fresh = plan.first_jump == 0 and (self.plan_id < 0 or (self.k == 0 and self.state is State.STAGING))
+        answers = self._pending is not None and plan.first_jump == self._pending[1] == self.k
+        if not (fresh or answers):
+            self._event("plan_ignored", here, values)
+            return
+        self._jumps = self._build_jumps(plan, self._jumps if answers else [])
+        self.plan_id = plan.plan_id
+        self._pending = None
+        if self.state is not State.EXERTION and self.state is not State.FLIGHT:
+            self._set_target(self._gains[self.state].r_m, self._theta_s_deg(self.k))
+        self._event("plan_adopted", here, {**values, "n_jumps": float(len(self._jumps)), "t_s": t_s})
+
+    def _replan_ask(self, inp: Inputs) -> ReplanAsk | None:
+        """On entry to STAGING after a landing: ask for the rest of the course from the estimated foot."""
+        if not 0 < self.k < len(self._jumps) or not _finite(inp.foot_x_m, inp.foot_z_m):
+            return None
+        rid = self._next_request
+        self._next_request += 1
+        self._pending = (rid, self.k, inp.t_s + self.robot.control.replan_timeout_s)
+        self._event("replan_request", State.STAGING.value,
+                    {"request_id": float(rid), "x_m": inp.foot_x_m, "z_m": inp.foot_z_m})
+        return ReplanAsk(rid, inp.foot_x_m, inp.foot_z_m, self.k)
+
+    # ------------------------------------------------------------------------------ safety
+    def _hold_check(self, inp: Inputs) -> str:
+        if self._stopped:
+            return "stop"
+        if not inp.valid or not _finite(inp.hip_pos_rad, inp.knee_pos_rad, inp.hip_vel_radps,
+                                        inp.knee_vel_radps, inp.hip_tau_nm, inp.knee_tau_nm, inp.yaw_pos_rad):
+            return "invalid"
+        if not inp.age_s <= self.robot.control.input_staleness_s:  # NaN age counts as stale
+            return "stale"
+        if self.plan_id < 0:
+            return "no_plan"
+        return ""
+
+    def _hold(self, reason: str, inp: Inputs) -> Command:
+        """Safe posture: REPOSITION gains at the current joint target, else where the leg last was."""
+        if reason != self._hold_reason:
+            self._event("hold", HOLD_LABEL, {f"reason_{reason}": 1.0})
+            self._hold_reason = reason
+        g = self.robot.states.reposition
+        target = self._target if self.state is not State.EXERTION else None
+        if target is None:
+            if self._hold_q is None:
+                self._hold_q = self._last_q
+            target = self._hold_q
+        if target is None:  # nothing known yet: damping only
+            return self._finish(HOLD_LABEL, (0.0, 0.0), (0.0, 0.0), inp, kp=(0.0, 0.0), kd=g.kd)
+        return self._finish(HOLD_LABEL, target, (0.0, 0.0), inp, kp=g.kp, kd=g.kd)
+
+    # ------------------------------------------------------------------------------ state machine
+    def _set_target(self, r_m: float | None, theta_deg: float) -> None:
+        self._target = leg_ik(r_m or 0.0, math.radians(theta_deg), self._leg)
+
+    def _go(self, to: State, leg: LegSample, inp: Inputs, **extra: float) -> State:
+        self._event("transition", to.value, {"r_m": leg.r_m, "theta_deg": math.degrees(leg.theta_rad),
+                                             "speed_mps": leg.speed_mps, "hip_tau_nm": inp.hip_tau_nm,
+                                             "knee_tau_nm": inp.knee_tau_nm, **extra})
+        self.state = to
+        return to
+
+    def _transition(self, inp: Inputs, leg: LegSample) -> State | None:
+        """Evaluate the current state's trigger on this sample; on a hit, enter the next state (returned)."""
+        tr = self._tr
+        st = self.state
+        r = leg.r_m
+        if st is State.STAGING:
+            if (leg.speed_mps < tr.launch_speed_max_mps and tr.launch_r_min_m <= r <= tr.launch_r_max_m
+                    and abs(math.degrees(leg.theta_rad) - self._theta_s_deg(self.k)) <= tr.launch_theta_tol_deg
+                    and self.k < len(self._jumps) and self._pending is None):
+                return self._enter_exertion(leg, inp)
+        elif st is State.EXERTION:
+            if r >= tr.takeoff_r_m:
+                self._target = leg_ik(self.robot.states.flight.r_m or 0.0, self._jumps[self.k].theta_f_rad,
+                                      self._leg)
+                self._go(State.FLIGHT, leg, inp)
+                self.k += 1
+                return State.FLIGHT
+        elif st is State.FLIGHT:
+            thr = self._jumps[self.k - 1].contact_threshold_nm
+            if (abs(inp.hip_tau_nm) > thr or abs(inp.knee_tau_nm) > thr) and r <= tr.touchdown_r_max_m:
+                self._set_target(self.robot.states.touchdown.r_m, self._theta_s_deg(self.k))
+                return self._go(State.TOUCHDOWN, leg, inp, threshold_nm=thr)
+        elif st is State.TOUCHDOWN:
+            if r <= tr.landed_r_max_m and leg.speed_mps < tr.landed_speed_max_mps:
+                self._set_target(self.robot.states.reposition.r_m, self._theta_s_deg(self.k))
+                return self._go(State.REPOSITION, leg, inp)
+        elif (leg.speed_mps < tr.align_speed_max_mps
+              and abs(math.degrees(leg.theta_rad) - self._theta_s_deg(self.k)) <= tr.align_theta_tol_deg):
+            self._set_target(self.robot.states.staging.r_m, self._theta_s_deg(self.k))
+            self._thesis_feedback(leg, inp)
+            return self._go(State.STAGING, leg, inp)
+        return None
+
+    def _thesis_feedback(self, leg: LegSample, inp: Inputs) -> None:
+        """On entry to STAGING (ROBOT_FACTS §9): the remaining step from x_now = yaw arc - r cos(theta)."""
+        k = self.k
+        self._feedback = None
+        if self.robot.control.feedback != "thesis" or not 0 < k < len(self._jumps):
+            return
+        j = self._jumps[k]
+        r = leg.r_m
+        x_now = self.robot.geometry.parkour_length_per_turn_m * inp.yaw_pos_rad / TWO_PI - r * math.cos(leg.theta_rad)
+        rf = self.robot.states.flight.r_m or 0.0
+        dx = abs((j.x_land_m - x_now) - (-r * math.cos(j.theta_s_rad) + rf * math.cos(j.theta_f_rad)))
+        dz = j.dz_m - (-r * math.sin(j.theta_s_rad) + rf * math.sin(j.theta_f_rad))
+        self._feedback = (k, dx, dz)
+
+    def _launch_speed(self) -> tuple[float, float]:
+        """(desired launch speed in m/s, 1.0 if it came from the thesis feedback else 0.0)."""
+        j = self._jumps[self.k]
+        fb = self._feedback
+        if fb is None or fb[0] != self.k:
+            return j.v_mps, 0.0
+        _, dx, dz = fb
+        alpha = math.pi - j.theta_s_rad
+        arg = (dx * math.tan(alpha) - dz) / (self.robot.control.g_feedback_mps2 / 2.0)
+        if not arg > 0.0:  # no ballistic solution for this step: keep the plan's speed
+            return j.v_mps, 0.0
+        return max(self.robot.planner.v_min_mps, dx / (math.sqrt(arg) * math.cos(alpha))), 1.0
+
+    def _enter_exertion(self, leg: LegSample, inp: Inputs) -> State:
+        """Freeze the launch force: d = r_takeoff - r, v with the angle correction, F = m v^2 / (2 d)."""
+        j = self._jumps[self.k]
+        v_des, from_feedback = self._launch_speed()
+        ratio = math.sin(2.0 * j.theta_s_rad) / math.sin(2.0 * leg.theta_rad)
+        v_real = v_des * math.sqrt(ratio) if ratio > 0.0 else v_des
+        stroke = self._tr.takeoff_r_m - leg.r_m
+        force = self.robot.masses.exertion_mass_kg * v_real * v_real / (2.0 * stroke)
+        self._force = (force * math.sin(leg.theta_rad), -force * math.cos(leg.theta_rad))
+        return self._go(State.EXERTION, leg, inp, v_des_mps=v_des, v_real_mps=v_real, force_n=force,
+                        stroke_m=stroke, from_feedback=from_feedback)
+
+    # ------------------------------------------------------------------------------ output
+    def _command(self, inp: Inputs, leg: LegSample) -> Command:
+        st = self.state
+        g = self._gains[st]
+        if st is State.EXERTION:  # tau = J(q)^T F with J of this tick's measured angles
+            fa, fb = self._force
+            tau_ff = (leg.j00 * fa + leg.j10 * fb, leg.j01 * fa + leg.j11 * fb)
+            return self._finish(st.value, (inp.hip_pos_rad, inp.knee_pos_rad), tau_ff, inp, kp=g.kp, kd=g.kd)
+        assert self._target is not None  # set when the plan is adopted and on every state entry
+        return self._finish(st.value, self._target, (0.0, 0.0), inp, kp=g.kp, kd=g.kd)
+
+    def _finish(self, label: str, q_des: tuple[float, float], tau_ff: tuple[float, float], inp: Inputs, *,
+                kp: tuple[float, float], kd: tuple[float, float]) -> Command:
+        """Build the command; limit the torque it gives at the measured state to ``servos.torque_limit_nm``.
+
+        Limiting moves the feedforward so that PD + feedforward equals the limit at this sample.
+        """
+        th = kp[0] * (q_des[0] - inp.hip_pos_rad) + kd[0] * (0.0 - inp.hip_vel_radps) + tau_ff[0]
+        tk = kp[1] * (q_des[1] - inp.knee_pos_rad) + kd[1] * (0.0 - inp.knee_vel_radps) + tau_ff[1]
+        ff_h, ff_k = tau_ff
+        lim = self._limit
+        clipped = False
+        if abs(th) > lim:  # False for NaN: an unusable measurement has nothing to limit against
+            ff_h += math.copysign(lim, th) - th
+            clipped = True
+        if abs(tk) > lim:
+            ff_k += math.copysign(lim, tk) - tk
+            clipped = True
+        if clipped:
+            self.clip_count += 1
+            if not self._clipping:
+                self._event("torque_clip", label, {"hip_tau_nm": th, "knee_tau_nm": tk, "limit_nm": lim,
+                                                   "count": float(self.clip_count)}, from_state=label)
+        self._clipping = clipped
+        return Command(JointTarget(q_des[0], 0.0, kp[0], kd[0], ff_h), JointTarget(q_des[1], 0.0, kp[1], kd[1], ff_k),
+                       label, self.k, th, tk, clipped)
