@@ -1,0 +1,128 @@
+"""The course as the planner sees it: allowed landing segments, edges and the start/goal landings.
+
+Built from :class:`~shared.config.Course` (already validated by ``shared.config``); this module adds the checks
+the planner needs (finite numbers, a goal on the floor, a start that is not inside a box) and derives:
+
+* **segments**: closed x intervals (m) where a landing is allowed, each on one surface (floor or a box top),
+  at least ``edge_margin_m`` from every edge and outside every restricted area;
+* **edges**: every front edge (foot must clear it at H + Mv) and back edge (knee must clear it at H + Mv).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from services.planner.jump import Edge
+from shared.config import Course
+from shared.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Allowed landings ``lo_m <= x <= hi_m`` at height ``height_m``; ``obstacle`` is the box index or -1."""
+
+    lo_m: float
+    hi_m: float
+    height_m: float
+    obstacle: int
+
+
+@dataclass(frozen=True)
+class CourseModel:
+    """Landing segments and edges of a course, seen from a start landing ``(start_x_m, start_z_m)``."""
+
+    name: str
+    start_x_m: float
+    start_z_m: float
+    goal_x_m: float
+    segments: tuple[Segment, ...]
+    edges: tuple[Edge, ...]
+    course: Course
+
+    def crossed(self, x_from: float, x_to: float) -> tuple[Edge, ...]:
+        """Edges strictly between two landings (m), i.e. the ones the jump must clear."""
+        return tuple(e for e in self.edges if x_from < e.x_m < x_to)
+
+    def surface_height(self, x: float) -> float:
+        """Height (m) of the ground under ``x``: a box top inside ``[front, back]``, else the floor."""
+        for o in self.course.obstacles:
+            if o.front_m <= x <= o.back_m:
+                return o.height_m
+        return 0.0
+
+    @property
+    def goal_segment(self) -> int:
+        """Index of the segment holding the goal."""
+        return next(i for i, s in enumerate(self.segments) if s.lo_m <= self.goal_x_m <= s.hi_m)
+
+
+def _validate(course: Course) -> None:
+    """Checks beyond ``Course.validate``: finite values and a goal the planner can land on."""
+    nums = [course.start_x_m, course.goal_x_m, course.edge_margin_m, course.clearance_margin_m]
+    for o in course.obstacles:
+        nums += [o.x_m, o.height_m, o.width_m]
+    for r in course.restricted:
+        nums += [r.x_m, r.half_width_m]
+    if not all(math.isfinite(v) for v in nums):
+        raise ConfigError("course", "every number must be finite")
+    for i, o in enumerate(course.obstacles):
+        if o.front_m < course.goal_x_m < o.back_m:
+            raise ConfigError("goal_x_m", f"lies on obstacle {i}", course.goal_x_m)
+
+
+def _subtract(lo: float, hi: float, holes: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """``[lo, hi]`` minus open intervals ``(a, b)``, as closed intervals in x order."""
+    parts = [(lo, hi)]
+    for a, b in holes:
+        nxt: list[tuple[float, float]] = []
+        for p, q in parts:
+            if b <= p or a >= q:
+                nxt.append((p, q))
+                continue
+            if a >= p:
+                nxt.append((p, a))
+            if b <= q:
+                nxt.append((b, q))
+        parts = nxt
+    return [(p, q) for p, q in parts if q >= p]
+
+
+def build_course_model(course: Course, start: tuple[float, float] | None = None) -> CourseModel:
+    """Derive segments and edges; ``start`` is a measured landing ``(x, z)`` (m), default the course start.
+
+    :raises ConfigError: if the course fails the planner's extra validation or the start lies beyond the goal.
+    """
+    _validate(course)
+    mh, mv = course.edge_margin_m, course.clearance_margin_m
+    obst = sorted(enumerate(course.obstacles), key=lambda io: io[1].x_m)
+    if start is None:
+        sx, sz = course.start_x_m, 0.0
+    else:
+        sx, sz = float(start[0]), float(start[1])
+        if not (math.isfinite(sx) and math.isfinite(sz)):
+            raise ConfigError("start", "must be finite", start)
+    if sx >= course.goal_x_m:
+        raise ConfigError("start", f"must lie before the goal ({course.goal_x_m} m)", sx)
+    holes = [(r.x_m - r.half_width_m, r.x_m + r.half_width_m) for r in course.restricted]
+    surfaces: list[tuple[float, float, float, int]] = []
+    floor_lo = -math.inf
+    for i, o in obst:
+        surfaces.append((floor_lo, o.front_m - mh, 0.0, -1))
+        surfaces.append((o.front_m + mh, o.back_m - mh, o.height_m, i))
+        floor_lo = o.back_m + mh
+    surfaces.append((floor_lo, course.goal_x_m, 0.0, -1))
+    segments: list[Segment] = []
+    for lo, hi, h, k in surfaces:
+        lo, hi = max(lo, sx), min(hi, course.goal_x_m)
+        if hi <= sx:
+            continue
+        segments += [Segment(p, q, h, k) for p, q in _subtract(lo, hi, holes) if q > sx]
+    edges = [Edge(o.front_m, o.height_m + mv, True, i) for i, o in obst]
+    edges += [Edge(o.back_m, o.height_m + mv, False, i) for i, o in obst]
+    edges.sort(key=lambda e: e.x_m)
+    model = CourseModel(course.name, sx, sz, course.goal_x_m, tuple(segments), tuple(edges), course)
+    if not any(s.lo_m <= course.goal_x_m <= s.hi_m for s in segments):
+        raise ConfigError("goal_x_m", "is not an allowed landing (edge margin or restricted area)",
+                          course.goal_x_m)
+    return model
