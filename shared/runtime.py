@@ -98,6 +98,10 @@ class Publisher(Generic[M]):
         self._pub.put(payload)
         self._service.counters.tx(self.topic.name)
 
+    def has_subscribers(self) -> bool:
+        """True once at least one remote subscriber matches this key (zenoh matching status)."""
+        return bool(self._pub.matching_status.matching)
+
     def undeclare(self) -> None:
         self._pub.undeclare()
 
@@ -262,6 +266,21 @@ class Service:
 
         k = key or (topic.pattern(self.ns) if "{" in topic.suffix and not params else topic.key(self.ns, **params))
         self._declared.append(self.session.declare_subscriber(k, _cb))
+
+    def subscribe_raw(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        """Undecoded subscription on any key expression (recorder, echo): ``callback(sample)`` in order.
+
+        Exceptions in the callback are logged and counted, never propagated.
+        """
+
+        def _cb(sample: zenoh.Sample) -> None:
+            try:
+                callback(sample)
+            except Exception as exc:
+                self.counters.bad(f"handler error on {key}: {exc!r}")
+                self.log.exception("handler error on %s", key)
+
+        self._declared.append(self.session.declare_subscriber(key, _cb))
 
     def latest(self, topic: t.Topic, **params: str) -> Latest[Any]:
         """Latest-value subscription for a state topic."""

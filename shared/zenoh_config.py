@@ -17,7 +17,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from shared.errors import ConfigError
+from shared.errors import ConfigError, HopperError
 
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -111,8 +111,16 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    """Open a zenoh session; the only call site of ``zenoh.open`` in the project."""
-    return zenoh.open(make_config(settings))
+    """Open a zenoh session; the only call site of ``zenoh.open`` in the project.
+
+    :raises HopperError: zenoh refused (no router at a client's endpoint, a listen port in use...).
+    """
+    try:
+        return zenoh.open(make_config(settings))
+    except zenoh.ZError as exc:
+        eps = ",".join(settings.connect if settings.mode == "client" else settings.listen + settings.connect)
+        why = str(exc).split(" at /", 1)[0].strip()  # drop the Rust source location
+        raise HopperError(f"cannot open a zenoh {settings.mode} session on {eps}: {why}") from None
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: Mode = "client") -> None:
