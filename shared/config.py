@@ -42,6 +42,9 @@ class Geometry:
     yaw_zero_deg: float = field(metadata={"min": -360.0, "max": 360.0, "unit": "deg"})
     parkour_length_per_turn_m: float = field(metadata=_pos("m"))
     pitch_limits_rad: tuple[float, float]
+    # added by the estimator (issue 4): rotation of the leg frame against the boom, extrinsic angles about
+    # (travel, outward along the boom, up); the thesis URDF's rounded rpy values (1.5708, 3.14159) give a few urad
+    hip_mount_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def validate(self) -> None:
         lo, hi = self.pitch_limits_rad
