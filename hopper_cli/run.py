@@ -1,0 +1,264 @@
+"""``hopper run``: plan a course and run it to the goal, every service in its own process.
+
+Starts the router, the recorder, the simulator (or, with ``--hardware``, nothing: the bridge talks to
+the real CAN interface of the robot config), the planner, the estimator, the controller and the motor
+bridge; watches the run (jump k/N, state, landing error per jump); stops everything cleanly; writes
+``run.mcap``, ``summary.json`` and the plots into the output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+from hopper_cli.procs import ProcessGroup
+from hopper_cli.run_summary import RunSummary, summarize
+from shared import messages as m
+from shared import topics as t
+from shared.config import RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
+from shared.errors import ConfigError, HopperError
+from shared.mcap_io import read_log, repair
+from shared.runtime import Service, setup_logging, wait_alive
+from shared.service_cli import apply_overrides
+from shared.zenoh_config import ZenohSettings
+
+SERVICES_SIM = ("sim", "planner", "estimator", "controller")
+
+
+def build_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--course", default="seed_parkour", help="course name or TOML path (default %(default)s)")
+    p.add_argument("--robot", default="thesis_leg_v2", help="robot config name or TOML path (default %(default)s)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="override a robot config field for every service, e.g. control.feedback=replan")
+    p.add_argument("--realtime", action="store_true", help="run the sim at wall-clock rate (default: lockstep)")
+    p.add_argument("--hardware", action="store_true", help="no sim: the bridge drives the real servos")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<timestamp>/)")
+    p.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free port)")
+    p.add_argument("--timeout-s", type=float, default=180.0, help="wall-clock limit of the whole run (s)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+@dataclass
+class Monitor:
+    """Watches the bus during a run: plan, controller transitions, foot state, deaths."""
+
+    n_jumps: int = 0
+    state: str = "?"
+    jump: int = 0
+    plan: m.Plan | None = None
+    foot: m.FootState | None = None
+    finished: threading.Event = field(default_factory=threading.Event)
+    failure: str = ""
+    lines: list[str] = field(default_factory=list)
+    _planned: dict[int, float] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    backflip: bool = False
+
+    def on_plan(self, plan: m.Plan) -> None:
+        with self._lock:
+            self.plan = plan
+            self.n_jumps = max(self.n_jumps, plan.first_jump + len(plan.jumps))
+            if plan.status == "infeasible":
+                self.fail(f"the planner found no plan: {plan.message}")
+            else:
+                self.say(f"plan {plan.plan_id}: {len(plan.jumps)} jumps from jump {plan.first_jump + 1}, "
+                         f"total flight {plan.objective_s:.4f} s, status {plan.status}, gap {plan.gap:.1e}")
+
+    def on_event(self, ev: m.ControllerEvent) -> None:
+        if ev.event != "transition":
+            return
+        with self._lock:
+            self.state, self.jump = ev.to_state, ev.jump
+            plan = self.plan
+            if ev.to_state == "EXERTION" and plan is not None and 0 <= ev.jump - plan.first_jump < len(plan.jumps):
+                self._planned[ev.jump] = plan.jumps[ev.jump - plan.first_jump].x_land_m
+            if ev.to_state == "TOUCHDOWN":
+                x = self.foot.foot_x_m if self.foot is not None else math.nan
+                planned = self._planned.get(ev.jump - 1, math.nan)
+                self.say(f"jump {ev.jump}/{self.n_jumps}: touchdown at x = {x:.3f} m "
+                         f"(planned {planned:.3f} m, error {100 * (x - planned):+.1f} cm)")
+            done_state = "REPOSITION" if self.backflip else "STAGING"
+            if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state == done_state:
+                self.finished.set()
+
+    def on_foot(self, foot: m.FootState) -> None:
+        self.foot = foot
+
+    def on_bridge(self, ev: m.SafetyEvent) -> None:
+        if ev.kind == "fault":
+            self.fail(f"servo fault reported by {ev.source}: {ev.reason}")
+
+    def on_alive(self, name: str, alive: bool) -> None:
+        if not alive and not self.finished.is_set():
+            self.fail(f"service {name} died (its liveliness token is gone)")
+
+    def fail(self, why: str) -> None:
+        if not self.failure:
+            self.failure = why
+        self.finished.set()
+
+    def say(self, line: str) -> None:
+        self.lines.append(line)
+
+
+def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, overrides: list[str],
+                  realtime: bool, out: Path) -> list[str]:
+    args = ["--connect", ep]
+    if name == "router":
+        return ["--listen", ep]
+    if name == "recorder":
+        return [*args, "-o", str(out / "run.mcap")]
+    args += ["--robot", str(robot_path)]
+    for o in overrides:
+        args += ["--set", o]
+    if name in ("sim", "planner"):
+        args += ["--course", str(course_path)]
+    if name in ("sim", "motor_bridge"):
+        args += ["--realtime"] if realtime else ["--lockstep"]
+    return args
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging("run", "WARNING")
+    robot_path = resolve_robot_path(args.robot)
+    course_path = resolve_course_path(args.course)
+    robot: RobotConfig = apply_overrides(load_robot(robot_path), args.overrides)
+    course = load_course(course_path)
+    if args.timeout_s <= 0:
+        raise ConfigError("--timeout-s", "must be > 0", args.timeout_s, source="cli")
+    out: Path = args.out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    port = args.port or _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    say(f"hopper run: course {course.name} ({course_path}), robot {robot.name}, "
+        f"{'real-time' if args.realtime else 'lockstep'}{', hardware' if args.hardware else ''}; output {out}/")
+    mon = Monitor(n_jumps=course.n_jumps or 0, backflip=robot.control.backflip)
+    services = ("planner", "estimator", "controller") if args.hardware else SERVICES_SIM
+    t0 = time.monotonic()
+    with ProcessGroup(log_dir=out / "logs") as pg:
+        def start(name: str) -> None:
+            pg.start(name, _service_args(name, ep, robot_path=robot_path, course_path=course_path,
+                                         overrides=args.overrides, realtime=args.realtime, out=out))
+
+        start("router")
+        _wait_router(port, pg)
+        with Service("run", ZenohSettings.client(port)) as svc:
+            svc.subscribe(t.PLAN, mon.on_plan)
+            svc.subscribe(t.CONTROLLER_EVENTS, mon.on_event)
+            svc.subscribe(t.FOOT_STATE, mon.on_foot)
+            svc.subscribe(t.BRIDGE_EVENTS, mon.on_bridge)
+            start("recorder")
+            _require_alive(svc, pg, {"recorder"}, 20.0)
+            for name in services:
+                start(name)
+            _require_alive(svc, pg, set(services), 60.0)
+            start("motor_bridge")
+            _require_alive(svc, pg, {"motor_bridge"}, 30.0)
+            svc.watch_alive(mon.on_alive)
+            say("all services up; running")
+            printed = 0
+            while not mon.finished.wait(0.2):
+                printed = _flush_lines(mon, printed, say)
+                dead = pg.dead()
+                if dead:
+                    mon.fail(f"service {dead[0].name} exited with code {dead[0].popen.returncode} "
+                             f"(see {out / 'logs' / (dead[0].name + '.log')})")
+                elif time.monotonic() - t0 > args.timeout_s:
+                    mon.fail(f"timed out after {args.timeout_s:.0f} s in state {mon.state}, "
+                             f"jump {mon.jump}/{mon.n_jumps}")
+            _flush_lines(mon, printed, say)
+            mon.finished.set()
+        codes = pg.stop_all()
+    log_path = out / "run.mcap"
+    summary = _summarize(log_path, course.goal_x_m, mon, codes)
+    (out / "summary.json").write_text(json.dumps(summary.to_json(), indent=2))
+    if not args.no_plots:
+        _plots(log_path, out, course_path, say)
+    wall = time.monotonic() - t0
+    if summary.failure:
+        print(f"hopper run: FAILED: {summary.failure} (log: {log_path}, {wall:.1f} s)", file=sys.stderr)
+        return 1
+    say(f"reached goal: {summary.reached_goal}; landing error RMS {100 * summary.rms_error_m:.1f} cm, "
+        f"max {100 * summary.max_error_m:.1f} cm; wall {wall:.1f} s; summary {out / 'summary.json'}")
+    return 0 if summary.reached_goal else 1
+
+
+def _flush_lines(mon: Monitor, printed: int, say: object) -> int:
+    lines = mon.lines
+    for line in lines[printed:]:
+        say(line)  # type: ignore[operator]
+    return len(lines)
+
+
+def _wait_router(port: int, pg: ProcessGroup, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pg.dead():
+            raise HopperError(f"the router exited at start-up (port {port} busy?)")
+        try:
+            with Service("probe", ZenohSettings.client(port)):
+                return
+        except HopperError:
+            time.sleep(0.05)  # poll interval while the router process starts
+    raise HopperError(f"the router did not come up on tcp/127.0.0.1:{port} within {timeout_s:.0f} s")
+
+
+def _require_alive(svc: Service, pg: ProcessGroup, names: set[str], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    missing = set(names)
+    while missing and time.monotonic() < deadline:
+        dead = [p for p in pg.dead() if p.name in names]
+        if dead:
+            raise HopperError(f"service {dead[0].name} exited at start-up with code {dead[0].popen.returncode} "
+                              f"(see its log in {pg.log_dir})")
+        missing = wait_alive(svc.session, missing, min(1.0, max(0.1, deadline - time.monotonic())), svc.ns)
+    if missing:
+        raise HopperError(f"service(s) {', '.join(sorted(missing))} did not come up within {timeout_s:.0f} s")
+
+
+def _summarize(log_path: Path, goal_x_m: float, mon: Monitor, codes: dict[str, int | None]) -> RunSummary:
+    try:
+        summary = summarize(read_log(log_path), goal_x_m)
+    except HopperError:
+        repaired = log_path.with_suffix(".repaired.mcap")
+        repair(log_path, repaired)
+        repaired.replace(log_path)
+        summary = summarize(read_log(log_path), goal_x_m)
+    summary.failure = mon.failure
+    if not summary.failure and not summary.reached_goal:
+        summary.failure = "the run ended without reaching the goal"
+    bad = {k: v for k, v in codes.items() if v not in (0, None)}
+    if bad and not summary.failure:
+        summary.failure = "unclean shutdown: " + ", ".join(f"{k} exited {v}" for k, v in bad.items())
+    return summary
+
+
+def _plots(log_path: Path, out: Path, course_path: Path, say: object) -> None:
+    try:
+        from hopper_cli import plot
+    except ImportError:
+        return
+    try:
+        files = plot.make_plots(log_path, out, course_path=course_path)
+    except HopperError as exc:
+        say(f"plots skipped: {exc}")  # type: ignore[operator]
+        return
+    for f in files:
+        say(f"figure: {f}")  # type: ignore[operator]

@@ -1,0 +1,149 @@
+"""Per-jump summary of a run log (planned vs measured landings, flight times, peak torques).
+
+Pure: it reads :class:`~shared.mcap_io.LogRecord` streams, so it works on any log, simulated or imported.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from shared import messages as m
+from shared import topics as t
+from shared.mcap_io import LogRecord
+
+
+@dataclass
+class JumpSummary:
+    jump: int
+    x_planned: float
+    z_planned: float
+    x_measured: float = math.nan
+    z_measured: float = math.nan
+    error_m: float = math.nan
+    surface_planned: int = -1
+    flight_time_s: float = math.nan
+    planned_flight_time_s: float = math.nan
+    peak_tau_hip_nm: float = 0.0
+    peak_tau_knee_nm: float = 0.0
+    on_planned_surface: bool = False
+
+
+@dataclass
+class RunSummary:
+    reached_goal: bool = False
+    jumps: list[JumpSummary] = field(default_factory=list)
+    solver_status: str = ""
+    plan_objective_s: float = math.nan
+    plan_bound_s: float = math.nan
+    plan_gap: float = math.nan
+    n_planned: int = 0
+    n_replans: int = 0
+    rms_error_m: float = math.nan
+    max_error_m: float = math.nan
+    total_flight_time_s: float = math.nan
+    duration_s: float = math.nan
+    sequence_gaps: dict[str, int] = field(default_factory=dict)
+    failure: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        return _nan_to_none(d)
+
+
+def _nan_to_none(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_nan_to_none(v) for v in obj]
+    return obj
+
+
+def _command_torque(cmd: m.JointCommand, q: tuple[float, float], qd: tuple[float, float]) -> tuple[float, float]:
+    out = []
+    for tgt, qi, qdi in ((cmd.hip, q[0], qd[0]), (cmd.knee, q[1], qd[1])):
+        pd = tgt.kp_nm_per_rad * (tgt.q_des_rad - qi) + tgt.kd_nms_per_rad * (tgt.qd_des_radps - qdi)
+        out.append(tgt.tau_ff_nm + pd)
+    return out[0], out[1]
+
+
+def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_tol_m: float = 0.05,
+              surface_tol_m: float = 0.03) -> RunSummary:
+    """Build the summary from a log's records (in log-time order)."""
+    s = RunSummary()
+    plan: m.Plan | None = None
+    last_foot: m.FootState | None = None
+    foot_by_stamp: dict[int, m.FootState] = {}
+    jumps: dict[int, JumpSummary] = {}
+    launch_time: dict[int, int] = {}
+    last_seq: dict[str, int] = {}
+    first_ns = last_ns = None
+    active: int | None = None
+    for rec in records:
+        first_ns = rec.log_time_ns if first_ns is None else first_ns
+        last_ns = rec.log_time_ns
+        msg = rec.msg
+        if msg is None:
+            continue
+        topic = t.topic_for_key(rec.key)
+        if topic is not None and topic.kind in ("state", "command") and topic.name != "can_frames":
+            prev = last_seq.get(rec.key)
+            if prev is not None and msg.seq != prev + 1:
+                s.sequence_gaps[rec.key] = s.sequence_gaps.get(rec.key, 0) + 1
+            last_seq[rec.key] = msg.seq
+        if isinstance(msg, m.Plan):
+            if plan is None:
+                s.solver_status, s.plan_objective_s = msg.status, msg.objective_s
+                s.plan_bound_s, s.plan_gap, s.n_planned = msg.bound_s, msg.gap, msg.first_jump + len(msg.jumps)
+            else:
+                s.n_replans += 1
+            plan = msg
+        elif isinstance(msg, m.FootState):
+            last_foot = msg
+            foot_by_stamp[msg.stamp_ns] = msg
+            if len(foot_by_stamp) > 64:
+                foot_by_stamp.pop(next(iter(foot_by_stamp)))
+        elif isinstance(msg, m.JointCommand) and active is not None and last_foot is not None:
+            js = jumps[active]
+            th, tk = _command_torque(msg, (last_foot.hip_pos_rad, last_foot.knee_pos_rad),
+                                     (last_foot.hip_vel_radps, last_foot.knee_vel_radps))
+            js.peak_tau_hip_nm = max(js.peak_tau_hip_nm, abs(th))
+            js.peak_tau_knee_nm = max(js.peak_tau_knee_nm, abs(tk))
+        elif isinstance(msg, m.ControllerEvent) and msg.event == "transition":
+            if msg.to_state == "EXERTION" and plan is not None:
+                idx = msg.jump - plan.first_jump
+                if 0 <= idx < len(plan.jumps):
+                    pj = plan.jumps[idx]
+                    jumps[msg.jump] = JumpSummary(jump=msg.jump + 1, x_planned=pj.x_land_m, z_planned=pj.z_land_m,
+                                                  surface_planned=pj.surface, planned_flight_time_s=pj.t_s)
+                    active = msg.jump
+            elif msg.to_state == "FLIGHT":
+                launch_time[msg.jump - 1] = msg.stamp_ns
+            elif msg.to_state == "TOUCHDOWN":
+                j = msg.jump - 1
+                js_opt = jumps.get(j)
+                foot = foot_by_stamp.get(msg.stamp_ns, last_foot)
+                if js_opt is not None and foot is not None:
+                    js_opt.x_measured, js_opt.z_measured = foot.foot_x_m, foot.foot_z_m
+                    js_opt.error_m = foot.foot_x_m - js_opt.x_planned
+                    js_opt.on_planned_surface = abs(foot.foot_z_m - js_opt.z_planned) <= surface_tol_m
+                    if j in launch_time:
+                        js_opt.flight_time_s = (msg.stamp_ns - launch_time[j]) * 1e-9
+    s.jumps = [jumps[k] for k in sorted(jumps)]
+    errors = [j.error_m for j in s.jumps if math.isfinite(j.error_m)]
+    if errors:
+        s.rms_error_m = math.sqrt(sum(e * e for e in errors) / len(errors))
+        s.max_error_m = max(abs(e) for e in errors)
+    flights = [j.flight_time_s for j in s.jumps if math.isfinite(j.flight_time_s)]
+    s.total_flight_time_s = sum(flights) if flights else math.nan
+    if first_ns is not None and last_ns is not None:
+        s.duration_s = (last_ns - first_ns) * 1e-9
+    if goal_x_m is not None and s.jumps and s.n_planned:
+        last = s.jumps[-1]
+        s.reached_goal = (len(s.jumps) == s.n_planned and math.isfinite(last.x_measured)
+                          and abs(last.x_measured - goal_x_m) <= goal_tol_m)
+    return s
