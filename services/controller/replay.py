@@ -1,0 +1,212 @@
+"""``hopper replay-controller RUN.mcap``: replay a log's states through the controller core.
+
+Every JointState of the log (or, without any, every FootState) becomes one core tick, with the log's
+Plan messages delivered at their log time.  The core's phase and its torque *before* the torque limit
+are compared with the log's JointCommands: the recorded torque of the command answering state row n
+(``source_seq`` = n) is evaluated at that row (``kp (q_des - q) + kd (qd_des - qd) + tau_ff``), so the
+thesis' unclipped torques (ROBOT_FACTS §5) compare with the core's unclipped value, while the live
+controller still enforces ``servos.torque_limit_nm``.
+
+Phase labels (``--alignment``): ``thesis`` (default, the MCAP of ``hopper import-csv``) takes the label
+logged with state row n from the command with ``source_seq`` n-1 (record.csv row n); ``live`` takes it
+from the command answering row n (what the live controller publishes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import struct
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.controller.core import Command, ControllerCore, Inputs
+from shared import messages as m
+from shared import topics
+from shared.config import RobotConfig, load_robot, resolve_robot_path
+from shared.errors import ConfigError, HopperError
+from shared.mcap_io import read_log
+from shared.typed_config import override
+
+MAX_LISTED_MISMATCHES = 100
+
+
+@dataclass
+class ReplayReport:
+    """Result of a replay: ``rows`` = state rows whose torque was compared (Nm)."""
+
+    rows: int = 0
+    phase_rows: int = 0
+    phase_mismatches: int = 0
+    max_torque_error_nm: float = 0.0
+    worst_row: int = -1
+    clipped_rows: int = 0
+    jumps: int = 0
+    mismatches: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"rows": self.rows, "phase_mismatches": self.phase_mismatches,
+                "max_torque_error_nm": self.max_torque_error_nm, "phase_rows": self.phase_rows,
+                "worst_row": self.worst_row, "clipped_rows": self.clipped_rows, "jumps": self.jumps,
+                "mismatches": self.mismatches}
+
+
+def build_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log", type=Path, metavar="RUN.mcap", help="log with JointState (or FootState), Plan, "
+                        "JointCommand messages, e.g. from 'hopper import-csv'")
+    parser.add_argument("--robot", default="thesis_leg_v2", help="robot config name or path")
+    parser.add_argument("--backflip", action=argparse.BooleanOptionalAction, default=None,
+                        help="final jump with backflip (default: control.backflip of the robot config)")
+    parser.add_argument("--feedback", choices=["thesis", "replan", "off"], default=None,
+                        help="landing feedback mode (default: control.feedback)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a robot config field, e.g. control.rate_hz=500 (repeatable)")
+    parser.add_argument("--alignment", choices=["thesis", "live"], default="thesis",
+                        help="where a state row's logged phase label sits (see the module help)")
+    parser.add_argument("--namespace", default=None, help="robot namespace of the log's keys")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def robot_from_args(args: argparse.Namespace) -> RobotConfig:
+    """The robot config with the CLI's overrides applied."""
+    robot = load_robot(resolve_robot_path(args.robot))
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError("--set", "must look like KEY=VALUE", item, source="cli")
+        robot = override(robot, key.strip(), value.strip())
+    if args.backflip is not None:
+        robot = override(robot, "control.backflip", "true" if args.backflip else "false")
+    if args.feedback is not None:
+        robot = override(robot, "control.feedback", f'"{args.feedback}"')
+    return robot
+
+
+def inputs_from(msg: m.JointState | m.FootState, plan: m.Plan | None) -> Inputs:
+    """A core tick from a logged state message (replay: age 0, time = the message stamp)."""
+    if isinstance(msg, m.FootState):
+        return Inputs(msg.stamp_ns * 1e-9, msg.hip_pos_rad, msg.knee_pos_rad, msg.hip_vel_radps, msg.knee_vel_radps,
+                      msg.hip_tau_nm, msg.knee_tau_nm, msg.yaw_pos_rad, foot_x_m=msg.foot_x_m,
+                      foot_z_m=msg.foot_z_m, valid=msg.valid, plan=plan)
+    return Inputs(msg.stamp_ns * 1e-9, msg.hip_pos_rad, msg.knee_pos_rad, msg.hip_vel_radps, msg.knee_vel_radps,
+                  msg.hip_tau_nm, msg.knee_tau_nm, msg.yaw_pos_rad, plan=plan)
+
+
+def _torque_at(cmd: m.JointCommand, st: m.JointState | m.FootState) -> tuple[float, float]:
+    """The torque a command gives at a measured state (Nm)."""
+    h, k = cmd.hip, cmd.knee
+    return (h.kp_nm_per_rad * (h.q_des_rad - st.hip_pos_rad) + h.kd_nms_per_rad * (h.qd_des_radps - st.hip_vel_radps)
+            + h.tau_ff_nm,
+            k.kp_nm_per_rad * (k.q_des_rad - st.knee_pos_rad) + k.kd_nms_per_rad * (k.qd_des_radps - st.knee_vel_radps)
+            + k.tau_ff_nm)
+
+
+@dataclass
+class _Log:
+    states: list[tuple[int, Any]]
+    plans: list[tuple[int, m.Plan]]
+    commands: dict[int, m.JointCommand]
+
+
+def load(path: Path, namespace: str | None) -> _Log:
+    """States (JointState, else FootState), plans and recorded commands of a log."""
+    if not path.is_file():
+        raise ConfigError("RUN.mcap", "no such file", str(path), source="cli")
+    js_key, fs_key = topics.JOINT_STATE.key(namespace), topics.FOOT_STATE.key(namespace)
+    plan_key, cmd_key = topics.PLAN.key(namespace), topics.JOINT_COMMAND.key(namespace)
+    joint: list[tuple[int, Any]] = []
+    foot: list[tuple[int, Any]] = []
+    log = _Log([], [], {})
+    try:
+        records = list(read_log(path, [js_key, fs_key, plan_key, cmd_key]))
+    except struct.error as exc:  # mcap's reader on a file too short to be an MCAP
+        raise HopperError(f"{path}: not an MCAP file ({exc})") from None
+    for rec in records:
+        msg = rec.msg
+        if isinstance(msg, m.JointState) and rec.key == js_key:
+            joint.append((rec.log_time_ns, msg))
+        elif isinstance(msg, m.FootState) and rec.key == fs_key:
+            foot.append((rec.log_time_ns, msg))
+        elif isinstance(msg, m.Plan) and rec.key == plan_key:
+            log.plans.append((rec.log_time_ns, msg))
+        elif isinstance(msg, m.JointCommand) and rec.key == cmd_key:
+            log.commands[msg.source_seq] = msg
+    log.states = joint or foot
+    if not log.states:
+        raise HopperError(f"{path}: no JointState on {js_key} and no FootState on {fs_key}")
+    if not log.plans:
+        raise HopperError(f"{path}: no Plan on {plan_key}")
+    return log
+
+
+def replay(log: _Log, robot: RobotConfig, alignment: str = "thesis") -> ReplayReport:
+    """Run every state row through a fresh core and compare with the recorded commands."""
+    core = ControllerCore(robot)
+    report = ReplayReport()
+    plans = sorted(log.plans, key=lambda p: p[0])
+    next_plan = 0
+    label_offset = -1 if alignment == "thesis" else 0
+    for log_ns, st in log.states:
+        plan = None
+        while next_plan < len(plans) and plans[next_plan][0] <= log_ns:
+            plan = plans[next_plan][1]  # several plans before one tick: the newest wins
+            next_plan += 1
+        cmd, _ = core.step(inputs_from(st, plan))
+        report.clipped_rows += cmd.clipped
+        _compare_torque(report, cmd, st, log.commands.get(st.seq))
+        labelled = log.commands.get(st.seq + label_offset)
+        if labelled is not None:
+            _compare_phase(report, cmd, st, labelled.state)
+    report.jumps = core.k
+    return report
+
+
+def _compare_torque(report: ReplayReport, cmd: Command, st: Any, recorded: m.JointCommand | None) -> None:
+    if recorded is None:
+        return
+    rh, rk = _torque_at(recorded, st)
+    err = max(abs(cmd.tau_hip_nm - rh), abs(cmd.tau_knee_nm - rk))
+    report.rows += 1
+    if not err <= report.max_torque_error_nm:  # NaN counts as the worst error
+        report.max_torque_error_nm = err
+        report.worst_row = st.seq
+
+
+def _compare_phase(report: ReplayReport, cmd: Command, st: Any, logged: str) -> None:
+    report.phase_rows += 1
+    if cmd.state != logged:
+        report.phase_mismatches += 1
+        if len(report.mismatches) < MAX_LISTED_MISMATCHES:
+            report.mismatches.append({"row": st.seq, "t_s": st.stamp_ns * 1e-9, "core": cmd.state,
+                                      "logged": logged})
+
+
+def run(args: argparse.Namespace) -> int:
+    robot = robot_from_args(args)
+    report = replay(load(args.log, args.namespace), robot, args.alignment)
+    if args.json:
+        print(json.dumps(report.to_json()))
+        return 0
+    for mm in report.mismatches:
+        print(f"phase mismatch row {mm['row']} t={mm['t_s']:.4f} s: core {mm['core']}, logged {mm['logged']}")
+    print(f"rows compared: {report.rows} (torque), {report.phase_rows} (phase); jumps: {report.jumps}")
+    print(f"phase mismatches: {report.phase_mismatches}")
+    print(f"max torque error: {report.max_torque_error_nm:.3e} Nm (row {report.worst_row})")
+    print(f"rows over the torque limit (clipped live): {report.clipped_rows}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hopper replay-controller", description=__doc__)
+    build_parser(parser)
+    try:
+        return run(parser.parse_args(argv))
+    except HopperError as exc:
+        print(f"hopper replay-controller: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
