@@ -1,0 +1,76 @@
+"""Recorder core: turn received samples into MCAP records (no clock, no network).
+
+Every payload is recorded, whether or not it decodes: the stamp and sequence number are read
+leniently from the msgpack envelope (``stamp_ns``, ``seq``).  A payload without a usable stamp is
+stored with ``publish_time`` = receive time and counted as unstamped.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any, Protocol
+
+import msgpack
+
+_U64 = 1 << 64
+
+
+class RecordSink(Protocol):
+    """Where records go (``shared.mcap_io.McapLogWriter``)."""
+
+    def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0) -> None: ...
+
+
+def _uint(value: Any) -> int | None:
+    if isinstance(value, int) and not isinstance(value, bool) and 0 <= value < _U64:
+        return value
+    return None
+
+
+def envelope_stamp(payload: bytes) -> tuple[int, int] | None:
+    """``(stamp_ns, seq)`` of a hopper message payload, or None if it has no usable stamp.
+
+    Lenient: the rest of the message is not validated (the recorder keeps bad messages too).
+    """
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:  # any non-msgpack payload: recorded unstamped
+        return None
+    if not isinstance(obj, dict):
+        return None
+    stamp = _uint(obj.get("stamp_ns"))
+    if stamp is None:
+        return None
+    return stamp, _uint(obj.get("seq")) or 0
+
+
+class Recorder:
+    """Writes each sample to a sink and keeps counts for the status queryable (thread-safe)."""
+
+    def __init__(self, sink: RecordSink) -> None:
+        self._sink = sink
+        self._lock = threading.Lock()
+        self.recorded = 0
+        self.unstamped = 0
+        self.payload_bytes = 0
+        self.keys: set[str] = set()
+
+    def record(self, key: str, payload: bytes, rx_ns: int) -> None:
+        """Record one payload received at ``rx_ns`` (ns, the log's time base) on ``key``."""
+        stamp = envelope_stamp(payload)
+        if stamp is None:
+            publish_ns, seq = rx_ns, 0
+        else:
+            publish_ns, seq = stamp
+        self._sink.write(key, payload, rx_ns, publish_ns, seq)
+        with self._lock:
+            self.recorded += 1
+            self.unstamped += stamp is None
+            self.payload_bytes += len(payload)
+            self.keys.add(key)
+
+    def info(self) -> dict[str, float]:
+        """Counters for ``hopper status``: recorded, unstamped, bytes, keys."""
+        with self._lock:
+            return {"recorded": float(self.recorded), "unstamped": float(self.unstamped),
+                    "payload_bytes": float(self.payload_bytes), "keys": float(len(self.keys))}
