@@ -100,7 +100,8 @@ class Publisher(Generic[M]):
 
     def has_subscribers(self) -> bool:
         """True once at least one remote subscriber matches this key (zenoh matching status)."""
-        return bool(self._pub.matching_status.matching)
+        # the 1.10.2 stub says bool, but the runtime object is a MatchingStatus (always truthy)
+        return bool(self._pub.matching_status.matching)  # type: ignore[attr-defined]
 
     def undeclare(self) -> None:
         self._pub.undeclare()

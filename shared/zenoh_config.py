@@ -87,6 +87,7 @@ def config_dict(settings: ZenohSettings) -> dict[str, Any]:
     }
     if settings.mode == "router":
         cfg["adminspace"] = {"enabled": True, "permissions": {"read": True, "write": False}}
+        cfg["scouting"]["delay"] = 0  # nothing to scout for: open at once instead of after 0.5 s
     return cfg
 
 

@@ -42,7 +42,9 @@ def _assert_safe(cfg_json: dict[str, object] | None, settings_: ZenohSettings) -
     assert json.loads(cfg.get_json("connect/endpoints")) == list(settings_.connect)
     assert json.loads(cfg.get_json("listen/endpoints")) == list(settings_.listen)
     if cfg_json is not None:
-        assert cfg_json["scouting"] == {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+        scouting = cfg_json["scouting"]
+        assert isinstance(scouting, dict)
+        assert scouting["multicast"] == {"enabled": False} and scouting["gossip"] == {"enabled": False}
 
 
 @settings(max_examples=400, deadline=None)
