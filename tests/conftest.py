@@ -6,7 +6,8 @@
 - ``router_endpoint``: the same router's endpoint string, e.g. ``tcp/127.0.0.1:40123``.
 - ``shared_dir``: ``../shared`` beside the repo root (thesis data, facts), or the test is skipped.
 - ``spawn``: start a console script (``spawn("hopper-recorder", "-o", path, ...)``) or a module
-  (``spawn.module("services.sim.main", ...)``) as a subprocess; it is stopped at teardown.
+  (``spawn.module("services.sim.main", ...)``) or a script (``spawn.script(path, ...)``) as a subprocess;
+  it is stopped at teardown (SIGTERM, then SIGKILL).
 - ``wait_until``: poll a condition with a timeout (never sleep to synchronise).
 """
 
@@ -150,6 +151,10 @@ class Spawner:
     def module(self, module: str, *args: str, cwd: Path | None = None) -> Proc:
         """Start ``python -m module args...`` with this interpreter."""
         return self._start([sys.executable, "-m", module, *args], cwd)
+
+    def script(self, path: str | Path, *args: str, cwd: Path | None = None) -> Proc:
+        """Start ``python path args...`` with this interpreter (helper scripts beside the tests)."""
+        return self._start([sys.executable, str(path), *args], cwd)
 
     def _start(self, argv: list[str], cwd: Path | None) -> Proc:
         proc = Proc(argv, self.log_dir, self.env, cwd or REPO_ROOT)
