@@ -23,12 +23,12 @@ from pathlib import Path
 from typing import Any
 
 from services.controller.core import Command, ControllerCore, Inputs
+from services.controller.settings import add_robot_args, robot_from_args
 from shared import messages as m
 from shared import topics
-from shared.config import RobotConfig, load_robot, resolve_robot_path
+from shared.config import RobotConfig
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log
-from shared.typed_config import override
 
 MAX_LISTED_MISMATCHES = 100
 
@@ -56,32 +56,12 @@ class ReplayReport:
 def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", type=Path, metavar="RUN.mcap", help="log with JointState (or FootState), Plan, "
                         "JointCommand messages, e.g. from 'hopper import-csv'")
-    parser.add_argument("--robot", default="thesis_leg_v2", help="robot config name or path")
-    parser.add_argument("--backflip", action=argparse.BooleanOptionalAction, default=None,
-                        help="final jump with backflip (default: control.backflip of the robot config)")
-    parser.add_argument("--feedback", choices=["thesis", "replan", "off"], default=None,
-                        help="landing feedback mode (default: control.feedback)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a robot config field, e.g. control.rate_hz=500 (repeatable)")
+    add_robot_args(parser)
     parser.add_argument("--alignment", choices=["thesis", "live"], default="thesis",
-                        help="where a state row's logged phase label sits (see the module help)")
+                        help="thesis (default, import-csv logs): row n's phase label is on the command with "
+                        "source_seq n-1 (record.csv row n); live: on the command answering row n")
     parser.add_argument("--namespace", default=None, help="robot namespace of the log's keys")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-def robot_from_args(args: argparse.Namespace) -> RobotConfig:
-    """The robot config with the CLI's overrides applied."""
-    robot = load_robot(resolve_robot_path(args.robot))
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError("--set", "must look like KEY=VALUE", item, source="cli")
-        robot = override(robot, key.strip(), value.strip())
-    if args.backflip is not None:
-        robot = override(robot, "control.backflip", "true" if args.backflip else "false")
-    if args.feedback is not None:
-        robot = override(robot, "control.feedback", f'"{args.feedback}"')
-    return robot
 
 
 def inputs_from(msg: m.JointState | m.FootState, plan: m.Plan | None) -> Inputs:

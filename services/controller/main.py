@@ -1,0 +1,263 @@
+"""``hopper-controller``: the controller service, a thin shell around :class:`ControllerCore`.
+
+Bus work only: FootState in (``control.trigger`` = ``estimate``: one tick per new estimate;
+``rate``: a fixed ``control.rate_hz`` timer on the latest estimate), Plan and StopRequest in,
+JointCommand (``source_seq`` = the estimate's seq), ControllerEvent and ReplanRequest out, and the
+``CONTROLLER_STATE_QUERY`` queryable (one ``event="state"`` snapshot reply, then the last events as
+further replies: query with ``ConsolidationMode.NONE`` to get them all).
+
+Nothing is published before the first estimate.  When estimates stop, a hold command (the core's safe
+posture) goes out every ``control.input_staleness_s``.  A plan is fetched from the planner's
+``PLAN_QUERY`` at start-up (retried each second until one arrives on either path).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import math
+import sys
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from services.controller.core import HOLD_LABEL, Command, ControllerCore, Event, Inputs
+from services.controller.settings import add_robot_args, robot_from_args
+from shared import messages as m
+from shared import topics
+from shared.config import RobotConfig
+from shared.errors import DecodeError, HopperError
+from shared.runtime import Service, setup_logging
+from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_args
+
+RECENT_EVENTS = 32
+PLAN_RETRY_S = 1.0
+PLAN_QUERY_TIMEOUT_S = 0.5
+
+
+class _Inbox:
+    """Latest FootState with its receive time and count, read atomically; ``poke`` wakes the loop."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._msg: m.FootState | None = None
+        self._rx_ns = 0
+        self.count = 0
+        self._poked = False
+
+    def put(self, msg: m.FootState) -> None:
+        with self._cond:
+            self._msg, self._rx_ns = msg, time.monotonic_ns()
+            self.count += 1
+            self._cond.notify_all()
+
+    def poke(self) -> None:
+        with self._cond:
+            self._poked = True
+            self._cond.notify_all()
+
+    def latest(self) -> tuple[m.FootState | None, int, int]:
+        """(message, receive time ns, count)."""
+        with self._cond:
+            return self._msg, self._rx_ns, self.count
+
+    def wait(self, after: int, timeout: float) -> tuple[m.FootState | None, int, int]:
+        """Wait for a message beyond count ``after`` (or a poke, or the timeout); then :meth:`latest`."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.count > after or self._poked, timeout)
+            self._poked = False
+            return self._msg, self._rx_ns, self.count
+
+
+def _finite_values(values: dict[str, float]) -> dict[str, float]:
+    return {k: v for k, v in values.items() if math.isfinite(v)}
+
+
+class ControllerService:
+    """The controller process: owns the session, the timing and the core.  Use as a context manager."""
+
+    def __init__(self, robot: RobotConfig, settings: ZenohSettings) -> None:
+        self.robot = robot
+        self.core = ControllerCore(robot)
+        self.svc = Service("controller", settings, info=self._info)
+        self._inbox = _Inbox()
+        self._plans: collections.deque[m.Plan] = collections.deque()
+        self._stop_requested = threading.Event()
+        self._recent: collections.deque[m.ControllerEvent] = collections.deque(maxlen=RECENT_EVENTS)
+        self._commands = 0
+        self._snapshot = self._state_reply()
+        self._fetcher: threading.Thread | None = None
+
+    # lifecycle -------------------------------------------------------------------------------
+    def __enter__(self) -> ControllerService:
+        svc = self.svc.__enter__()
+        try:
+            self._cmd_pub = svc.publisher(topics.JOINT_COMMAND)
+            self._ev_pub = svc.publisher(topics.CONTROLLER_EVENTS)
+            self._replan_pub = svc.publisher(topics.REPLAN_REQUEST)
+            svc.subscribe(topics.FOOT_STATE, self._inbox.put)
+            svc.subscribe(topics.PLAN, self._on_plan)
+            svc.subscribe(topics.STOP, self._on_stop)
+            svc.queryable(topics.CONTROLLER_STATE_QUERY, self._on_state_query)
+        except BaseException:
+            svc.close()
+            raise
+        self._fetcher = threading.Thread(target=self._fetch_plan, name="controller-plan-fetch", daemon=True)
+        self._fetcher.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.svc.stop_event.set()
+        if self._fetcher is not None:
+            self._fetcher.join(timeout=2.0)
+        self.svc.close()
+
+    def _on_plan(self, plan: m.Plan) -> None:
+        self._plans.append(plan)
+
+    def _on_stop(self, req: m.StopRequest) -> None:
+        self.svc.log.warning("stop requested: %s", req.reason)
+        self._stop_requested.set()
+        self._inbox.poke()
+
+    def _fetch_plan(self) -> None:
+        """Ask the planner for its current plan until the core has one (start-up path)."""
+        key = topics.PLAN_QUERY.key(self.svc.ns)
+        while self.core.plan_id < 0 and not self._plans and not self.svc.stop_event.is_set():
+            try:
+                for rep in self.svc.session.get(key, timeout=PLAN_QUERY_TIMEOUT_S):
+                    if rep.ok is not None:
+                        self._plans.append(m.decode(rep.ok.payload.to_bytes(), m.Plan))
+            except DecodeError as exc:
+                self.svc.counters.bad(f"plan query reply: {exc}")
+            except zenoh.ZError as exc:  # session closing under us
+                self.svc.log.debug("plan query failed: %s", exc)
+                return
+            self.svc.stop_event.wait(PLAN_RETRY_S)
+
+    # loop ------------------------------------------------------------------------------------
+    def run(self) -> None:
+        """Tick until the stop event (SIGINT/SIGTERM) fires."""
+        if self.robot.control.trigger == "estimate":
+            self._run_on_estimates()
+        else:
+            self._run_at_rate()
+
+    def _run_on_estimates(self) -> None:
+        stale_s = self.robot.control.input_staleness_s
+        seen = 0
+        while not self.svc.stop_event.is_set():
+            msg, rx_ns, count = self._inbox.wait(seen, stale_s)
+            if msg is None:
+                continue
+            seen = count
+            self.tick(msg, (time.monotonic_ns() - rx_ns) * 1e-9)
+
+    def _run_at_rate(self) -> None:
+        period = 1.0 / self.robot.control.rate_hz
+        next_t = time.monotonic()
+        while not self.svc.stop_event.is_set():
+            msg, rx_ns, _ = self._inbox.latest()
+            if msg is not None:
+                self.tick(msg, (time.monotonic_ns() - rx_ns) * 1e-9)
+            next_t += period
+            now = time.monotonic()
+            if next_t < now - period:  # fell behind by more than a period: skip, do not burst
+                next_t = now
+            self.svc.stop_event.wait(max(0.0, next_t - now))
+
+    def tick(self, fs: m.FootState, age_s: float) -> Command:
+        """One core step on estimate ``fs`` (``age_s`` since it arrived); publishes everything it yields."""
+        plan = self._plans.popleft() if self._plans else None
+        inp = Inputs(time.monotonic(), fs.hip_pos_rad, fs.knee_pos_rad, fs.hip_vel_radps, fs.knee_vel_radps,
+                     fs.hip_tau_nm, fs.knee_tau_nm, fs.yaw_pos_rad, foot_x_m=fs.foot_x_m, foot_z_m=fs.foot_z_m,
+                     valid=fs.valid, age_s=age_s, stop=self._stop_requested.is_set(), plan=plan)
+        cmd, events = self.core.step(inp)
+        now = time.monotonic_ns()
+        self._cmd_pub.put(m.JointCommand(stamp_ns=now, seq=self._cmd_pub.next_seq(), hip=cmd.hip, knee=cmd.knee,
+                                         state=cmd.state, jump=cmd.jump, source_seq=fs.seq))
+        self._commands += 1
+        for ev in events:
+            self._publish_event(ev, now)
+        if cmd.replan is not None:
+            r = cmd.replan
+            self._replan_pub.put(m.ReplanRequest(stamp_ns=now, seq=self._replan_pub.next_seq(),
+                                                 request_id=r.request_id, x_m=r.x_m, z_m=r.z_m,
+                                                 next_jump=r.next_jump))
+        self._snapshot = self._state_reply(cmd)
+        return cmd
+
+    def _publish_event(self, ev: Event, now_ns: int) -> None:
+        msg = m.ControllerEvent(stamp_ns=now_ns, seq=self._ev_pub.next_seq(), event=ev.event,
+                                from_state=ev.from_state, to_state=ev.to_state, jump=ev.jump,
+                                values=_finite_values(ev.values))
+        self._ev_pub.put(msg)
+        self._recent.append(msg)
+        if ev.event != "transition":
+            self.svc.log.info("%s %s -> %s (jump %d) %s", ev.event, ev.from_state, ev.to_state, ev.jump,
+                              {k: round(v, 4) for k, v in msg.values.items()})
+
+    # queries ---------------------------------------------------------------------------------
+    def _state_reply(self, cmd: Command | None = None) -> m.ControllerEvent:
+        core = self.core
+        label = cmd.state if cmd is not None else (HOLD_LABEL if core.plan_id < 0 else core.state.value)
+        values = core.snapshot()
+        values["commands"] = float(self._commands)
+        return m.ControllerEvent(stamp_ns=time.monotonic_ns(), seq=0, event="state", from_state=core.state.value,
+                                 to_state=label, jump=core.k, values=values)
+
+    def _on_state_query(self, query: zenoh.Query) -> m.Message:
+        """Snapshot (event "state": from_state = machine state, to_state = what the command says) + events."""
+        snap = self._snapshot
+        for ev in list(self._recent):
+            query.reply(query.key_expr, m.encode(ev), encoding="application/msgpack")
+        return snap
+
+    def _info(self) -> dict[str, float]:
+        return dict(self._snapshot.values)
+
+
+def build_parser(parser: argparse.ArgumentParser) -> None:
+    add_robot_args(parser)
+    parser.add_argument("--trigger", choices=["estimate", "rate"], default=None,
+                        help="tick on every new estimate or at control.rate_hz (default: control.trigger)")
+    parser.add_argument("--rate-hz", type=float, default=None, help="control rate (default: control.rate_hz)")
+    parser.add_argument("--log-level", default="INFO")
+    add_zenoh_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    extra: dict[str, Any] = {}
+    if args.trigger is not None:
+        extra["control.trigger"] = f'"{args.trigger}"'
+    if args.rate_hz is not None:
+        extra["control.rate_hz"] = repr(args.rate_hz)
+    robot = robot_from_args(args, **extra)
+    settings = settings_from_args(args)
+    setup_logging("controller", args.log_level)
+    with ControllerService(robot, settings) as service:
+        service.svc.install_signal_handlers()
+        service.svc.log.info("running: trigger=%s rate=%.0f Hz feedback=%s backflip=%s",
+                             robot.control.trigger, robot.control.rate_hz, robot.control.feedback,
+                             robot.control.backflip)
+        service.run()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hopper-controller", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    build_parser(parser)
+    try:
+        return run(parser.parse_args(argv))
+    except HopperError as exc:
+        print(f"hopper-controller: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
