@@ -4,6 +4,7 @@
 - ``router``: an in-process zenoh router on a free loopback port; yields the client
   :class:`~shared.zenoh_config.ZenohSettings` that connect to it (``router.connect[0]`` is the endpoint).
 - ``router_endpoint``: the same router's endpoint string, e.g. ``tcp/127.0.0.1:40123``.
+- ``router_process``: a ``hopper-router`` subprocess on a free port, ready; yields its endpoint string.
 - ``shared_dir``: ``../shared`` beside the repo root (thesis data, facts), or the test is skipped.
 - ``spawn``: start a console script (``spawn("hopper-recorder", "-o", path, ...)``) or a module
   (``spawn.module("services.sim.main", ...)``) or a script (``spawn.script(path, ...)``) as a subprocess;
@@ -26,8 +27,9 @@ from typing import Any
 
 import pytest
 
-from shared.runtime import Service
-from shared.zenoh_config import ZenohSettings
+from shared.errors import HopperError
+from shared.runtime import Service, alive_services
+from shared.zenoh_config import ZenohSettings, open_session
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = REPO_ROOT.parent / "shared"
@@ -175,3 +177,22 @@ def spawn(tmp_path: Path) -> Iterator[Spawner]:
         yield spawner
     finally:
         spawner.stop_all()
+
+
+def _router_reachable(endpoint: str, proc: Proc) -> bool:
+    if proc.poll() is not None:
+        pytest.fail(f"hopper-router exited with {proc.poll()}: {proc.stderr()[-2000:]}")
+    try:
+        with open_session(ZenohSettings(connect=(endpoint,))) as session:
+            return "router" in alive_services(session, timeout=1.0)
+    except HopperError:
+        return False
+
+
+@pytest.fixture
+def router_process(spawn: Spawner) -> str:
+    """A ``hopper-router`` subprocess on a free loopback port, already accepting clients; yields its endpoint."""
+    endpoint = f"tcp/127.0.0.1:{find_free_port()}"
+    proc = spawn("hopper-router", "--listen", endpoint, "--log-level", "WARNING")
+    poll_until(lambda: _router_reachable(endpoint, proc), timeout=30.0, interval=0.05, what="hopper-router")
+    return endpoint
