@@ -57,6 +57,8 @@ class EncoderLog:
     knee: np.ndarray
     hip_vel: np.ndarray
     knee_vel: np.ndarray
+    pitch_vel: np.ndarray | None = None  # as logged: always 0 (the boom encoder driver reported no speed)
+    yaw_vel: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,8 @@ def load_encoder_csv(path: str | Path) -> EncoderLog:
         knee=num(5),
         hip_vel=num(8),
         knee_vel=num(9),
+        pitch_vel=num(6),
+        yaw_vel=num(7),
     )
 
 
