@@ -327,7 +327,7 @@ class ControllerCore:
         return ""
 
     def _hold(self, reason: str, inp: Inputs) -> Command:
-        """Safe posture: REPOSITION gains at the current joint target, else where the leg last was."""
+        """Safe posture: REPOSITION gains at the current joint target, else where the leg is (or last was)."""
         if reason != self._hold_reason:
             self._event("hold", HOLD_LABEL, {f"reason_{reason}": 1.0})
             self._hold_reason = reason
@@ -335,7 +335,8 @@ class ControllerCore:
         target = self._target if self.state is not State.EXERTION else None
         if target is None:
             if self._hold_q is None:
-                self._hold_q = self._last_q
+                here = (inp.hip_pos_rad, inp.knee_pos_rad)
+                self._hold_q = here if reason != "invalid" and _finite(*here) else self._last_q
             target = self._hold_q
         if target is None:  # nothing known yet: damping only
             return self._finish(HOLD_LABEL, (0.0, 0.0), (0.0, 0.0), inp, kp=(0.0, 0.0), kd=g.kd)

@@ -1,0 +1,545 @@
+"""The controller core: every state x trigger (with exact-threshold edges), entry targets, exertion, feedback
+modes, backflip, torque limit, safe hold (NaN, stale, stop, no plan) and plan handling.
+
+Exact edges: the test computes the sample the core sees with the core's own :func:`leg_sample`, then sets
+the config threshold to exactly that value (inclusive windows must fire, strict ones must not) or to the
+next float beyond it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from services.controller.core import HOLD_LABEL, ControllerCore, Inputs, State, leg_sample
+from shared import messages as m
+from shared.config import RobotConfig, load_robot
+from shared.kinematics import LegGeometry, leg_ik, leg_jacobian, leg_polar
+
+ROBOT = load_robot()
+LEG = LegGeometry.from_config(ROBOT.geometry)
+L1, L2 = LEG.l1_m, LEG.l2_m
+TH_S = 115.0          # staging angle of both test jumps (deg)
+CLIMB_Z = 0.25        # jump 1 climbs 0.25 m > contact.climb_height_m
+
+
+def make_plan(n: int = 2, plan_id: int = 1, first_jump: int = 0, *, v: float = 2.0, theta_s: float = TH_S,
+              climb_z: float = CLIMB_Z) -> m.Plan:
+    """``n`` jumps of 0.5 m each; the second jump of the course climbs ``climb_z``."""
+    jumps = []
+    for i in range(first_jump, first_jump + n):
+        z0 = 0.0 if i <= 1 else climb_z
+        z1 = climb_z if i >= 1 else 0.0
+        jumps.append(m.PlanJump(t_s=0.4, v_mps=v, theta_deg=180.0 - theta_s, x_takeoff_m=0.5 * i, z_takeoff_m=z0,
+                                x_land_m=0.5 * (i + 1), z_land_m=z1, surface=0, surface_height_m=z1,
+                                staging_theta_deg=theta_s))
+    return m.Plan(stamp_ns=0, seq=0, plan_id=plan_id, course_name="test", status="optimal", objective_s=0.4 * n,
+                  bound_s=0.0, gap=0.0, solve_time_s=0.0, start_x_m=0.0, start_z_m=0.0, first_jump=first_jump,
+                  jumps=tuple(jumps), message="")
+
+
+def robot_with(robot: RobotConfig = ROBOT, **sections: dict[str, Any]) -> RobotConfig:
+    """A copy of ``robot`` with fields of sections replaced: ``robot_with(triggers={"takeoff_r_m": 0.2})``."""
+    return dataclasses.replace(robot, **{name: dataclasses.replace(getattr(robot, name), **fields)
+                                         for name, fields in sections.items()})
+
+
+def pose(r: float, theta_deg: float, speed: float = 0.0, tau: tuple[float, float] = (0.0, 0.0), *,
+         t: float = 0.0, yaw: float = 0.0, **kw: Any) -> Inputs:
+    """Inputs for a polar leg pose; the foot moves at about ``speed`` m/s along the leg."""
+    q1, q2 = leg_ik(r, math.radians(theta_deg), LEG)
+    s = leg_sample(q1, q2, 0.0, 0.0, l1=L1, l2=L2)
+    th = math.radians(theta_deg)
+    va, vb = speed * math.sin(th), -speed * math.cos(th)
+    det = s.j00 * s.j11 - s.j01 * s.j10
+    qd1 = (s.j11 * va - s.j01 * vb) / det
+    qd2 = (-s.j10 * va + s.j00 * vb) / det
+    return Inputs(t, q1, q2, qd1, qd2, tau[0], tau[1], yaw, **kw)
+
+
+def seen(inp: Inputs) -> Any:
+    """The polar sample the core computes from ``inp``."""
+    return leg_sample(inp.hip_pos_rad, inp.knee_pos_rad, inp.hip_vel_radps, inp.knee_vel_radps, l1=L1, l2=L2)
+
+
+def theta_err(inp: Inputs, theta_s: float = TH_S) -> float:
+    return abs(math.degrees(seen(inp).theta_rad) - theta_s)
+
+
+UP = math.inf
+DOWN = -math.inf
+
+# canonical samples that fire each trigger with the default config
+LAUNCH = pose(0.13, TH_S)
+TAKEOFF = pose(0.205, TH_S, speed=1.0)
+IMPACT = pose(0.16, 95.0, speed=1.0, tau=(0.0, 5.0))
+LANDED = pose(0.14, 110.0, speed=0.0)
+ALIGNED = pose(0.14, TH_S, speed=0.0)
+DRIVE = {State.EXERTION: LAUNCH, State.FLIGHT: TAKEOFF, State.TOUCHDOWN: IMPACT, State.REPOSITION: LANDED,
+         State.STAGING: ALIGNED}
+ORDER = [State.STAGING, State.EXERTION, State.FLIGHT, State.TOUCHDOWN, State.REPOSITION]
+
+
+def core_in(state: State, robot: RobotConfig = ROBOT, plan: m.Plan | None = None,
+            jumps_done: int = 0) -> ControllerCore:
+    """A core driven (through real ticks) into ``state`` after ``jumps_done`` full jump cycles."""
+    core = ControllerCore(robot, plan or make_plan())
+    for _ in range(jumps_done):
+        for nxt in [*ORDER[1:], State.STAGING]:
+            final = core.k >= core.n_jumps
+            core.step(pose(0.14, ROBOT.states.final_staging_theta_deg) if final and nxt is State.STAGING
+                      else DRIVE[nxt])
+            assert core.state is nxt
+    for nxt in ORDER[1:ORDER.index(state) + 1]:
+        core.step(DRIVE[nxt])
+        assert core.state is nxt, f"could not drive to {nxt}"
+    return core
+
+
+# ------------------------------------------------------------------------------------- the table
+@dataclass(frozen=True)
+class Case:
+    """From ``state``, the tick ``inputs(robot)`` leads to ``expect``; ``tune(sample)`` edits the config."""
+
+    name: str
+    state: State
+    make: Callable[[], Inputs]
+    expect: State
+    tune: Callable[[Inputs], dict[str, dict[str, Any]]] | None = None
+    jumps_done: int = 0
+    n_jumps: int = 2
+    climb_z: float = CLIMB_Z
+
+
+def _sp(i: Inputs) -> float:
+    return seen(i).speed_mps
+
+
+def _r(i: Inputs) -> float:
+    return seen(i).r_m
+
+
+SLOW = pose(0.13, TH_S, speed=0.002)
+NEAR = pose(0.14, TH_S, speed=0.01)  # at the staging pose, too fast to launch
+MOVING = pose(0.14, TH_S, speed=0.05)
+CASES = [
+    # STAGING -> EXERTION: speed < 0.003 and 0.12 <= r <= 0.14 and |theta - theta_s| <= 2 deg and k < N
+    Case("launch", State.STAGING, lambda: LAUNCH, State.EXERTION),
+    Case("launch speed == max (strict)", State.STAGING, lambda: SLOW, State.STAGING,
+         lambda i: {"triggers": {"launch_speed_max_mps": _sp(i)}}),
+    Case("launch speed just below max", State.STAGING, lambda: SLOW, State.EXERTION,
+         lambda i: {"triggers": {"launch_speed_max_mps": math.nextafter(_sp(i), UP)}}),
+    Case("launch speed too high", State.STAGING, lambda: pose(0.13, TH_S, speed=0.01), State.STAGING),
+    Case("launch r == r_min (inclusive)", State.STAGING, lambda: pose(0.121, TH_S), State.EXERTION,
+         lambda i: {"triggers": {"launch_r_min_m": _r(i)}}),
+    Case("launch r just below r_min", State.STAGING, lambda: pose(0.121, TH_S), State.STAGING,
+         lambda i: {"triggers": {"launch_r_min_m": math.nextafter(_r(i), UP)}}),
+    Case("launch r == r_max (inclusive)", State.STAGING, lambda: pose(0.139, TH_S), State.EXERTION,
+         lambda i: {"triggers": {"launch_r_max_m": _r(i)}}),
+    Case("launch r just above r_max", State.STAGING, lambda: pose(0.139, TH_S), State.STAGING,
+         lambda i: {"triggers": {"launch_r_max_m": math.nextafter(_r(i), DOWN)}}),
+    Case("launch r too short", State.STAGING, lambda: pose(0.115, TH_S), State.STAGING),
+    Case("launch theta error == tol (inclusive)", State.STAGING, lambda: pose(0.13, TH_S + 1.9), State.EXERTION,
+         lambda i: {"triggers": {"launch_theta_tol_deg": theta_err(i)}}),
+    Case("launch theta error just over tol", State.STAGING, lambda: pose(0.13, TH_S - 1.9), State.STAGING,
+         lambda i: {"triggers": {"launch_theta_tol_deg": math.nextafter(theta_err(i), DOWN)}}),
+    Case("launch theta 3 deg off", State.STAGING, lambda: pose(0.13, TH_S + 3.0), State.STAGING),
+    Case("launch after the last jump (plan ran out)", State.STAGING,
+         lambda: pose(0.13, ROBOT.states.final_staging_theta_deg), State.STAGING, jumps_done=2),
+    Case("launch of the second of two jumps", State.STAGING, lambda: LAUNCH, State.EXERTION, jumps_done=1),
+    # EXERTION -> FLIGHT: r >= 0.20
+    Case("takeoff", State.EXERTION, lambda: TAKEOFF, State.FLIGHT),
+    Case("takeoff r == r_takeoff (inclusive)", State.EXERTION, lambda: pose(0.19, TH_S, 1.0), State.FLIGHT,
+         lambda i: {"triggers": {"takeoff_r_m": _r(i)}}),
+    Case("takeoff r just short", State.EXERTION, lambda: pose(0.19, TH_S, 1.0), State.EXERTION,
+         lambda i: {"triggers": {"takeoff_r_m": math.nextafter(_r(i), UP)}}),
+    Case("still pushing", State.EXERTION, lambda: pose(0.17, TH_S, 1.0), State.EXERTION),
+    # FLIGHT -> TOUCHDOWN: any |tau| > threshold and r <= 0.17
+    Case("touchdown (knee torque)", State.FLIGHT, lambda: IMPACT, State.TOUCHDOWN),
+    Case("touchdown (hip torque)", State.FLIGHT, lambda: pose(0.16, 95.0, tau=(-1.5, 0.0)), State.TOUCHDOWN),
+    Case("torque == threshold (strict)", State.FLIGHT, lambda: pose(0.16, 95.0, tau=(1.0, -1.0)), State.FLIGHT,
+         lambda i: {"contact": {"threshold_nm": 1.0}}),
+    Case("torque just over threshold", State.FLIGHT, lambda: pose(0.16, 95.0, tau=(0.0, math.nextafter(1.0, UP))),
+         State.TOUCHDOWN, lambda i: {"contact": {"threshold_nm": 1.0}}),
+    Case("contact r == r_max (inclusive)", State.FLIGHT, lambda: pose(0.169, 95.0, tau=(0, 2)), State.TOUCHDOWN,
+         lambda i: {"triggers": {"touchdown_r_max_m": _r(i)}}),
+    Case("contact torque but leg not compressed", State.FLIGHT, lambda: pose(0.169, 95.0, tau=(0, 2)), State.FLIGHT,
+         lambda i: {"triggers": {"touchdown_r_max_m": math.nextafter(_r(i), DOWN)}}),
+    Case("flying, no torque", State.FLIGHT, lambda: pose(0.16, 95.0), State.FLIGHT),
+    Case("climb jump uses the climb threshold", State.FLIGHT, lambda: pose(0.16, 95.0, tau=(0.0, 0.6)),
+         State.TOUCHDOWN, jumps_done=1),
+    Case("climb threshold == torque (strict)", State.FLIGHT, lambda: pose(0.16, 95.0, tau=(0.0, 0.5)),
+         State.FLIGHT, jumps_done=1),
+    Case("a climb of exactly climb_height_m keeps the normal threshold", State.FLIGHT,
+         lambda: pose(0.16, 95.0, tau=(0.0, 0.6)), State.FLIGHT, jumps_done=1, climb_z=ROBOT.contact.climb_height_m),
+    Case("0.6 Nm is no contact on a flat jump", State.FLIGHT, lambda: pose(0.16, 95.0, tau=(0.0, 0.6)),
+         State.FLIGHT),
+    # TOUCHDOWN -> REPOSITION: r <= 0.15 and speed < 0.1
+    Case("landed", State.TOUCHDOWN, lambda: LANDED, State.REPOSITION),
+    Case("landed r == r_max (inclusive)", State.TOUCHDOWN, lambda: pose(0.149, 100.0), State.REPOSITION,
+         lambda i: {"triggers": {"landed_r_max_m": _r(i)}}),
+    Case("landed r just over", State.TOUCHDOWN, lambda: pose(0.149, 100.0), State.TOUCHDOWN,
+         lambda i: {"triggers": {"landed_r_max_m": math.nextafter(_r(i), DOWN)}}),
+    Case("landed speed == max (strict)", State.TOUCHDOWN, lambda: pose(0.14, 100.0, 0.05), State.TOUCHDOWN,
+         lambda i: {"triggers": {"landed_speed_max_mps": _sp(i)}}),
+    Case("landed speed just below max", State.TOUCHDOWN, lambda: pose(0.14, 100.0, 0.05), State.REPOSITION,
+         lambda i: {"triggers": {"landed_speed_max_mps": math.nextafter(_sp(i), UP)}}),
+    Case("still absorbing", State.TOUCHDOWN, lambda: pose(0.14, 100.0, 0.5), State.TOUCHDOWN),
+    # REPOSITION -> STAGING: speed < 0.1 and |theta - theta_s| <= 5 deg
+    Case("aligned", State.REPOSITION, lambda: ALIGNED, State.STAGING),
+    Case("align speed == max (strict)", State.REPOSITION, lambda: MOVING, State.REPOSITION,
+         lambda i: {"triggers": {"align_speed_max_mps": _sp(i)}}),
+    Case("align speed just below max", State.REPOSITION, lambda: MOVING, State.STAGING,
+         lambda i: {"triggers": {"align_speed_max_mps": math.nextafter(_sp(i), UP)}}),
+    Case("align theta error == tol (inclusive)", State.REPOSITION, lambda: pose(0.14, TH_S - 4.9), State.STAGING,
+         lambda i: {"triggers": {"align_theta_tol_deg": theta_err(i)}}),
+    Case("align theta error just over tol", State.REPOSITION, lambda: pose(0.14, TH_S + 4.9), State.REPOSITION,
+         lambda i: {"triggers": {"align_theta_tol_deg": math.nextafter(theta_err(i), DOWN)}}),
+    Case("not yet aligned", State.REPOSITION, lambda: pose(0.14, 105.0), State.REPOSITION),
+    Case("after the last jump the final staging angle applies", State.REPOSITION,
+         lambda: pose(0.14, ROBOT.states.final_staging_theta_deg), State.STAGING, jumps_done=1, n_jumps=2),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_trigger_table(case: Case) -> None:
+    inp = case.make()
+    robot = robot_with(**case.tune(inp)) if case.tune else ROBOT
+    core = core_in(case.state, robot, make_plan(case.n_jumps, climb_z=case.climb_z), case.jumps_done)
+    k_before = core.k
+    cmd, events = core.step(inp)
+    assert core.state is case.expect
+    assert cmd.state == case.expect.value
+    transitions = [e for e in events if e.event == "transition"]
+    if case.expect is case.state:
+        assert transitions == []
+        assert core.k == k_before
+    else:
+        (ev,) = transitions
+        assert (ev.from_state, ev.to_state, ev.jump) == (case.state.value, case.expect.value, k_before)
+        assert ev.values["r_m"] == pytest.approx(seen(inp).r_m, abs=0.0)
+        assert ev.values["speed_mps"] == seen(inp).speed_mps
+        assert core.k == k_before + (case.expect is State.FLIGHT)
+
+
+SAFETY = [
+    ("nan position", lambda i: dataclasses.replace(i, hip_pos_rad=math.nan), "invalid"),
+    ("nan velocity", lambda i: dataclasses.replace(i, knee_vel_radps=math.nan), "invalid"),
+    ("inf torque", lambda i: dataclasses.replace(i, hip_tau_nm=math.inf), "invalid"),
+    ("nan yaw", lambda i: dataclasses.replace(i, yaw_pos_rad=math.nan), "invalid"),
+    ("estimate marked invalid", lambda i: dataclasses.replace(i, valid=False), "invalid"),
+    ("stale input", lambda i: dataclasses.replace(
+        i, age_s=math.nextafter(ROBOT.control.input_staleness_s, UP)), "stale"),
+    ("nan age", lambda i: dataclasses.replace(i, age_s=math.nan), "stale"),
+    ("stop request", lambda i: dataclasses.replace(i, stop=True), "stop"),
+]
+
+
+@pytest.mark.parametrize("state", ORDER)
+@pytest.mark.parametrize(("name", "spoil", "reason"), SAFETY, ids=[s[0] for s in SAFETY])
+def test_bad_input_holds_in_every_state(state: State, name: str, spoil: Callable[[Inputs], Inputs],
+                                        reason: str) -> None:
+    """A tick that would fire the trigger, spoiled: no transition, safe posture instead."""
+    core = core_in(state)
+    target = core._target
+    k = core.k
+    nxt = ORDER[(ORDER.index(state) + 1) % len(ORDER)]
+    cmd, events = core.step(spoil(DRIVE[nxt]))
+    assert core.state is state and core.k == k
+    assert cmd.state == HOLD_LABEL
+    assert core.hold_reason == reason
+    assert [e.event for e in events if e.event in ("hold", "transition")] == ["hold"]
+    g = ROBOT.states.reposition
+    assert (cmd.hip.kp_nm_per_rad, cmd.knee.kp_nm_per_rad) == g.kp
+    assert (cmd.hip.kd_nms_per_rad, cmd.knee.kd_nms_per_rad) == g.kd
+    assert cmd.hip.tau_ff_nm == 0.0 and cmd.knee.tau_ff_nm == 0.0
+    held_q = (cmd.hip.q_des_rad, cmd.knee.q_des_rad)
+    if state is State.EXERTION:  # no joint target in EXERTION: hold where the leg is, or last was
+        here = spoil(DRIVE[nxt])
+        usable = reason != "invalid"
+        assert held_q == ((here.hip_pos_rad, here.knee_pos_rad) if usable else (LAUNCH.hip_pos_rad,
+                                                                                 LAUNCH.knee_pos_rad))
+    else:
+        assert held_q == target
+    assert all(math.isfinite(v) for v in (*held_q, cmd.hip.tau_ff_nm, cmd.knee.tau_ff_nm))
+
+
+def test_input_exactly_at_the_staleness_limit_is_fresh() -> None:
+    core = core_in(State.STAGING)
+    cmd, _ = core.step(dataclasses.replace(LAUNCH, age_s=ROBOT.control.input_staleness_s))
+    assert cmd.state == State.EXERTION.value
+
+
+def test_stale_hold_resumes_but_stop_is_latched() -> None:
+    core = core_in(State.STAGING)
+    assert core.step(dataclasses.replace(LAUNCH, age_s=1.0))[0].state == HOLD_LABEL
+    cmd, events = core.step(LAUNCH)
+    assert cmd.state == State.EXERTION.value
+    assert [e.event for e in events][:1] == ["resume"]
+    core.step(dataclasses.replace(TAKEOFF, stop=True))
+    for inp in (TAKEOFF, IMPACT, LANDED):
+        cmd, events = core.step(inp)
+        assert cmd.state == HOLD_LABEL and core.hold_reason == "stop"
+        assert events == []  # one hold event, not one per tick
+    assert core.state is State.EXERTION
+
+
+def test_no_plan_holds_where_the_leg_is_then_starts_with_the_plan() -> None:
+    core = ControllerCore(ROBOT)
+    cmd, events = core.step(LAUNCH)
+    assert cmd.state == HOLD_LABEL and core.hold_reason == "no_plan"
+    assert (cmd.hip.q_des_rad, cmd.knee.q_des_rad) == (LAUNCH.hip_pos_rad, LAUNCH.knee_pos_rad)
+    assert [e.event for e in events] == ["hold"]
+    cmd, events = core.step(dataclasses.replace(NEAR, plan=make_plan()))
+    assert [e.event for e in events] == ["plan_adopted", "resume"]
+    assert cmd.state == State.STAGING.value
+    assert (cmd.hip.q_des_rad, cmd.knee.q_des_rad) == leg_ik(0.14, math.radians(TH_S), LEG)
+
+
+def test_nothing_known_gives_damping_only() -> None:
+    cmd, _ = ControllerCore(ROBOT).step(dataclasses.replace(LAUNCH, hip_pos_rad=math.nan))
+    assert (cmd.hip.kp_nm_per_rad, cmd.knee.kp_nm_per_rad) == (0.0, 0.0)
+    assert (cmd.hip.kd_nms_per_rad, cmd.knee.kd_nms_per_rad) == ROBOT.states.reposition.kd
+
+
+# ------------------------------------------------------------------------------------- entry targets
+def _q_des(cmd: Any) -> tuple[float, float]:
+    return cmd.hip.q_des_rad, cmd.knee.q_des_rad
+
+
+def _gains(cmd: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+    return (cmd.hip.kp_nm_per_rad, cmd.knee.kp_nm_per_rad), (cmd.hip.kd_nms_per_rad, cmd.knee.kd_nms_per_rad)
+
+
+def test_targets_and_gains_set_on_entry() -> None:
+    s = ROBOT.states
+    plan = make_plan(2, theta_s=112.0)
+    core = ControllerCore(ROBOT, plan)
+    launch = pose(0.13, 112.0)
+    cmd, _ = core.step(pose(0.13, 112.0, speed=0.1))
+    assert _q_des(cmd) == leg_ik(s.staging.r_m, math.radians(112.0), LEG)
+    assert _gains(cmd) == (s.staging.kp, s.staging.kd)
+    cmd, _ = core.step(launch)
+    assert _gains(cmd) == (s.exertion.kp, s.exertion.kd)
+    cmd, _ = core.step(pose(0.205, 112.0, 1.0))
+    assert core.k == 1 and cmd.jump == 1
+    assert _q_des(cmd) == leg_ik(s.flight.r_m, math.radians(s.flight.theta_deg), LEG)
+    assert _gains(cmd) == (s.flight.kp, s.flight.kd)
+    cmd, _ = core.step(IMPACT)  # the touchdown target uses the raised k: the next jump's staging angle
+    assert _q_des(cmd) == leg_ik(s.touchdown.r_m, math.radians(112.0), LEG)
+    assert _gains(cmd) == (s.touchdown.kp, s.touchdown.kd)
+    cmd, _ = core.step(LANDED)
+    assert _q_des(cmd) == leg_ik(s.reposition.r_m, math.radians(112.0), LEG)
+    assert _gains(cmd) == (s.reposition.kp, s.reposition.kd)
+    # the PD torque at the measured state: kp (q* - q) - kd qd
+    inp = pose(0.145, 108.0, 0.3)
+    cmd, _ = core.step(inp)
+    q1d, q2d = leg_ik(s.reposition.r_m, math.radians(112.0), LEG)
+    assert cmd.tau_hip_nm == pytest.approx(s.reposition.kp[0] * (q1d - inp.hip_pos_rad)
+                                           - s.reposition.kd[0] * inp.hip_vel_radps, abs=1e-12)
+    assert cmd.tau_knee_nm == pytest.approx(s.reposition.kp[1] * (q2d - inp.knee_pos_rad)
+                                            - s.reposition.kd[1] * inp.knee_vel_radps, abs=1e-12)
+
+
+def test_last_touchdown_targets_the_final_staging_angle() -> None:
+    core = core_in(State.TOUCHDOWN, plan=make_plan(1))
+    assert core.k == 1
+    assert core._target == leg_ik(0.15, math.radians(ROBOT.states.final_staging_theta_deg), LEG)
+
+
+# ------------------------------------------------------------------------------------- exertion
+def test_exertion_force_is_frozen_and_torque_uses_each_ticks_jacobian() -> None:
+    robot = robot_with(servos={"torque_limit_nm": 1e9})
+    core = ControllerCore(robot, make_plan(2, v=2.2))
+    inp = pose(0.128, TH_S + 1.0)
+    cmd, events = core.step(inp)
+    s0 = seen(inp)
+    v_real = 2.2 * math.sqrt(math.sin(2 * math.radians(TH_S)) / math.sin(2 * s0.theta_rad))
+    stroke = robot.triggers.takeoff_r_m - s0.r_m
+    force = robot.masses.exertion_mass_kg * v_real ** 2 / (2 * stroke)
+    (ev,) = [e for e in events if e.event == "transition"]
+    assert ev.values["v_des_mps"] == 2.2 and ev.values["from_feedback"] == 0.0
+    assert ev.values["v_real_mps"] == pytest.approx(v_real, rel=1e-12)
+    assert ev.values["force_n"] == pytest.approx(force, rel=1e-12)
+    fvec = (force * math.sin(s0.theta_rad), -force * math.cos(s0.theta_rad))
+    ticks = [(inp, cmd)] + [(later, core.step(later)[0]) for later in (pose(0.16, 118.0, 1.5), pose(0.19, 121.0, 2.0))]
+    for later, c in ticks:
+        tau = leg_jacobian(later.hip_pos_rad, later.knee_pos_rad, LEG).T @ fvec
+        assert c.state == State.EXERTION.value
+        assert (c.hip.tau_ff_nm, c.knee.tau_ff_nm) == pytest.approx(tuple(tau), abs=1e-12)
+        assert (c.tau_hip_nm, c.tau_knee_nm) == pytest.approx(tuple(tau), abs=1e-12)
+    assert ticks[1][1].hip.tau_ff_nm != pytest.approx(ticks[2][1].hip.tau_ff_nm)
+    assert abs(cmd.tau_hip_nm) < 1e-9  # the force is radial: the hip torque starts at ~0
+
+
+# ------------------------------------------------------------------------------------- feedback
+def landed_core(mode: str, plan: m.Plan | None = None) -> ControllerCore:
+    """A core in REPOSITION after jump 0 of a 2-jump plan, in feedback ``mode``."""
+    return core_in(State.REPOSITION, robot_with(control={"feedback": mode}), plan)
+
+
+def test_thesis_feedback_recomputes_the_launch_speed_from_the_yaw_arc() -> None:
+    core = landed_core("thesis")
+    yaw = 0.35
+    align = pose(0.125, TH_S + 2.0, yaw=yaw)
+    core.step(align)
+    assert core.state is State.STAGING
+    # ROBOT_FACTS §9, written out independently
+    s = seen(align)
+    r, th = s.r_m, s.theta_rad
+    ths, thf, rf = math.radians(TH_S), math.radians(87.0), 0.17
+    x_now = 7.2 * yaw / (2 * math.pi) - r * math.cos(th)
+    dx = abs((1.0 - x_now) - (-r * math.cos(ths) + rf * math.cos(thf)))
+    dz = (CLIMB_Z - 0.0) - (-r * math.sin(ths) + rf * math.sin(thf))
+    alpha = math.pi - ths
+    big_t = math.sqrt((dx * math.tan(alpha) - dz) / (9.80665 / 2))
+    v_des = max(1.5, dx / (big_t * math.cos(alpha)))
+    _, events = core.step(LAUNCH)
+    (ev,) = [e for e in events if e.event == "transition"]
+    assert ev.to_state == State.EXERTION.value and ev.jump == 1
+    assert ev.values["from_feedback"] == 1.0
+    assert ev.values["v_des_mps"] == pytest.approx(v_des, rel=1e-12)
+    assert v_des != 2.0
+
+
+def test_thesis_feedback_keeps_the_minimum_speed() -> None:
+    core = landed_core("thesis", make_plan(climb_z=0.0))
+    core.step(pose(0.125, TH_S, yaw=2 * math.pi * 0.95 / 7.2))  # a short flat step is left
+    _, events = core.step(LAUNCH)
+    (ev,) = [e for e in events if e.event == "transition"]
+    assert ev.values["v_des_mps"] == ROBOT.planner.v_min_mps
+
+
+def test_feedback_off_uses_the_planned_speed() -> None:
+    core = landed_core("off")
+    core.step(pose(0.125, TH_S, yaw=0.35))
+    _, events = core.step(LAUNCH)
+    (ev,) = [e for e in events if e.event == "transition"]
+    assert ev.values["v_des_mps"] == 2.0 and ev.values["from_feedback"] == 0.0
+
+
+def test_replan_mode_asks_and_waits_then_adopts_an_answer_in_time() -> None:
+    core = landed_core("replan")
+    cmd, events = core.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.52, foot_z_m=0.01))
+    assert cmd.replan is not None
+    assert (cmd.replan.x_m, cmd.replan.z_m, cmd.replan.next_jump) == (0.52, 0.01, 1)
+    assert "replan_request" in [e.event for e in events]
+    # the launch waits for the answer
+    assert core.step(dataclasses.replace(LAUNCH, t_s=10.01))[0].state == State.STAGING.value
+    answer = make_plan(1, plan_id=7, first_jump=1, v=2.5, theta_s=113.0)
+    cmd, events = core.step(dataclasses.replace(pose(0.13, 113.0), t_s=10.0 + ROBOT.control.replan_timeout_s,
+                                                plan=answer))
+    assert [e.event for e in events][:1] == ["plan_adopted"]
+    assert core.plan_id == 7 and core.n_jumps == 2
+    assert cmd.state == State.EXERTION.value
+    (ev,) = [e for e in events if e.event == "transition"]
+    assert ev.values["v_des_mps"] == 2.5
+
+
+def test_replan_mode_keeps_the_old_plan_after_the_timeout() -> None:
+    core = landed_core("replan")
+    core.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.52, foot_z_m=0.0))
+    late = 10.0 + math.nextafter(ROBOT.control.replan_timeout_s, UP) + 1e-9
+    cmd, events = core.step(dataclasses.replace(LAUNCH, t_s=late))
+    assert [e.event for e in events] == ["replan_timeout", "transition"]
+    assert cmd.state == State.EXERTION.value
+    assert events[-1].values["v_des_mps"] == 2.0
+    _, events = core.step(dataclasses.replace(TAKEOFF, t_s=late + 0.01, plan=make_plan(1, plan_id=9, first_jump=1)))
+    assert events[0].event == "plan_ignored" and core.plan_id == 1
+
+
+def test_replan_needs_the_estimators_foot_position() -> None:
+    core = landed_core("replan")
+    cmd, events = core.step(ALIGNED)  # foot_x/z NaN: nothing to replan from
+    assert cmd.replan is None and "replan_request" not in [e.event for e in events]
+    assert core.step(LAUNCH)[0].state == State.EXERTION.value
+
+
+# ------------------------------------------------------------------------------------- backflip
+def test_backflip_turns_the_last_flight_and_final_staging_by_a_full_circle() -> None:
+    robot = robot_with(control={"backflip": True})
+    core = core_in(State.FLIGHT, robot, make_plan(1))
+    assert core._target == leg_ik(0.17, math.radians(87.0) - 2 * math.pi, LEG)
+    core.step(IMPACT)
+    assert core._target == leg_ik(0.15, math.radians(ROBOT.states.final_staging_theta_deg - 360.0), LEG)
+    core.step(LANDED)
+    for theta in (5.0, 60.0, 100.0, 150.0, 179.0):  # theta is in [0, 180]: never within 5 deg of -260
+        core.step(pose(0.14, theta))
+        assert core.state is State.REPOSITION
+
+
+def test_without_backflip_only_the_last_jump_is_unchanged() -> None:
+    plain = core_in(State.FLIGHT, ROBOT, make_plan(2))
+    flip = core_in(State.FLIGHT, robot_with(control={"backflip": True}), make_plan(2))
+    assert plain._target == flip._target == leg_ik(0.17, math.radians(87.0), LEG)
+
+
+# ------------------------------------------------------------------------------------- torque limit
+def test_torque_limit_clips_counts_and_reports_once_per_episode() -> None:
+    robot = robot_with(servos={"torque_limit_nm": 3.0})
+    core = ControllerCore(robot, make_plan())
+    far = [pose(0.13, TH_S + d, speed=0.5) for d in (30.0, 31.0)]
+    events_seen = []
+    for inp in [*far, NEAR, far[0]]:
+        cmd, events = core.step(inp)
+        events_seen += [e.event for e in events]
+        sent = [t.kp_nm_per_rad * (t.q_des_rad - q) - t.kd_nms_per_rad * qd + t.tau_ff_nm
+                for t, q, qd in ((cmd.hip, inp.hip_pos_rad, inp.hip_vel_radps),
+                                 (cmd.knee, inp.knee_pos_rad, inp.knee_vel_radps))]
+        pre = (cmd.tau_hip_nm, cmd.tau_knee_nm)
+        assert cmd.clipped == (max(abs(x) for x in pre) > 3.0)
+        for s_, p in zip(sent, pre):
+            assert s_ == pytest.approx(max(-3.0, min(3.0, p)), abs=1e-12)
+    assert core.state is State.STAGING
+    assert core.clip_count == 3
+    assert events_seen.count("torque_clip") == 2
+
+
+# ------------------------------------------------------------------------------------- plans
+def test_unusable_plans_are_rejected() -> None:
+    core = ControllerCore(ROBOT)
+    bad_v = dataclasses.replace(make_plan(), jumps=(dataclasses.replace(make_plan().jumps[0], v_mps=math.nan),))
+    for plan in (bad_v, dataclasses.replace(make_plan(), jumps=()), make_plan(first_jump=-1)):
+        _, events = core.step(dataclasses.replace(SLOW, plan=plan))
+        assert events[0].event == "plan_rejected"
+        assert core.hold_reason == "no_plan"
+
+
+def test_a_new_course_plan_replaces_the_old_one_only_before_the_first_launch() -> None:
+    core = ControllerCore(ROBOT, make_plan(2))
+    core.step(dataclasses.replace(SLOW, plan=make_plan(3, plan_id=2, theta_s=110.0)))
+    assert core.plan_id == 2 and core.n_jumps == 3
+    assert core._target == leg_ik(0.14, math.radians(110.0), LEG)
+    core.step(pose(0.13, 110.0))
+    assert core.state is State.EXERTION
+    _, events = core.step(dataclasses.replace(pose(0.17, 110.0, 1.0), plan=make_plan(2, plan_id=3)))
+    assert events[0].event == "plan_ignored" and core.plan_id == 2
+
+
+def test_snapshot_reports_the_machine() -> None:
+    core = core_in(State.FLIGHT)
+    snap = core.snapshot()
+    assert snap["jump"] == 1.0 and snap["n_jumps"] == 2.0 and snap["plan_id"] == 1.0 and snap["holding"] == 0.0
+
+
+# ------------------------------------------------------------------------------------- kinematics
+angles = st.floats(-math.pi, math.pi, allow_nan=False)
+speeds = st.floats(-20.0, 20.0, allow_nan=False)
+
+
+@given(angles, st.floats(-2.8, -0.2), speeds, speeds)
+def test_leg_sample_matches_shared_kinematics(q1: float, q2: float, qd1: float, qd2: float) -> None:
+    s = leg_sample(q1, q2, qd1, qd2, l1=L1, l2=L2)
+    r, theta = leg_polar(q1, q2, LEG)
+    jac = leg_jacobian(q1, q2, LEG)
+    assert s.r_m == pytest.approx(r, abs=1e-15)
+    assert s.theta_rad == pytest.approx(theta, abs=1e-12)
+    assert (s.j00, s.j01, s.j10, s.j11) == pytest.approx(tuple(jac.ravel()), abs=1e-15)
+    assert s.speed_mps == pytest.approx(math.hypot(*(jac @ (qd1, qd2))), rel=1e-12, abs=1e-12)
