@@ -9,6 +9,7 @@ up to 6e-6 Nm).
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import math
 from pathlib import Path
@@ -126,30 +127,34 @@ def test_logged_commands_exceed_the_limit_the_live_controller_enforces() -> None
 
 # ------------------------------------------------------------------------------------- MCAP replay
 def write_import_mcap(path: Path, run: ThesisRun, plan: m.Plan) -> None:
-    """An MCAP in the layout 'hopper import-csv' writes (one JointState per encoder row, one JointCommand
-    per record row n+1 with source_seq n and that row's phase label, the Plan)."""
+    """An MCAP in the layout of 'hopper import-csv': one JointState per encoder row, one JointCommand per
+    record row n+1 (computed from state row n: source_seq n, state = row n's phase label), the Plan."""
     enc, rec = run.encoder, run.record
     assert enc is not None and rec is not None
+
+    def target(tau: float) -> m.JointTarget:
+        return m.JointTarget(q_des_rad=0.0, qd_des_radps=0.0, kp_nm_per_rad=0.0, kd_nms_per_rad=0.0, tau_ff_nm=tau)
+
     with McapLogWriter(path) as w:
         w.write_msg(topics.PLAN.key(), plan)
         for i in range(len(enc.time)):
-            ns = round(float(enc.time[i]) * 1e9)
             w.write_msg(topics.JOINT_STATE.key(), m.JointState(
-                stamp_ns=ns, seq=i, hip_pos_rad=float(enc.hip[i]), hip_vel_radps=float(enc.hip_vel[i]),
-                hip_tau_nm=float(rec.hip_tau[i]), knee_pos_rad=float(enc.knee[i]),
+                stamp_ns=round(float(enc.time[i]) * 1e9), seq=i, hip_pos_rad=float(enc.hip[i]),
+                hip_vel_radps=float(enc.hip_vel[i]), hip_tau_nm=float(rec.hip_tau[i]), knee_pos_rad=float(enc.knee[i]),
                 knee_vel_radps=float(enc.knee_vel[i]), knee_tau_nm=float(rec.knee_tau[i]),
                 pitch_pos_rad=float(enc.pitch_pos[i]), yaw_pos_rad=float(enc.yaw_pos[i]), pitch_vel_radps=0.0,
                 yaw_vel_radps=0.0, hip_mode=10, knee_mode=10, hip_fault=0, knee_fault=0))
         for n in range(len(rec.t) - 1):
-            ns = round(float(rec.t[n + 1]) * 1e9)
-
-            def target(tau: float) -> m.JointTarget:
-                return m.JointTarget(q_des_rad=0.0, qd_des_radps=0.0, kp_nm_per_rad=0.0, kd_nms_per_rad=0.0,
-                                     tau_ff_nm=tau)
-
             w.write_msg(topics.JOINT_COMMAND.key(), m.JointCommand(
-                stamp_ns=ns, seq=n + 1, hip=target(float(rec.hip_tau_des[n + 1])),
-                knee=target(float(rec.knee_tau_des[n + 1])), state=rec.phase[n + 1], jump=0, source_seq=n))
+                stamp_ns=round(float(rec.t[n + 1]) * 1e9), seq=n, hip=target(float(rec.hip_tau_des[n + 1])),
+                knee=target(float(rec.knee_tau_des[n + 1])), state=rec.phase[n], jump=0, source_seq=n))
+
+
+def replay_json(argv: list[str], capsys: pytest.CaptureFixture[str]) -> dict[str, Any]:
+    assert replay.main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1  # one JSON object
+    return dict(json.loads(out))
 
 
 @pytest.mark.parametrize("run_name", ["full_run", "self_middle_v7"])
@@ -158,12 +163,47 @@ def test_replay_cli_on_an_import_layout_mcap(run_name: str, tmp_path: Path, caps
     assert run.encoder is not None
     log = tmp_path / f"{run_name}.mcap"
     write_import_mcap(log, run, plan)
-    argv = [str(log), "--json"] + (["--backflip"] if robot.control.backflip else [])
-    assert replay.main(argv) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert out["phase_mismatches"] == 0
+    out = replay_json([str(log), "--json"] + (["--backflip"] if robot.control.backflip else []), capsys)
+    assert out["phase_mismatches"] == 0 and out["mismatches"] == []
     assert out["max_torque_error_nm"] <= TOL_NM
-    # every state row has the command of the next record row (record.csv runs 1 s longer)
+    # every encoder row has its command (record.csv runs 1 s longer; the extra pair matches too)
     assert out["rows"] == len(run.encoder.time)
-    assert out["phase_rows"] == len(run.encoder.time) - 1
     assert out["jumps"] == GOLDEN[run_name][1]
+    assert out["clipped_rows"] == (2 if run_name == "full_run" else 0)  # the 12.6 Nm backflip start
+
+
+def test_replay_reports_each_mismatch(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Replayed without its backflip, full_run goes wrong exactly from the last flight on."""
+    run, plan, _ = golden_setup("full_run")
+    assert run.encoder is not None
+    phases = run.encoder.phase
+    last_flight = max(i for i in range(1, len(phases)) if phases[i] == "FLIGHT" != phases[i - 1])
+    log = tmp_path / "full_run.mcap"
+    write_import_mcap(log, run, plan)
+    out = replay_json([str(log), "--json", "--no-backflip"], capsys)
+    assert out["phase_mismatches"] > 0 and out["max_torque_error_nm"] > 1.0
+    assert min(mm["row"] for mm in out["mismatches"]) > last_flight
+    assert out["worst_row"] >= last_flight
+    assert replay.main([str(log), "--no-backflip"]) == 0
+    text = capsys.readouterr().out
+    assert text.count("phase mismatch row") == min(out["phase_mismatches"], replay.MAX_LISTED_MISMATCHES)
+
+
+def test_replay_of_hopper_import_csv(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The MCAP the estimator's 'hopper import-csv' writes from the real run replays with 0 phase mismatches."""
+    from hopper_cli import main as cli
+
+    try:
+        importlib.import_module(cli.COMMANDS["import-csv"][0])
+    except ModuleNotFoundError:
+        pytest.skip("hopper import-csv is not in this tree")
+    log = tmp_path / "full_run.mcap"
+    assert cli.main(["import-csv", str(RUNS_DIR / "full_run"), "--plans", str(RUNS_DIR / "plans.json"),
+                     "-o", str(log)]) == 0
+    capsys.readouterr()
+    out = replay_json([str(log), "--json", "--backflip"], capsys)
+    assert out["rows"] == 2858 and out["jumps"] == 12
+    assert out["phase_mismatches"] == 0
+    # plans.json rounds the contact points to 1e-6 m; the importer's Plan carries them as they are, which
+    # moves the feedback jumps' forces by a few 1e-6 Nm (full-precision contacts: see the tests above)
+    assert out["max_torque_error_nm"] <= 1e-5

@@ -1,15 +1,13 @@
 """``hopper replay-controller RUN.mcap``: replay a log's states through the controller core.
 
 Every JointState of the log (or, without any, every FootState) becomes one core tick, with the log's
-Plan messages delivered at their log time.  The core's phase and its torque *before* the torque limit
-are compared with the log's JointCommands: the recorded torque of the command answering state row n
-(``source_seq`` = n) is evaluated at that row (``kp (q_des - q) + kd (qd_des - qd) + tau_ff``), so the
-thesis' unclipped torques (ROBOT_FACTS §5) compare with the core's unclipped value, while the live
-controller still enforces ``servos.torque_limit_nm``.
-
-Phase labels (``--alignment``): ``thesis`` (default, the MCAP of ``hopper import-csv``) takes the label
-logged with state row n from the command with ``source_seq`` n-1 (record.csv row n); ``live`` takes it
-from the command answering row n (what the live controller publishes).
+Plan messages delivered at their log time.  Each state row n is compared with the logged JointCommand
+answering it (``source_seq`` = n): its ``state`` label against the core's state after that tick, and its
+torque, evaluated at row n (``kp (q_des - q) + kd (qd_des - qd) + tau_ff``), against the core's torque
+*before* the torque limit.  The thesis logged unclipped torques (ROBOT_FACTS §5), so they compare with
+the core's unclipped value, while the live controller still enforces ``servos.torque_limit_nm``
+(``clipped_rows`` counts the rows it would have limited).  ``hopper import-csv`` writes exactly this
+layout from the real runs (record.csv row n+1 = the command computed from state row n).
 """
 
 from __future__ import annotations
@@ -35,10 +33,9 @@ MAX_LISTED_MISMATCHES = 100
 
 @dataclass
 class ReplayReport:
-    """Result of a replay: ``rows`` = state rows whose torque was compared (Nm)."""
+    """Result of a replay: ``rows`` = state rows with a logged command to compare against (torques in Nm)."""
 
     rows: int = 0
-    phase_rows: int = 0
     phase_mismatches: int = 0
     max_torque_error_nm: float = 0.0
     worst_row: int = -1
@@ -48,7 +45,7 @@ class ReplayReport:
 
     def to_json(self) -> dict[str, Any]:
         return {"rows": self.rows, "phase_mismatches": self.phase_mismatches,
-                "max_torque_error_nm": self.max_torque_error_nm, "phase_rows": self.phase_rows,
+                "max_torque_error_nm": self.max_torque_error_nm,
                 "worst_row": self.worst_row, "clipped_rows": self.clipped_rows, "jumps": self.jumps,
                 "mismatches": self.mismatches}
 
@@ -57,9 +54,6 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", type=Path, metavar="RUN.mcap", help="log with JointState (or FootState), Plan, "
                         "JointCommand messages, e.g. from 'hopper import-csv'")
     add_robot_args(parser)
-    parser.add_argument("--alignment", choices=["thesis", "live"], default="thesis",
-                        help="thesis (default, import-csv logs): row n's phase label is on the command with "
-                        "source_seq n-1 (record.csv row n); live: on the command answering row n")
     parser.add_argument("--namespace", default=None, help="robot namespace of the log's keys")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -121,13 +115,12 @@ def load(path: Path, namespace: str | None) -> _Log:
     return log
 
 
-def replay(log: _Log, robot: RobotConfig, alignment: str = "thesis") -> ReplayReport:
+def replay(log: _Log, robot: RobotConfig) -> ReplayReport:
     """Run every state row through a fresh core and compare with the recorded commands."""
     core = ControllerCore(robot)
     report = ReplayReport()
     plans = sorted(log.plans, key=lambda p: p[0])
     next_plan = 0
-    label_offset = -1 if alignment == "thesis" else 0
     for log_ns, st in log.states:
         plan = None
         while next_plan < len(plans) and plans[next_plan][0] <= log_ns:
@@ -135,43 +128,36 @@ def replay(log: _Log, robot: RobotConfig, alignment: str = "thesis") -> ReplayRe
             next_plan += 1
         cmd, _ = core.step(inputs_from(st, plan))
         report.clipped_rows += cmd.clipped
-        _compare_torque(report, cmd, st, log.commands.get(st.seq))
-        labelled = log.commands.get(st.seq + label_offset)
-        if labelled is not None:
-            _compare_phase(report, cmd, st, labelled.state)
+        recorded = log.commands.get(st.seq)
+        if recorded is not None:
+            _compare(report, cmd, st, recorded)
     report.jumps = core.k
     return report
 
 
-def _compare_torque(report: ReplayReport, cmd: Command, st: Any, recorded: m.JointCommand | None) -> None:
-    if recorded is None:
-        return
+def _compare(report: ReplayReport, cmd: Command, st: Any, recorded: m.JointCommand) -> None:
     rh, rk = _torque_at(recorded, st)
     err = max(abs(cmd.tau_hip_nm - rh), abs(cmd.tau_knee_nm - rk))
     report.rows += 1
     if not err <= report.max_torque_error_nm:  # NaN counts as the worst error
         report.max_torque_error_nm = err
         report.worst_row = st.seq
-
-
-def _compare_phase(report: ReplayReport, cmd: Command, st: Any, logged: str) -> None:
-    report.phase_rows += 1
-    if cmd.state != logged:
+    if cmd.state != recorded.state:
         report.phase_mismatches += 1
         if len(report.mismatches) < MAX_LISTED_MISMATCHES:
             report.mismatches.append({"row": st.seq, "t_s": st.stamp_ns * 1e-9, "core": cmd.state,
-                                      "logged": logged})
+                                      "logged": recorded.state})
 
 
 def run(args: argparse.Namespace) -> int:
     robot = robot_from_args(args)
-    report = replay(load(args.log, args.namespace), robot, args.alignment)
+    report = replay(load(args.log, args.namespace), robot)
     if args.json:
         print(json.dumps(report.to_json()))
         return 0
     for mm in report.mismatches:
         print(f"phase mismatch row {mm['row']} t={mm['t_s']:.4f} s: core {mm['core']}, logged {mm['logged']}")
-    print(f"rows compared: {report.rows} (torque), {report.phase_rows} (phase); jumps: {report.jumps}")
+    print(f"rows compared: {report.rows}; jumps: {report.jumps}")
     print(f"phase mismatches: {report.phase_mismatches}")
     print(f"max torque error: {report.max_torque_error_nm:.3e} Nm (row {report.worst_row})")
     print(f"rows over the torque limit (clipped live): {report.clipped_rows}")
