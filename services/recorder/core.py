@@ -13,6 +13,7 @@ from typing import Any, Protocol
 import msgpack
 
 _U64 = 1 << 64
+_ENVELOPE_SCAN = 8  # map entries read at most, looking for stamp_ns and seq
 
 
 class RecordSink(Protocol):
@@ -30,18 +31,25 @@ def _uint(value: Any) -> int | None:
 def envelope_stamp(payload: bytes) -> tuple[int, int] | None:
     """``(stamp_ns, seq)`` of a hopper message payload, or None if it has no usable stamp.
 
-    Lenient: the rest of the message is not validated (the recorder keeps bad messages too).
+    Lenient and cheap: only the map's leading entries are read (the envelope puts ``type``, ``v``,
+    ``stamp_ns`` and ``seq`` first); the rest of the message is not looked at, so bad messages are
+    recorded too.
     """
+    found: dict[Any, Any] = {}
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except Exception:  # any non-msgpack payload: recorded unstamped
+        unpacker = msgpack.Unpacker(raw=False, strict_map_key=False)
+        unpacker.feed(payload)
+        for _ in range(min(unpacker.read_map_header(), _ENVELOPE_SCAN)):
+            key = unpacker.unpack()
+            found[key if isinstance(key, str) else None] = unpacker.unpack()
+            if "stamp_ns" in found and "seq" in found:
+                break
+    except Exception:  # not msgpack, not a map, truncated...: recorded unstamped
         return None
-    if not isinstance(obj, dict):
-        return None
-    stamp = _uint(obj.get("stamp_ns"))
+    stamp = _uint(found.get("stamp_ns"))
     if stamp is None:
         return None
-    return stamp, _uint(obj.get("seq")) or 0
+    return stamp, _uint(found.get("seq")) or 0
 
 
 class Recorder:
