@@ -47,7 +47,8 @@ _FLOAT_FIELDS = tuple(name for name, tp in get_type_hints(FootState).items() if 
 
 
 def _finite(*values: float) -> bool:
-    return all(v - v == 0.0 for v in values)  # False for NaN and +-inf
+    total = sum(values)
+    return total - total == 0.0  # False if any value is NaN or +-inf
 
 
 def _solve(a: list[list[float]], rhs: list[list[float]]) -> list[list[float]]:
@@ -79,32 +80,62 @@ class BoomRateFilter:
 
     def __init__(self, window: int, order: int) -> None:
         self.order = order
-        self._t: deque[float] = deque(maxlen=window)
-        self._p: deque[float] = deque(maxlen=window)
-        self._y: deque[float] = deque(maxlen=window)
+        self._buf: deque[tuple[float, float, float]] = deque(maxlen=window)
 
     def reset(self) -> None:
-        self._t.clear()
-        self._p.clear()
-        self._y.clear()
+        self._buf.clear()
 
     def update(self, t_s: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float]:
         """Add one sample; return ``(d pitch/dt, d yaw/dt)`` in rad/s at ``t_s``."""
-        self._t.append(t_s)
-        self._p.append(pitch_rad)
-        self._y.append(yaw_rad)
-        n = len(self._t)
-        deg = min(self.order, n - 1)
+        buf = self._buf
+        buf.append((t_s, pitch_rad, yaw_rad))
+        deg = min(self.order, len(buf) - 1)
         if deg == 0:
             return 0.0, 0.0
-        span = t_s - self._t[0]
+        span = t_s - buf[0][0]
+        if deg <= 2:
+            return self._low_degree(deg == 2, t_s, pitch_rad, yaw_rad, span)
+        return self._general(deg, t_s, pitch_rad, yaw_rad, span)
+
+    def _low_degree(self, quadratic: bool, t_s: float, p0: float, y0: float, span: float) -> tuple[float, float]:
+        """Degree 1 or 2 in closed form (the hot path): power sums, then Cramer's rule for the slope."""
+        s0 = float(len(self._buf))
+        s1 = s2 = s3 = s4 = 0.0
+        p1 = p2 = y1 = y2 = pr = yr = 0.0
+        inv = 1.0 / span
+        for t, p, y in self._buf:
+            tau = (t - t_s) * inv  # in [-1, 0]; the newest sample adds only to s0
+            tau2 = tau * tau
+            dp, dy = p - p0, y - y0
+            s1 += tau
+            s2 += tau2
+            pr += dp
+            yr += dy
+            p1 += tau * dp
+            y1 += tau * dy
+            if quadratic:
+                s3 += tau2 * tau
+                s4 += tau2 * tau2
+                p2 += tau2 * dp
+                y2 += tau2 * dy
+        if not quadratic:
+            det = s0 * s2 - s1 * s1
+            return (s0 * p1 - s1 * pr) / det * inv, (s0 * y1 - s1 * yr) / det * inv
+        c0 = s2 * s3 - s1 * s4  # cofactors of the slope row of the 3x3 normal matrix
+        c1 = s0 * s4 - s2 * s2
+        c2 = s1 * s2 - s0 * s3
+        det = s0 * (s2 * s4 - s3 * s3) + s1 * c0 + s2 * (s1 * s3 - s2 * s2)
+        return (c0 * pr + c1 * p1 + c2 * p2) / det * inv, (c0 * yr + c1 * y1 + c2 * y2) / det * inv
+
+    def _general(self, deg: int, t_s: float, p0: float, y0: float, span: float) -> tuple[float, float]:
+        """Any degree: normal equations solved by elimination."""
         m = 2 * deg + 1
         sums = [0.0] * m
         rp = [0.0] * (deg + 1)
         ry = [0.0] * (deg + 1)
-        for t, p, y in zip(self._t, self._p, self._y):
-            tau = (t - t_s) / span  # in [-1, 0]; the newest sample contributes only to sums[0]
-            dp, dy = p - pitch_rad, y - yaw_rad
+        for t, p, y in self._buf:
+            tau = (t - t_s) / span
+            dp, dy = p - p0, y - y0
             pw = 1.0
             for k in range(m):
                 sums[k] += pw
