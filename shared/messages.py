@@ -128,6 +128,20 @@ class SimTick(Message):
 
 
 @dataclass(frozen=True, slots=True)
+class SimControl(Message):
+    """A control request to the simulator (tests, operators).
+
+    ``command``: ``inject_fault`` (servo ``servo_id`` enters moteus mode FAULT with fault code ``value``;
+    a STOPPED command clears it, as on a real moteus), ``pause`` / ``resume`` (stop / restart the
+    simulated clock; frames are still answered).  Unknown commands are counted and ignored.
+    """
+
+    command: str
+    servo_id: int
+    value: float
+
+
+@dataclass(frozen=True, slots=True)
 class CanFrame(Message):
     """One CAN(-FD) frame carried between processes over zenoh (the ``hopper_zenoh`` python-can interface)."""
 
@@ -275,7 +289,7 @@ class ServiceStatus(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
-    for cls in (JointState, JointCommand, SafetyEvent, SimTruth, SimTick, CanFrame, FootState, Plan,
+    for cls in (JointState, JointCommand, SafetyEvent, SimTruth, SimTick, SimControl, CanFrame, FootState, Plan,
                 CourseSpec, ReplanRequest, ControllerEvent, StopRequest, ServiceStatus)
 }
 

@@ -60,6 +60,7 @@ FOOT_STATE = _rt("foot_state", "estimator/foot_state", m.FootState, 500.0, "stat
 CAN_FRAMES = _rt("can_frames", "can/{channel}", m.CanFrame, 2000.0, "command")
 SIM_TICK = _rt("sim_tick", "sim/tick", m.SimTick, 500.0, "event")
 SIM_TRUTH = Topic("sim_truth", "sim/truth", m.SimTruth, 500.0, "state", priority="DATA_HIGH", express=True)
+SIM_CONTROL = Topic("sim_control", "sim/control", m.SimControl, None, "command", priority="INTERACTIVE_HIGH")
 BRIDGE_EVENTS = Topic("bridge_events", "bridge/events", m.SafetyEvent, None, "event", priority="INTERACTIVE_HIGH")
 CONTROLLER_EVENTS = Topic("controller_events", "controller/events", m.ControllerEvent, None, "event",
                           priority="INTERACTIVE_HIGH")
@@ -75,8 +76,8 @@ CONTROLLER_STATE_QUERY = Topic("controller_state", "controller/query/state", m.C
 STATUS = Topic("status", "status/{service}", m.ServiceStatus, None, "query")
 ALIVE = Topic("alive", "alive/{service}", None, None, "liveliness")
 
-ALL: tuple[Topic, ...] = (JOINT_STATE, JOINT_COMMAND, FOOT_STATE, CAN_FRAMES, SIM_TICK, SIM_TRUTH, BRIDGE_EVENTS,
-                          CONTROLLER_EVENTS, PLAN, COURSE, REPLAN_REQUEST, STOP, PLAN_QUERY,
+ALL: tuple[Topic, ...] = (JOINT_STATE, JOINT_COMMAND, FOOT_STATE, CAN_FRAMES, SIM_TICK, SIM_TRUTH, SIM_CONTROL,
+                          BRIDGE_EVENTS, CONTROLLER_EVENTS, PLAN, COURSE, REPLAN_REQUEST, STOP, PLAN_QUERY,
                           CONTROLLER_STATE_QUERY, STATUS, ALIVE)
 BY_NAME = {t.name: t for t in ALL}
 
