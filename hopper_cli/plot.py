@@ -16,8 +16,8 @@ uses the recorder's log time (one clock for every message).
 from __future__ import annotations
 
 import argparse
-import logging
 import math
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,16 +26,23 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
+from matplotlib.transforms import blended_transform_factory
 
 from hopper_cli.logtools import log_keys, split_key
 from shared import kinematics as kin
 from shared import messages as m
 from shared import topics as t
-from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
+from shared.config import (
+    Course,
+    PlannerModel,
+    RobotConfig,
+    load_course,
+    load_robot,
+    resolve_course_path,
+    resolve_robot_path,
+)
 from shared.errors import HopperError
 from shared.mcap_io import read_log
-
-log = logging.getLogger("hopper.plot")
 
 FIGURES = ("trajectory.png", "torques.png", "foot_xz.png")
 WANTED = (t.JOINT_STATE, t.FOOT_STATE, t.JOINT_COMMAND, t.SIM_TRUTH, t.PLAN, t.COURSE, t.CONTROLLER_EVENTS)
@@ -92,12 +99,13 @@ class CourseView:
 
 @dataclass(frozen=True)
 class PlannedJump:
-    """One jump of the plan in force when it ran (``index`` is the global jump number, 0-based)."""
+    """One jump of the plan in force when it ran (``index`` is the global jump number, 0-based).
+
+    ``jump.x_takeoff_m``/``z_takeoff_m`` is the contact it leaves from, ``x_land_m``/``z_land_m`` the next one.
+    """
 
     index: int
     jump: m.PlanJump
-    start_x_m: float
-    start_z_m: float
 
 
 @dataclass
@@ -118,13 +126,14 @@ class RunData:
 
 @dataclass(frozen=True)
 class PlotResult:
-    """Files written and the landing errors against the plan (measured - planned x and z, m)."""
+    """Files written, the landing errors against the plan (measured - planned x and z, m) and data warnings."""
 
     files: list[Path]
     errors_x_m: list[float]
     errors_z_m: list[float]
     n_touchdowns: int
     n_planned: int
+    warnings: list[str]
 
     @property
     def rms_x_m(self) -> float:
@@ -274,11 +283,7 @@ def _plans_in_force(plans: _Stamped, touchdowns: Sequence[Touchdown]) -> list[Pl
         if not holders:
             continue
         plan = ([p for p, ln in holders if ln <= deadline] or [p for p, _ in holders])[-1]
-        if j == plan.first_jump or not out:
-            start = (plan.start_x_m, plan.start_z_m)
-        else:
-            start = (out[-1].jump.x_land_m, out[-1].jump.z_land_m)
-        out.append(PlannedJump(j, plan.jumps[j - plan.first_jump], start[0], start[1]))
+        out.append(PlannedJump(j, plan.jumps[j - plan.first_jump]))
     return out
 
 
@@ -306,12 +311,20 @@ def load_run(path: str | Path, robot: RobotConfig, course: Course | None = None)
 
 
 # ----------------------------------------------------------------------------------- geometry of the plan
-def ballistic_arc(jump: m.PlanJump, g_mps2: float, n: int = ARC_POINTS) -> tuple[np.ndarray, np.ndarray]:
-    """Foot path of a planned jump: x = x0 + v t cos(theta), z = z0 + v t sin(theta) - g t^2 / 2 (m)."""
+def ballistic_start(jump: m.PlanJump, pm: PlannerModel) -> tuple[float, float]:
+    """Where the planned foot flight begins (ROBOT_FACTS §10a): the hip is ``takeoff_r_m`` from the take-off
+    contact along the launch angle, the foot hangs at the flight posture (``flight_r_m``, ``flight_theta_deg``)."""
+    th, thf = math.radians(jump.theta_deg), math.radians(pm.flight_theta_deg)
+    return (jump.x_takeoff_m + pm.takeoff_r_m * math.cos(th) - pm.flight_r_m * math.cos(thf),
+            jump.z_takeoff_m + pm.takeoff_r_m * math.sin(th) - pm.flight_r_m * math.sin(thf))
+
+
+def ballistic_arc(jump: m.PlanJump, pm: PlannerModel, n: int = ARC_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """Planned foot flight: x = x0 + v t cos(theta), z = z0 + v t sin(theta) - g t^2 / 2 (m), t in [0, t_s]."""
+    x0, z0 = ballistic_start(jump, pm)
     ts = np.linspace(0.0, jump.t_s, n)
     th = math.radians(jump.theta_deg)
-    return (jump.x_takeoff_m + jump.v_mps * math.cos(th) * ts,
-            jump.z_takeoff_m + jump.v_mps * math.sin(th) * ts - 0.5 * g_mps2 * ts * ts)
+    return x0 + jump.v_mps * math.cos(th) * ts, z0 + jump.v_mps * math.sin(th) * ts - 0.5 * pm.g_mps2 * ts * ts
 
 
 def landing_errors(run: RunData) -> tuple[list[float], list[float]]:
@@ -366,7 +379,7 @@ def _draw_course(ax: Any, course: CourseView) -> None:
     ax.axvline(course.goal_x_m, color="tab:green", ls=":", lw=1.2, label="goal")
 
 
-def _trajectory_figure(run: RunData, g_mps2: float, errors_x: list[float]) -> Figure:
+def _trajectory_figure(run: RunData, pm: PlannerModel, errors_x: list[float]) -> Figure:
     fig = Figure(figsize=(16, 6), dpi=110, layout="constrained")
     ax = fig.add_subplot()
     x_lo, x_hi = float(np.min(run.foot.x_m)), float(np.max(run.foot.x_m))
@@ -377,25 +390,25 @@ def _trajectory_figure(run: RunData, g_mps2: float, errors_x: list[float]) -> Fi
     ax.plot(run.foot.x_m, run.foot.z_m, color="tab:blue", lw=1.3, zorder=3,
             label=f"measured foot ({run.foot.source})")
     for k, pj in enumerate(run.planned):
-        xs, zs = ballistic_arc(pj.jump, g_mps2)
-        ax.plot([pj.start_x_m, pj.jump.x_takeoff_m], [pj.start_z_m, pj.jump.z_takeoff_m], color="tab:orange",
-                lw=1.0, ls=":", zorder=2)
+        xs, zs = ballistic_arc(pj.jump, pm)
+        ax.plot([pj.jump.x_takeoff_m, xs[0]], [pj.jump.z_takeoff_m, zs[0]], color="tab:orange", lw=1.0, ls=":",
+                zorder=2)
         ax.plot(xs, zs, color="tab:orange", lw=1.8, ls="--", zorder=2,
                 label="planned ballistic arcs" if k == 0 else None)
     if run.planned:
-        cx = [run.planned[0].start_x_m] + [pj.jump.x_land_m for pj in run.planned]
-        cz = [run.planned[0].start_z_m] + [pj.jump.z_land_m for pj in run.planned]
+        cx = [run.planned[0].jump.x_takeoff_m] + [pj.jump.x_land_m for pj in run.planned]
+        cz = [run.planned[0].jump.z_takeoff_m] + [pj.jump.z_land_m for pj in run.planned]
         ax.scatter(cx, cz, s=70, facecolors="none", edgecolors="tab:orange", lw=1.8, zorder=4, label="planned contacts")
-        for k, (x, z) in enumerate(zip(cx[1:], cz[1:]), start=1):
-            ax.annotate(str(k), (x, z), xytext=(0, -14), textcoords="offset points", ha="center", fontsize=8,
-                        color="tab:orange")
+        row = blended_transform_factory(ax.transData, ax.transAxes)
+        for k, x in enumerate(cx[1:], start=1):
+            ax.text(x, 0.015, str(k), transform=row, ha="center", fontsize=9, color="tab:orange", weight="bold")
     if run.touchdowns:
         ax.scatter([td.x_m for td in run.touchdowns], [td.z_m for td in run.touchdowns], marker="v", s=55,
                    color="tab:blue", edgecolors="navy", zorder=5, label="measured touchdowns")
     z_hi = max(float(np.max(run.foot.z_m)), max((h for _, _, h in run.course.obstacles), default=0.0)
                if run.course else 0.0)
     ax.set_xlim(x_lo - 0.15, x_hi + 0.15)
-    ax.set_ylim(min(-0.08, float(np.min(run.foot.z_m)) - 0.03), z_hi + 0.12)
+    ax.set_ylim(min(-0.1, float(np.min(run.foot.z_m)) - 0.05), z_hi + 0.12)
     ax.set_xlabel("x along the unrolled cylinder [m]")
     ax.set_ylabel("foot height z [m]")
     ax.set_title(f"{run.name}: planned vs measured foot trajectory", fontsize=13)
@@ -425,10 +438,10 @@ def _torque_figure(run: RunData, torque_limit_nm: float) -> Figure:
             ts, tau = run.measured_tau[0], run.measured_tau[1 + i]
             ok = np.isfinite(tau)
             if ok.any():
-                ax.plot(ts[ok], tau[ok], color="0.45", lw=0.8, label="measured")
+                ax.plot(ts[ok], tau[ok], color="tab:cyan", lw=0.8, zorder=3, label="measured")
         if run.commands is not None:
             ax.plot(run.commands.t_s, run.commands.hip_nm if i == 0 else run.commands.knee_nm, color="black",
-                    lw=1.1, label="commanded")
+                    lw=1.3, zorder=2, label="commanded")
         for sign in (1, -1):
             ax.axhline(sign * torque_limit_nm, color="tab:red", ls="--", lw=0.9,
                        label=f"driver limit ±{torque_limit_nm:g} Nm" if sign == 1 else None)
@@ -468,13 +481,13 @@ def _foot_figure(run: RunData) -> Figure:
     return fig
 
 
-def _check_arcs(run: RunData, g_mps2: float) -> None:
+def _check_arcs(run: RunData, pm: PlannerModel) -> None:
     for pj in run.planned:
-        xs, zs = ballistic_arc(pj.jump, g_mps2, 2)
+        xs, zs = ballistic_arc(pj.jump, pm, 2)
         miss = math.hypot(xs[-1] - pj.jump.x_land_m, zs[-1] - pj.jump.z_land_m)
         if miss > ARC_MISMATCH_WARN_M:
-            run.warnings.append(f"planned jump {pj.index + 1}: the arc with g = {g_mps2:g} m/s² ends {miss:.3f} m "
-                                f"from its planned landing (is planner.g_mps2 the planner's g?)")
+            run.warnings.append(f"planned jump {pj.index + 1}: the arc with g = {pm.g_mps2:g} m/s² ends {miss:.3f} m "
+                                f"from its planned landing (does the robot config match the planner's?)")
             return
 
 
@@ -485,18 +498,15 @@ def plot_log(path: str | Path, out_dir: str | Path | None = None, course: Course
     run = load_run(path, robot, course)
     out = Path(out_dir) if out_dir is not None else Path(path).resolve().parent
     out.mkdir(parents=True, exist_ok=True)
-    g = robot.planner.g_mps2
-    _check_arcs(run, g)
-    for w in run.warnings:
-        log.warning("%s", w)
+    _check_arcs(run, robot.planner)
     errors_x, errors_z = landing_errors(run)
-    figures = (_trajectory_figure(run, g, errors_x), _torque_figure(run, robot.servos.torque_limit_nm),
+    figures = (_trajectory_figure(run, robot.planner, errors_x), _torque_figure(run, robot.servos.torque_limit_nm),
                _foot_figure(run))
     files = []
     for name, fig in zip(FIGURES, figures):
         fig.savefig(out / name)
         files.append(out / name)
-    return PlotResult(files, errors_x, errors_z, len(run.touchdowns), len(run.planned))
+    return PlotResult(files, errors_x, errors_z, len(run.touchdowns), len(run.planned), run.warnings)
 
 
 # ----------------------------------------------------------------------------------- CLI
@@ -513,6 +523,8 @@ def run(args: argparse.Namespace) -> int:
     robot = load_robot(resolve_robot_path(args.robot))
     course = load_course(resolve_course_path(args.course)) if args.course else None
     result = plot_log(args.log, args.out, course, robot)
+    for w in result.warnings:
+        print(f"hopper plot: warning: {w}", file=sys.stderr)
     for f in result.files:
         print(f)
     line = f"touchdowns {result.n_touchdowns}, planned jumps {result.n_planned}"

@@ -19,6 +19,7 @@ from shared import messages as m
 from shared import topics as t
 from shared.config import load_course, load_robot
 from shared.mcap_io import McapLogWriter
+from shared.typed_config import override
 
 ROBOT = load_robot()
 G = ROBOT.planner.g_mps2
@@ -28,13 +29,21 @@ SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
 KP_STAGING = (11.0, 9.0)
 
 
+def _flight_start(x_c: float, z_c: float, theta_deg: float) -> tuple[float, float]:
+    """ROBOT_FACTS §10a: hip 0.2 m from the contact along the launch angle, foot at (0.17 m, 93 deg) below it."""
+    pm = ROBOT.planner
+    th, thf = math.radians(theta_deg), math.radians(pm.flight_theta_deg)
+    return (x_c + pm.takeoff_r_m * math.cos(th) - pm.flight_r_m * math.cos(thf),
+            z_c + pm.takeoff_r_m * math.sin(th) - pm.flight_r_m * math.sin(thf))
+
+
 def _jump(x_c: float, x_land: float, z_land: float) -> m.PlanJump:
-    """A planned jump from contact ``x_c`` (z 0) to ``(x_land, z_land)`` at 65 deg, exact under G."""
+    """A planned jump from contact ``(x_c, 0)`` to ``(x_land, z_land)`` at 65 deg, exact under G."""
     th = math.radians(THETA_DEG)
-    x0, z0 = x_c + 0.08, 0.18
+    x0, z0 = _flight_start(x_c, 0.0, THETA_DEG)
     dx, dz = x_land - x0, z_land - z0
     t_s = math.sqrt(2.0 * (dx * math.tan(th) - dz) / G)
-    return m.PlanJump(t_s=t_s, v_mps=dx / (t_s * math.cos(th)), theta_deg=THETA_DEG, x_takeoff_m=x0, z_takeoff_m=z0,
+    return m.PlanJump(t_s=t_s, v_mps=dx / (t_s * math.cos(th)), theta_deg=THETA_DEG, x_takeoff_m=x_c, z_takeoff_m=0.0,
                       x_land_m=x_land, z_land_m=z_land, surface=0, surface_height_m=z_land,
                       staging_theta_deg=180.0 - THETA_DEG)
 
@@ -76,8 +85,8 @@ def _synth(plan: m.Plan) -> Synth:
     for k, j in enumerate(plan.jumps):
         samples += [("STAGING", x_c, z_c, k)] * int(0.3 * RATE_HZ)
         n_ex = int(0.1 * RATE_HZ)
-        samples += [("EXERTION", x_c + (j.x_takeoff_m - x_c) * i / n_ex, z_c + (j.z_takeoff_m - z_c) * i / n_ex, k)
-                    for i in range(n_ex)]
+        x0, z0 = _flight_start(x_c, z_c, j.theta_deg)
+        samples += [("EXERTION", x_c + (x0 - x_c) * i / n_ex, z_c + (z0 - z_c) * i / n_ex, k) for i in range(n_ex)]
         xs, zs = plan_arc(j)
         err = LANDING_ERRORS[k]
         n = len(xs)
@@ -115,7 +124,8 @@ def plan_arc(j: m.PlanJump) -> tuple[np.ndarray, np.ndarray]:
     n = int(j.t_s * RATE_HZ) + 1
     ts = np.linspace(0.0, j.t_s, n)
     th = math.radians(j.theta_deg)
-    return j.x_takeoff_m + j.v_mps * math.cos(th) * ts, j.z_takeoff_m + j.v_mps * math.sin(th) * ts - 0.5 * G * ts**2
+    x0, z0 = _flight_start(j.x_takeoff_m, j.z_takeoff_m, j.theta_deg)
+    return x0 + j.v_mps * math.cos(th) * ts, z0 + j.v_mps * math.sin(th) * ts - 0.5 * G * ts**2
 
 
 def write_log(path: Path, synth: Synth, plans: list[tuple[int, m.Plan]], *, course: m.CourseSpec | None = COURSE,
@@ -208,14 +218,15 @@ def test_replan_after_a_landing_is_the_plan_in_force(tmp_path: Path, synth: Synt
     path = write_log(tmp_path / "replan.mcap", synth, [(0, plan), (first_td + 5, replan)])
     run = plot.load_run(path, ROBOT)
     assert [pj.jump.x_land_m for pj in run.planned] == pytest.approx([0.45, 1.0, 1.4])
-    assert (run.planned[1].start_x_m, run.n_plans) == (pytest.approx(x1), 2)
+    assert (run.planned[1].jump.x_takeoff_m, run.n_plans) == (pytest.approx(x1), 2)
 
 
 def test_arc_reaches_the_planned_landing(plan: m.Plan) -> None:
     for j in plan.jumps:
-        xs, zs = plot.ballistic_arc(j, G)
+        xs, zs = plot.ballistic_arc(j, ROBOT.planner)
         assert (xs[-1], zs[-1]) == pytest.approx((j.x_land_m, j.z_land_m), abs=1e-9)
-        assert zs.max() > j.z_takeoff_m
+        assert (xs[0], zs[0]) == pytest.approx(_flight_start(j.x_takeoff_m, j.z_takeoff_m, j.theta_deg))
+        assert zs.max() > zs[0] > j.z_takeoff_m
 
 
 # ----------------------------------------------------------------------------------- figures
@@ -284,3 +295,31 @@ def test_joint_states_only_go_through_the_boom_kinematics(tmp_path: Path, synth:
 def _with_yaw(js: m.JointState, yaw: float) -> m.JointState:
     """The thesis start pose (hip 1.44, knee -2.14 rad, pitch 0) at boom yaw ``yaw``."""
     return dataclasses.replace(js, yaw_pos_rad=yaw, pitch_pos_rad=0.0, hip_pos_rad=1.44, knee_pos_rad=-2.14)
+
+
+# ----------------------------------------------------------------------------------- the real robot
+def test_imported_full_run_gives_the_thesis_figure(tmp_path: Path) -> None:
+    """hopper import-csv of the real full_run, then hopper plot: 12 touchdowns, RMS 4.2 cm, max 8.1 cm (§11)."""
+    runs = SHARED_DIR / "data" / "thesis_runs"
+    if not runs.is_dir():
+        pytest.skip(f"reference data not available: {runs} is absent (clone shared/ beside the repo)")
+    log = tmp_path / "full_run.mcap"
+    imp = subprocess.run([sys.executable, "-m", "hopper_cli.main", "import-csv", str(runs / "full_run"), "--plans",
+                          str(runs / "plans.json"), "-o", str(log)], check=False, capture_output=True, text=True,
+                         timeout=120)
+    assert imp.returncode == 0, imp.stderr
+    course = load_course(Path(plot.__file__).resolve().parents[1] / "config" / "courses" / "seed_parkour.toml")
+    result = plot.plot_log(log, tmp_path, course, ROBOT)
+    assert (result.n_touchdowns, result.n_planned) == (12, 12)
+    assert result.rms_x_m == pytest.approx(0.042, abs=0.001)
+    assert result.max_x_m == pytest.approx(0.081, abs=0.001)
+    assert all(-0.03 < e < 0.0 for e in result.errors_z_m)  # every landing on top of its planned surface
+    traj = imread(result.files[0])
+    assert _has_colour(traj, TAB_BLUE) and _has_colour(traj, TAB_ORANGE) and _has_colour(traj, OBSTACLE_GREY)
+
+
+def test_a_robot_config_that_does_not_match_the_plan_is_flagged(full_log: Path, tmp_path: Path) -> None:
+    light = override(ROBOT, "planner.g_mps2", "4.5")
+    assert plot.plot_log(full_log, tmp_path, robot=ROBOT).warnings == []
+    warnings = plot.plot_log(full_log, tmp_path, robot=light).warnings
+    assert len(warnings) == 1 and "planned jump 1" in warnings[0] and "g = 4.5" in warnings[0]
