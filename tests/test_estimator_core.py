@@ -6,6 +6,8 @@ import dataclasses
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from services.estimator.core import BoomRateFilter, EstimatorCore
 from shared.config import load_robot
@@ -183,3 +185,33 @@ def test_every_constant_comes_from_config() -> None:
     core = EstimatorCore(robot)
     assert not core.step(js(0, tau=(4.0, 4.0))).contact
     assert core.step(js(1, tau=(5.5, 0.0))).contact
+
+
+def test_clock_jump_back_resyncs_after_a_window() -> None:
+    core = EstimatorCore(ROBOT)
+    for i in range(5):
+        core.step(js(i, stamp_ns=10**12 + i * DT_NS))  # then the clock jumps back by ~1000 s
+    window = ROBOT.estimator.velocity_window
+    out = [core.step(js(5 + i)) for i in range(window + 3)]
+    assert [e.valid for e in out] == [False] * window + [True] * 3
+    assert core.counts["restarts"] == 1 and core.counts["out_of_order"] == window
+
+
+finite_or_not = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-10.0, 10.0))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.integers(-5, 60), st.integers(0, 10**12), st.lists(finite_or_not, min_size=8,
+                                                                                   max_size=8)),
+                min_size=1, max_size=40))
+def test_any_input_gives_a_wire_valid_estimate(stream: list[tuple[int, int, list[float]]]) -> None:
+    core = EstimatorCore(ROBOT, plan([0.35, 0.0]))
+    names = ("hip_pos_rad", "hip_vel_radps", "hip_tau_nm", "knee_pos_rad", "knee_vel_radps", "knee_tau_nm",
+             "pitch_pos_rad", "yaw_pos_rad")
+    for seq, stamp, values in stream:
+        sample = js(max(seq, 0), stamp_ns=stamp, **dict(zip(names, values)))
+        est = core.step(sample)
+        assert (est.stamp_ns, est.seq) == (sample.stamp_ns, sample.seq)
+        assert decode(encode(est), FootState) == est
+    c = core.counts
+    assert c["samples"] == len(stream) == c["valid"] + c["invalid"]

@@ -21,10 +21,13 @@ No clock, no network: time is the input's ``stamp_ns``.  Per sample (plain float
   tracker counts jumps: take-off when ``r >= triggers.takeoff_r_m`` on the ground, touchdown when in the
   air ``contact and r <= triggers.touchdown_r_max_m`` (the thesis' FLIGHT -> TOUCHDOWN rule).
 - **Validity**: an estimate is invalid (``valid=False``) when its sample is a duplicate or arrives out of
-  order (by ``seq``), carries a non-finite reading, or ends a gap longer than
-  ``estimator.input_staleness_s`` (stale input: the velocity filter restarts).  Invalid samples do not
-  touch the filter or the tracker; non-finite outputs of an invalid estimate repeat the last valid
-  values (the wire format forbids NaN).  Every case is counted (:attr:`EstimatorCore.counts`).
+  order (by ``seq``), carries a non-finite reading (or one so absurd that a result overflows), or ends a
+  gap longer than ``estimator.input_staleness_s`` (stale input: the velocity filter restarts).  Out-of-order
+  and duplicate samples touch neither the filter nor the tracker, non-finite ones not the tracker;
+  non-finite outputs of an invalid estimate repeat the last valid values (the wire format forbids NaN).
+  A lower ``seq`` with a newer stamp is a publisher restart; more than ``velocity_window`` newer-seq
+  samples in a row without a newer stamp mean the publisher's clock jumped back: both restart the
+  filter and are accepted.  Every case is counted (:attr:`EstimatorCore.counts`).
 
 Units: m, m/s, rad, rad/s, Nm, ns for stamps.
 """
@@ -44,11 +47,18 @@ from shared.messages import FootState, JointState, Plan
 SOURCE_TORQUE = "torque"
 SOURCE_INVALID = "invalid"
 _FLOAT_FIELDS = tuple(name for name, tp in get_type_hints(FootState).items() if tp is float)
+_JS_FLOATS = tuple(name for name, tp in get_type_hints(JointState).items() if tp is float)
 
 
 def _finite(*values: float) -> bool:
     total = sum(values)
     return total - total == 0.0  # False if any value is NaN or +-inf
+
+
+def _nan_for_inf(js: JointState) -> JointState:
+    """The sample with every infinite reading replaced by NaN (math.sin(inf) raises, NaN propagates)."""
+    values: dict[str, Any] = {n: math.nan for n in _JS_FLOATS if math.isinf(getattr(js, n))}
+    return replace(js, **values) if values else js
 
 
 def _solve(a: list[list[float]], rhs: list[list[float]]) -> list[list[float]]:
@@ -120,11 +130,15 @@ class BoomRateFilter:
                 y2 += tau2 * dy
         if not quadratic:
             det = s0 * s2 - s1 * s1
+            if det == 0.0:
+                return 0.0, 0.0
             return (s0 * p1 - s1 * pr) / det * inv, (s0 * y1 - s1 * yr) / det * inv
         c0 = s2 * s3 - s1 * s4  # cofactors of the slope row of the 3x3 normal matrix
         c1 = s0 * s4 - s2 * s2
         c2 = s1 * s2 - s0 * s3
         det = s0 * (s2 * s4 - s3 * s3) + s1 * c0 + s2 * (s1 * s3 - s2 * s2)
+        if det == 0.0:  # only for (near-)coincident sample times
+            return 0.0, 0.0
         return (c0 * pr + c1 * p1 + c2 * p2) / det * inv, (c0 * yr + c1 * y1 + c2 * y2) / det * inv
 
     def _general(self, deg: int, t_s: float, p0: float, y0: float, span: float) -> tuple[float, float]:
@@ -144,7 +158,10 @@ class BoomRateFilter:
                     ry[k] += pw * dy
                 pw *= tau
         a = [[sums[i + j] for j in range(deg + 1)] for i in range(deg + 1)]
-        cp, cy = _solve(a, [rp, ry])
+        try:
+            cp, cy = _solve(a, [rp, ry])
+        except ZeroDivisionError:  # only for (near-)coincident sample times
+            return 0.0, 0.0
         return cp[1] / span, cy[1] / span
 
 
@@ -180,6 +197,9 @@ class EstimatorCore:
         self._thresholds: list[float] = []
         self._last_seq: int | None = None
         self._last_stamp = 0
+        self._time_known = False
+        self._stuck = 0  # consecutive samples with a newer seq but no newer stamp
+        self._resync_after = est.velocity_window
         self._last_good: FootState | None = None
         self.info = StepInfo(threshold_nm=robot.contact.threshold_nm)
         self.counts: dict[str, int] = dict.fromkeys(COUNT_NAMES, 0)
@@ -213,19 +233,41 @@ class EstimatorCore:
             if js.seq == last:
                 c["duplicate"] += 1
                 return False
+            newer_time = js.stamp_ns > self._last_stamp
             if js.seq < last:
-                if js.stamp_ns <= self._last_stamp:
-                    c["out_of_order"] += 1
+                if not newer_time:
+                    c["out_of_order"] += 1  # a late (reordered) sample
                     return False
-                c["restarts"] += 1  # the publisher restarted: seq from scratch, time moves on
-                self._filter.reset()
-            elif js.stamp_ns <= self._last_stamp:
-                c["out_of_order"] += 1  # newer seq but not newer time: cannot be differentiated
-                return False
+                self._restart()  # the publisher restarted: seq from scratch, time moves on
+            elif not newer_time:
+                self._stuck += 1
+                if self._stuck <= self._resync_after:
+                    c["out_of_order"] += 1  # newer seq but not newer time: cannot be differentiated
+                    return False
+                self._restart()  # that many in a row: the publisher's clock jumped back
             elif js.seq > last + 1:
                 c["missing"] += js.seq - last - 1
         self._last_seq = js.seq
+        self._stuck = 0
         return True
+
+    def _restart(self) -> None:
+        self.counts["restarts"] += 1
+        self._filter.reset()
+        self._time_known = False
+
+    def _boom_rates(self, js: JointState) -> tuple[float, float, bool]:
+        """Feed an in-order sample's boom angles to the filter: ``(pitch rate, yaw rate, ended a stale gap)``."""
+        if not _finite(js.pitch_pos_rad, js.yaw_pos_rad):
+            return 0.0, 0.0, False
+        gap = self._time_known and js.stamp_ns - self._last_stamp > self._stale_ns
+        if gap:
+            self.counts["stale"] += 1
+            self._filter.reset()
+        self._time_known = True
+        self._last_stamp = js.stamp_ns
+        rp, ry = self._filter.update(js.stamp_ns * 1e-9, js.pitch_pos_rad, js.yaw_pos_rad)
+        return rp, ry, gap
 
     def step(self, js: JointState) -> FootState:
         """Estimate the foot state for one sample (same ``stamp_ns`` and ``seq`` as the input)."""
@@ -237,18 +279,15 @@ class EstimatorCore:
                          js.hip_tau_nm, js.knee_tau_nm, js.pitch_pos_rad, js.yaw_pos_rad)
         if not finite:
             c["non_finite"] += 1
-        valid = in_order and finite
-        rates = (0.0, 0.0)
-        if valid:
-            if self._last_good is not None and js.stamp_ns - self._last_stamp > self._stale_ns:
-                c["stale"] += 1
-                self._filter.reset()
-                valid = False
-            rates = self._filter.update(js.stamp_ns * 1e-9, js.pitch_pos_rad, js.yaw_pos_rad)
-            self._last_stamp = js.stamp_ns
-        elif in_order and _finite(js.pitch_pos_rad, js.yaw_pos_rad):
-            self._last_stamp = js.stamp_ns  # a sample with a NaN joint reading still moves time on
-        est = self._estimate(js, rates, valid, track=in_order and finite)
+            js = _nan_for_inf(js)
+        rp, ry, gap = self._boom_rates(js) if in_order else (0.0, 0.0, False)
+        valid = in_order and finite and not gap
+        est = self._estimate(js, (rp, ry), valid, track=in_order and finite)
+        if valid and not _finite(est.foot_x_m, est.foot_z_m, est.hip_x_m, est.hip_z_m, est.knee_x_m, est.knee_z_m,
+                                 est.vx_mps, est.vz_mps, est.foot_speed_mps, est.r_m, est.theta_rad):
+            c["non_finite"] += 1  # finite but absurd readings overflowed
+            est = replace(est, valid=False)
+            valid = False
         if valid:
             c["valid"] += 1
             self._last_good = est
