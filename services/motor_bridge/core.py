@@ -1,0 +1,441 @@
+"""Motor-bridge core: the controller's joint commands in, per-servo moteus commands out.  No clock, no I/O.
+
+Command semantics (a documented choice): the controller's joint-space PD
+``tau = kp (q_des - q) + kd (qd_des - qd) + tau_ff`` is evaluated **here**, on the latest measured
+joint state, and sent to each servo as pure torque -- moteus position mode with ``kp_scale = kd_scale = 0``,
+``position = NaN`` and the torque as feedforward (the thesis rig ran its servos the same way, motor-side
+kp = kd = 0).  So the result never depends on the gains configured inside the servos.
+
+Units: joint side = after the gear stage (rad, rad/s, Nm); servo side = moteus output shaft
+(rev, rev/s, Nm).  For a servo with gear ratio ``g``, sign ``s`` and zero offset ``z`` (servo-side rad)::
+
+    rev = (s * g * q + z) / 2 pi        tau_servo = s * tau_joint / g
+
+A boom encoder (moteus aux encoder ``ENCODER_<aux>_POSITION/VELOCITY`` of one servo) reads
+``angle = s * (2 pi * rev - z)`` in the thesis logging convention.
+
+Safety state machine (:class:`BridgeState`)::
+
+    IDLE --fresh command, controller alive--> ACTIVE
+    ACTIVE --stale command | controller token gone | no servo reply--> SAFE --fresh command--> ACTIVE
+    any --servo FAULT or TIMEOUT mode--> FAULTED (latched until the bridge restarts)
+
+IDLE sends moteus stop; SAFE and FAULTED send the configured safe state (``servos.safe_mode``:
+``damping`` = joint torque ``-damping_kd * qd``, ``stop`` = moteus stop).  A command is used on a
+tick only while it will still be younger than ``servos.command_staleness_s`` at the next tick; its
+age is measured from the stamp of the joint state it answers (``source_seq``), so the controller's own
+latency counts too.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import importlib
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from moteus import multiplex as mp
+from moteus.protocol import Mode, Register
+
+from shared import config
+from shared import messages as m
+from shared.errors import ConfigError
+
+TAU = 2.0 * math.pi
+SERVO_NAMES = ("hip", "knee")
+FAULT_MODES = (int(Mode.FAULT), int(Mode.TIMEOUT))
+NO_VALUE = -1  # mode / fault code when a reply lacks the register
+SEQ_HISTORY = 512  # joint-state stamps kept to age the commands that answer them
+_ENCODER_REGS = {1: (Register.ENCODER_1_POSITION, Register.ENCODER_1_VELOCITY),
+                 2: (Register.ENCODER_2_POSITION, Register.ENCODER_2_VELOCITY)}
+
+
+# ------------------------------------------------------------------------------------------- units
+@dataclass(frozen=True)
+class JointMap:
+    """Joint side <-> servo side units of one servo (see the module docstring)."""
+
+    gear_ratio: float
+    sign: int
+    zero_offset_rad: float
+
+    @classmethod
+    def from_config(cls, servo: config.Servo) -> JointMap:
+        return cls(servo.gear_ratio, servo.sign, servo.zero_offset_rad)
+
+    def joint_rad(self, rev: float) -> float:
+        """Servo output position (rev) -> joint angle (rad)."""
+        return self.sign * (rev * TAU - self.zero_offset_rad) / self.gear_ratio
+
+    def joint_radps(self, rps: float) -> float:
+        """Servo output velocity (rev/s) -> joint velocity (rad/s)."""
+        return self.sign * rps * TAU / self.gear_ratio
+
+    def joint_torque(self, servo_nm: float) -> float:
+        """Servo output torque (Nm) -> joint torque (Nm)."""
+        return self.sign * servo_nm * self.gear_ratio
+
+    def servo_torque(self, joint_nm: float) -> float:
+        """Joint torque (Nm) -> servo output torque (Nm)."""
+        return self.sign * joint_nm / self.gear_ratio
+
+
+# ------------------------------------------------------------------------------------------- replies
+def _num(values: Mapping[int, object], reg: int) -> float:
+    v = values.get(reg)
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
+
+
+def _code(values: Mapping[int, object], reg: int) -> int:
+    v = _num(values, reg)
+    return int(v) if math.isfinite(v) else NO_VALUE
+
+
+@dataclass(frozen=True)
+class ServoReply:
+    """One servo's query reply, servo side; ``registers`` holds every value by register number."""
+
+    mode: int
+    fault: int
+    position_rev: float
+    velocity_rps: float
+    torque_nm: float
+    registers: Mapping[int, float]
+
+    @classmethod
+    def from_values(cls, values: Mapping[int, object]) -> ServoReply:
+        """From ``moteus.Result.values``; missing or non-numeric registers become NaN / -1."""
+        regs = {int(k): _num(values, k) for k in values}
+        return cls(_code(values, Register.MODE), _code(values, Register.FAULT), _num(values, Register.POSITION),
+                   _num(values, Register.VELOCITY), _num(values, Register.TORQUE), regs)
+
+    @property
+    def complete(self) -> bool:
+        """True when mode, position, velocity and torque are all present and finite."""
+        return self.mode != NO_VALUE and all(math.isfinite(v) for v in
+                                             (self.position_rev, self.velocity_rps, self.torque_nm))
+
+
+# ------------------------------------------------------------------------------------------- boom encoders
+@dataclass(frozen=True)
+class BoomReading:
+    """Boom angles in the thesis logging convention (rad, rad/s); NaN when not measured."""
+
+    pitch_rad: float
+    yaw_rad: float
+    pitch_vel_radps: float
+    yaw_vel_radps: float
+
+
+NO_BOOM = BoomReading(math.nan, math.nan, math.nan, math.nan)
+
+
+class EncoderSource(Protocol):
+    """Where the boom angles come from.  Plug in another one with ``--encoders module:factory``."""
+
+    def query_registers(self, servo: str) -> dict[int, int]:
+        """Extra registers (register -> moteus resolution) to add to ``servo``'s query."""
+        ...
+
+    def read(self, replies: Mapping[str, ServoReply]) -> BoomReading:
+        """The boom angles from this tick's replies (keyed by servo name)."""
+        ...
+
+
+class AuxEncoderSource:
+    """Boom encoders wired to moteus aux ports: ``servos.pitch_encoder`` / ``servos.yaw_encoder``."""
+
+    def __init__(self, pitch: config.EncoderSource, yaw: config.EncoderSource) -> None:
+        self._pitch = pitch
+        self._yaw = yaw
+
+    def query_registers(self, servo: str) -> dict[int, int]:
+        return {int(r): mp.F32 for enc in (self._pitch, self._yaw) if enc.servo == servo
+                for r in _ENCODER_REGS[enc.aux]}
+
+    @staticmethod
+    def _angle(enc: config.EncoderSource, replies: Mapping[str, ServoReply]) -> tuple[float, float]:
+        pos_reg, vel_reg = _ENCODER_REGS[enc.aux]
+        regs = replies[enc.servo].registers
+        rev, rps = regs.get(int(pos_reg), math.nan), regs.get(int(vel_reg), math.nan)
+        return enc.sign * (TAU * rev - enc.zero_offset_rad), enc.sign * TAU * rps
+
+    def read(self, replies: Mapping[str, ServoReply]) -> BoomReading:
+        pitch, pitch_vel = self._angle(self._pitch, replies)
+        yaw, yaw_vel = self._angle(self._yaw, replies)
+        return BoomReading(pitch, yaw, pitch_vel, yaw_vel)
+
+
+class NoEncoderSource:
+    """A rig without boom encoders on the servos: boom angles are NaN."""
+
+    def query_registers(self, servo: str) -> dict[int, int]:
+        return {}
+
+    def read(self, replies: Mapping[str, ServoReply]) -> BoomReading:
+        return NO_BOOM
+
+
+def make_encoder_source(spec: str, servos: config.Servos) -> EncoderSource:
+    """``aux`` (default: moteus aux encoders per config), ``none``, or ``package.module:factory``.
+
+    A factory is called with the :class:`~shared.config.Servos` config and returns an :class:`EncoderSource`.
+
+    :raises ConfigError: unknown spec or a factory that cannot be imported.
+    """
+    if spec == "aux":
+        return AuxEncoderSource(servos.pitch_encoder, servos.yaw_encoder)
+    if spec == "none":
+        return NoEncoderSource()
+    module, sep, attr = spec.partition(":")
+    if not sep or not module or not attr:
+        raise ConfigError("--encoders", "must be aux, none or package.module:factory", spec, source="cli")
+    try:
+        source: EncoderSource = getattr(importlib.import_module(module), attr)(servos)
+    except (ImportError, AttributeError, TypeError) as exc:
+        raise ConfigError("--encoders", f"cannot make the encoder source: {exc}", spec, source="cli") from None
+    return source
+
+
+# ------------------------------------------------------------------------------------------- commands
+@dataclass(frozen=True)
+class ServoCommand:
+    """One servo's command this tick, servo side: moteus stop, or pure torque with a torque limit."""
+
+    stop: bool
+    torque_nm: float = 0.0
+    max_torque_nm: float = 0.0
+
+
+STOP = ServoCommand(stop=True)
+
+
+class BridgeState(enum.Enum):
+    IDLE = "idle"
+    ACTIVE = "active"
+    SAFE = "safe"
+    FAULTED = "faulted"
+
+
+@dataclass(frozen=True)
+class Event:
+    """A safety/lifecycle event for ``topics.BRIDGE_EVENTS`` (kinds as in :class:`~shared.messages.SafetyEvent`)."""
+
+    kind: str
+    reason: str
+
+
+@dataclass
+class Counters:
+    """Running counts, reported in the service status."""
+
+    commands: int = 0
+    rejected: int = 0
+    unmatched: int = 0
+    torque_clamps: int = 0
+    position_clamps: int = 0
+    safe_entries: int = 0
+    recoveries: int = 0
+    faults: int = 0
+    no_reply: int = 0
+    by_state: collections.Counter[str] = field(default_factory=collections.Counter)
+
+
+@dataclass(frozen=True)
+class _Measured:
+    q_rad: float
+    qd_radps: float
+
+
+class BridgeCore:
+    """The bridge's decisions.  Per tick: :meth:`step` (commands to send), then :meth:`on_replies`.
+
+    :param servos: the ``[servos]`` config (ids, gear ratios, limits, staleness, safe mode).
+    :param encoders: where the boom angles come from.
+    :param period_ns: tick period (sim time in lockstep, wall time in real time), ns.
+    """
+
+    def __init__(self, servos: config.Servos, encoders: EncoderSource, period_ns: int) -> None:
+        self.cfg = servos
+        self.encoders = encoders
+        self.period_ns = period_ns
+        self.maps = {name: JointMap.from_config(getattr(servos, name)) for name in SERVO_NAMES}
+        self.staleness_ns = round(servos.command_staleness_s * 1e9)
+        self.state = BridgeState.IDLE
+        self.counters = Counters()
+        self.controller_alive = False
+        self._command: m.JointCommand | None = None
+        self._command_stamp_ns = 0
+        self._safe_since_ns = 0
+        self._stamps: dict[int, int] = {}
+        self._stamp_order: collections.deque[int] = collections.deque()
+        self._seq = 0
+        self._measured: dict[str, _Measured] = {}
+        self._clamped_last_tick = False
+        self._clamps_this_tick = 0
+
+    # ---------------------------------------------------------------------------------- inputs
+    def on_controller_alive(self, alive: bool) -> None:
+        """The controller's liveliness token appeared (True) or went away (False)."""
+        self.controller_alive = alive
+
+    def on_command(self, cmd: m.JointCommand) -> bool:
+        """Take a controller command; False (and counted) if it is rejected or answers no known state."""
+        targets = (cmd.hip, cmd.knee)
+        if any(t.kp_nm_per_rad < 0 or t.kd_nms_per_rad < 0 for t in targets):
+            self.counters.rejected += 1
+            return False
+        stamp = self._stamps.get(cmd.source_seq)
+        if stamp is None or (self._command is not None and cmd.source_seq < self._command.source_seq):
+            self.counters.unmatched += 1
+            return False
+        self._command, self._command_stamp_ns = cmd, stamp
+        self.counters.commands += 1
+        return True
+
+    @property
+    def command_source_seq(self) -> int:
+        """``source_seq`` of the command in use (-1 before the first)."""
+        return -1 if self._command is None else self._command.source_seq
+
+    # ---------------------------------------------------------------------------------- decisions
+    def step(self, now_ns: int) -> tuple[dict[str, ServoCommand], list[Event]]:
+        """The commands for the tick starting at ``now_ns``, and the events the decision raised."""
+        events = self._transition(now_ns)
+        self.counters.by_state[self.state.value] += 1
+        if self.state is BridgeState.ACTIVE:
+            commands = self._active_commands()
+            clamped = self._clamps_this_tick > 0
+            if clamped and not self._clamped_last_tick:
+                events.append(Event("clamp", f"command clamped (torque {self.counters.torque_clamps}, "
+                                             f"position {self.counters.position_clamps} so far)"))
+            self._clamped_last_tick = clamped
+        elif self.state is BridgeState.IDLE:
+            commands = dict.fromkeys(SERVO_NAMES, STOP)
+        else:
+            commands = self._safe_commands()
+        return commands, events
+
+    def _fresh(self, now_ns: int) -> bool:
+        """The command will still be within the staleness limit at the next tick."""
+        return self._command is not None and now_ns + self.period_ns - self._command_stamp_ns <= self.staleness_ns
+
+    def _transition(self, now_ns: int) -> list[Event]:
+        fresh = self._fresh(now_ns)
+        if self.state is BridgeState.ACTIVE and not (fresh and self.controller_alive):
+            return [self._enter_safe(now_ns, self._why_not_fresh(now_ns) if self.controller_alive
+                                     else "controller liveliness token gone")]
+        if self.state is BridgeState.IDLE and fresh and self.controller_alive:
+            self.state = BridgeState.ACTIVE
+        elif (self.state is BridgeState.SAFE and fresh and self.controller_alive
+              and self._command_stamp_ns >= self._safe_since_ns):
+            self.state = BridgeState.ACTIVE
+            self.counters.recoveries += 1
+            return [Event("recovered", f"fresh command answering state {self.command_source_seq}")]
+        return []
+
+    def _why_not_fresh(self, now_ns: int) -> str:
+        age_ms = (now_ns - self._command_stamp_ns) * 1e-6
+        return (f"command stale: it answers state {self.command_source_seq}, {age_ms:.1f} ms old "
+                f"(limit {self.staleness_ns * 1e-6:.1f} ms incl. one {self.period_ns * 1e-6:.1f} ms tick)")
+
+    def _enter_safe(self, now_ns: int, reason: str) -> Event:
+        self.state = BridgeState.SAFE
+        self._safe_since_ns = now_ns
+        self.counters.safe_entries += 1
+        return Event("safe_state", reason)
+
+    def _torque_command(self, name: str, joint_nm: float) -> ServoCommand:
+        lim = self.cfg.torque_limit_nm
+        if abs(joint_nm) > lim:
+            joint_nm = math.copysign(lim, joint_nm)
+            self.counters.torque_clamps += 1
+            self._clamps_this_tick += 1
+        jm = self.maps[name]
+        return ServoCommand(stop=False, torque_nm=jm.servo_torque(joint_nm), max_torque_nm=lim / jm.gear_ratio)
+
+    def _active_commands(self) -> dict[str, ServoCommand]:
+        assert self._command is not None
+        self._clamps_this_tick = 0
+        lo, hi = self.cfg.position_limits_rad
+        out = {}
+        for name, target in zip(SERVO_NAMES, (self._command.hip, self._command.knee)):
+            q_des = min(max(target.q_des_rad, lo), hi)
+            if q_des != target.q_des_rad:
+                self.counters.position_clamps += 1
+                self._clamps_this_tick += 1
+            meas = self._measured[name]
+            tau = (target.kp_nm_per_rad * (q_des - meas.q_rad) + target.kd_nms_per_rad * (target.qd_des_radps
+                   - meas.qd_radps) + target.tau_ff_nm)
+            out[name] = self._torque_command(name, tau)
+        return out
+
+    def _safe_commands(self) -> dict[str, ServoCommand]:
+        if self.cfg.safe_mode == "stop":
+            return dict.fromkeys(SERVO_NAMES, STOP)
+        self._clamps_this_tick = 0
+        return {name: self._torque_command(name, -self.cfg.damping_kd * self._measured[name].qd_radps)
+                for name in SERVO_NAMES}
+
+    # ---------------------------------------------------------------------------------- feedback
+    def on_replies(self, replies: Mapping[str, ServoReply] | None, stamp_ns: int
+                   ) -> tuple[m.JointState | None, list[Event]]:
+        """This tick's servo replies (None: a servo did not answer in time) -> the joint state and events."""
+        if replies is None or not all(name in replies and replies[name].complete for name in SERVO_NAMES):
+            self.counters.no_reply += 1
+            if self.state is BridgeState.ACTIVE:
+                return None, [self._enter_safe(stamp_ns, "no complete reply from both servos")]
+            return None, []
+        events = self._check_faults(replies)
+        state = self._joint_state(replies, stamp_ns)
+        self._remember(state.seq, stamp_ns)
+        return state, events
+
+    def _check_faults(self, replies: Mapping[str, ServoReply]) -> list[Event]:
+        if self.state is BridgeState.FAULTED:
+            return []
+        bad = [f"{name} (id {getattr(self.cfg, name).id}) mode {r.mode} "
+               f"{'watchdog timeout' if r.mode == Mode.TIMEOUT else f'fault {r.fault}'}"
+               for name, r in replies.items() if r.mode in FAULT_MODES]
+        if not bad:
+            return []
+        self.state = BridgeState.FAULTED
+        self.counters.faults += 1
+        return [Event("fault", "; ".join(bad))]
+
+    def _joint_state(self, replies: Mapping[str, ServoReply], stamp_ns: int) -> m.JointState:
+        joints = {}
+        for name in SERVO_NAMES:
+            r, jm = replies[name], self.maps[name]
+            joints[name] = (jm.joint_rad(r.position_rev), jm.joint_radps(r.velocity_rps), jm.joint_torque(r.torque_nm))
+            self._measured[name] = _Measured(joints[name][0], joints[name][1])
+        boom = self.encoders.read(replies)
+        seq, self._seq = self._seq, self._seq + 1
+        (hq, hv, ht), (kq, kv, kt) = joints["hip"], joints["knee"]
+        return m.JointState(stamp_ns=stamp_ns, seq=seq, hip_pos_rad=hq, hip_vel_radps=hv, hip_tau_nm=ht,
+                            knee_pos_rad=kq, knee_vel_radps=kv, knee_tau_nm=kt, pitch_pos_rad=boom.pitch_rad,
+                            yaw_pos_rad=boom.yaw_rad, pitch_vel_radps=boom.pitch_vel_radps,
+                            yaw_vel_radps=boom.yaw_vel_radps, hip_mode=replies["hip"].mode,
+                            knee_mode=replies["knee"].mode, hip_fault=replies["hip"].fault,
+                            knee_fault=replies["knee"].fault)
+
+    def _remember(self, seq: int, stamp_ns: int) -> None:
+        self._stamps[seq] = stamp_ns
+        self._stamp_order.append(seq)
+        while len(self._stamp_order) > SEQ_HISTORY:
+            self._stamps.pop(self._stamp_order.popleft(), None)
+
+    # ---------------------------------------------------------------------------------- status
+    def info(self) -> dict[str, float]:
+        """Counters and state for the status queryable."""
+        c = self.counters
+        out = {k: float(getattr(c, k)) for k in ("commands", "rejected", "unmatched", "torque_clamps",
+                                                  "position_clamps", "safe_entries", "recoveries", "faults",
+                                                  "no_reply")}
+        out.update({f"ticks_{k}": float(v) for k, v in c.by_state.items()})
+        out["state_" + self.state.value] = 1.0
+        out["controller_alive"] = float(self.controller_alive)
+        return out

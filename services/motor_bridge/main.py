@@ -1,0 +1,326 @@
+"""``hopper-motor-bridge``: controller commands to two moteus servos over python-can CAN-FD, joint states back.
+
+One long-lived asyncio loop owns the moteus transport (``moteus.PythonCan`` on ``servos.interface`` /
+``servos.channel``: ``hopper_zenoh`` for the simulator, ``socketcan``/``pcan``/... on the rig).  Each tick
+is one ``transport.cycle`` carrying, for both servos, the command built by the library
+(``make_position`` / ``make_stop``, with ``watchdog_timeout`` on every position command) and the
+query; every call is bounded by ``servos.call_timeout_s``.  Decisions are made by
+:class:`~services.motor_bridge.core.BridgeCore`.
+
+Time modes (``--time-mode``):
+
+- ``lockstep`` (default, deterministic with the simulator): the sim advances one period per cycle and
+  publishes ``SIM_TICK``; joint states are stamped with sim time, the bridge waits (at most
+  ``servos.call_timeout_s`` wall time each) for that tick and for the command answering the state it
+  just published, and command age is measured in sim time.
+- ``realtime``: the bridge ticks at ``control.rate_hz`` on the monotonic clock; ages are wall time.
+
+Start-up stops both servos (clearing faults) until both report STOPPED without fault, then publishes a
+``ready`` event; shutdown stops them and publishes ``shutdown``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import can
+import moteus
+from moteus.protocol import Mode
+
+from services.motor_bridge.core import (
+    SERVO_NAMES,
+    STOP,
+    BridgeCore,
+    BridgeState,
+    EncoderSource,
+    Event,
+    ServoCommand,
+    ServoReply,
+    make_encoder_source,
+)
+from shared import messages as m
+from shared import topics
+from shared.config import RobotConfig, Servos
+from shared.errors import ConfigError, HopperError
+from shared.runtime import Service, setup_logging
+from shared.service_cli import add_common_args, load_common, run_main
+from shared.zenoh_config import ZenohSettings
+
+SERVICE = "motor_bridge"
+TIME_MODES = ("lockstep", "realtime")
+STOP_ALL = dict.fromkeys(SERVO_NAMES, STOP)
+log = logging.getLogger(f"hopper.{SERVICE}")
+
+
+def make_transport(servos: Servos, zenoh: ZenohSettings) -> moteus.Transport:
+    """The moteus python-can transport for ``servos.interface``; ``hopper_zenoh`` joins this process's router.
+
+    :raises HopperError: the interface cannot be opened.
+    """
+    kwargs: dict[str, Any] = {}
+    if servos.interface == "hopper_zenoh":
+        if not zenoh.connect:
+            raise ConfigError("--connect", "the hopper_zenoh CAN link needs a router endpoint", [], source="cli")
+        kwargs = {"zenoh_connect": ",".join(zenoh.connect), "sender": SERVICE, "namespace": zenoh.namespace}
+    try:
+        return moteus.PythonCan(interface=servos.interface, channel=servos.channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise HopperError(f"cannot open CAN interface {servos.interface!r} channel {servos.channel!r}: {exc}") from None
+
+
+def make_controllers(servos: Servos, encoders: EncoderSource, transport: moteus.Transport
+                     ) -> dict[str, moteus.Controller]:
+    """One ``moteus.Controller`` per servo; the query includes the encoder source's extra registers."""
+    out = {}
+    for name in SERVO_NAMES:
+        qr = moteus.QueryResolution()
+        qr._extra = encoders.query_registers(name)  # an instance attribute: the class default stays empty
+        out[name] = moteus.Controller(id=getattr(servos, name).id, query_resolution=qr, transport=transport)
+    return out
+
+
+class BridgeService:
+    """The bridge process: zenoh service, moteus transport and the tick loop around a :class:`BridgeCore`."""
+
+    def __init__(self, robot: RobotConfig, zenoh: ZenohSettings, encoders: EncoderSource, *,
+                 time_mode: str = "lockstep", controller: str = "controller", startup_timeout_s: float = 10.0) -> None:
+        if time_mode not in TIME_MODES:
+            raise ConfigError("--time-mode", f"must be one of {list(TIME_MODES)}", time_mode, source="cli")
+        self.robot = robot
+        self.servos = robot.servos
+        self.zenoh = zenoh
+        self.encoders = encoders
+        self.lockstep = time_mode == "lockstep"
+        self.controller_name = controller
+        self.startup_timeout_s = startup_timeout_s
+        rate_hz = robot.sim.rate_hz if self.lockstep else robot.control.rate_hz
+        self.period_ns = round(1e9 / rate_hz)
+        self.core = BridgeCore(self.servos, encoders, self.period_ns)
+        self.svc = Service(SERVICE, zenoh, info=self._info)
+        self.ids = {name: getattr(self.servos, name).id for name in SERVO_NAMES}
+        self.missed_ticks = 0
+        self.wait_timeouts = 0
+        self.cycles = 0
+        self._sim_tick = -1
+        self._sim_time_ns = 0
+        self._modes = dict.fromkeys(SERVO_NAMES, -1)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._wake: asyncio.Event | None = None
+
+    def __enter__(self) -> BridgeService:
+        self.svc.__enter__()
+        self._state_pub = self.svc.publisher(topics.JOINT_STATE)
+        self._event_pub = self.svc.publisher(topics.BRIDGE_EVENTS)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.svc.close()
+
+    def _info(self) -> dict[str, float]:
+        out = self.core.info()
+        out.update(missed_ticks=float(self.missed_ticks), wait_timeouts=float(self.wait_timeouts),
+                   cycles=float(self.cycles), lockstep=float(self.lockstep))
+        return out
+
+    # ------------------------------------------------------------------------------ bus -> loop
+    def _post(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run ``fn(*args)`` on the event loop (called from zenoh threads)."""
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(fn, *args)
+
+    def _on_command(self, cmd: m.JointCommand) -> None:
+        self.core.on_command(cmd)
+        self._notify()
+
+    def _on_sim_tick(self, tick: m.SimTick) -> None:
+        if tick.tick > self._sim_tick:
+            self._sim_tick, self._sim_time_ns = tick.tick, tick.sim_time_ns
+            self._notify()
+
+    def _on_alive(self, name: str, alive: bool) -> None:
+        if name != self.controller_name or alive == self.core.controller_alive:
+            return
+        log.info("controller %r %s", name, "is alive" if alive else "liveliness token gone")
+        self.core.on_controller_alive(alive)
+        self._notify()
+
+    def _notify(self) -> None:
+        if self._wake is not None:
+            self._wake.set()
+
+    async def _wait_for(self, cond: Callable[[], bool]) -> bool:
+        """Wait until ``cond()`` (re-checked on every bus input) for at most ``servos.call_timeout_s`` wall time."""
+        assert self._wake is not None
+        deadline = time.monotonic() + self.servos.call_timeout_s
+        while not cond():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.wait_timeouts += 1
+                return False
+            self._wake.clear()
+            try:
+                await asyncio.wait_for(self._wake.wait(), remaining)
+            except TimeoutError:
+                continue
+        return True
+
+    # ------------------------------------------------------------------------------ servos
+    def _frame(self, controller: moteus.Controller, cmd: ServoCommand) -> Any:
+        if cmd.stop:
+            return controller.make_stop(query=True)
+        return controller.make_position(position=math.nan, velocity=0.0, feedforward_torque=cmd.torque_nm,
+                                        kp_scale=0.0, kd_scale=0.0, maximum_torque=cmd.max_torque_nm,
+                                        watchdog_timeout=self.servos.watchdog_timeout_s, query=True)
+
+    async def _cycle(self, commands: dict[str, ServoCommand]) -> dict[str, ServoReply] | None:
+        """One transport cycle for both servos; None if either did not answer within the call timeout."""
+        frames = [self._frame(self.controllers[name], commands[name]) for name in SERVO_NAMES]
+        try:
+            results = await asyncio.wait_for(self.transport.cycle(frames), self.servos.call_timeout_s)
+        except TimeoutError:
+            return None
+        except (can.CanError, OSError) as exc:
+            log.warning("CAN cycle failed: %s", exc)
+            return None
+        self.cycles += 1
+        by_id = {r.id: r.values for r in results}
+        if any(self.ids[name] not in by_id for name in SERVO_NAMES):
+            return None
+        return {name: ServoReply.from_values(by_id[self.ids[name]]) for name in SERVO_NAMES}
+
+    def _publish(self, ev: Event, stamp_ns: int) -> None:
+        level = logging.INFO if ev.kind in ("ready", "shutdown", "recovered") else logging.WARNING
+        log.log(level, "%s: %s", ev.kind, ev.reason)
+        self._event_pub.put(m.SafetyEvent(stamp_ns=stamp_ns, seq=self._event_pub.next_seq(), source=SERVICE,
+                                          kind=ev.kind, reason=ev.reason, safe_state=self.servos.safe_mode,
+                                          hip_mode=self._modes["hip"], knee_mode=self._modes["knee"]))
+
+    def _now_ns(self) -> int:
+        return self._sim_time_ns if self.lockstep else time.monotonic_ns()
+
+    async def _await_sim(self, tick: int) -> None:
+        if self.lockstep:
+            await self._wait_for(lambda: self._sim_tick > tick)
+
+    async def _startup(self) -> bool:
+        """Stop both servos until they report STOPPED without fault; False if asked to stop meanwhile."""
+        deadline = time.monotonic() + self.startup_timeout_s
+        problem = "no reply"
+        while not self.svc.stop_event.is_set():
+            tick = self._sim_tick
+            replies = await self._cycle(STOP_ALL)
+            if replies is not None:
+                await self._await_sim(tick)
+                self._modes = {name: r.mode for name, r in replies.items()}
+                bad = [f"{name} mode {r.mode} fault {r.fault}" for name, r in replies.items()
+                       if r.mode != Mode.STOPPED or r.fault != 0]
+                if not bad:
+                    return True
+                problem = ", ".join(bad)
+                await asyncio.sleep(self.period_ns * 1e-9)
+            if time.monotonic() > deadline:
+                raise HopperError(f"servos {self.ids} not ready after {self.startup_timeout_s:.1f} s: {problem}")
+        return False
+
+    async def _tick(self, now_ns: int) -> m.JointState | None:
+        commands, events = self.core.step(now_ns)
+        replies = await self._cycle(commands)
+        state, more = self.core.on_replies(replies, now_ns)
+        if state is not None:
+            self._modes = {"hip": state.hip_mode, "knee": state.knee_mode}
+            self._state_pub.put(state)
+        for ev in events + more:
+            self._publish(ev, now_ns)
+        return state
+
+    async def _run_lockstep(self) -> None:
+        while not self.svc.stop_event.is_set():
+            tick = self._sim_tick
+            state = await self._tick(self._sim_time_ns)
+            await self._await_sim(tick)
+            if state is not None and self.core.controller_alive and self.core.state is not BridgeState.FAULTED:
+                await self._wait_for(self._answered(state.seq))
+
+    def _answered(self, seq: int) -> Callable[[], bool]:
+        """Condition: the command in use answers joint state ``seq`` (or a later one)."""
+        return lambda: self.core.command_source_seq >= seq
+
+    async def _run_realtime(self) -> None:
+        period = self.period_ns
+        slot = time.monotonic_ns()
+        while not self.svc.stop_event.is_set():
+            delay_ns = slot - time.monotonic_ns()
+            if delay_ns > 0:
+                await asyncio.sleep(delay_ns * 1e-9)
+            now = time.monotonic_ns()
+            behind = (now - slot) // period
+            if behind > 0:  # whole slots passed: skip them, do not burst
+                self.missed_ticks += behind
+                slot += behind * period
+            await self._tick(now)
+            slot += period
+
+    async def run(self) -> None:
+        """Start-up, the tick loop until SIGINT/SIGTERM, then stop both servos."""
+        self._loop = asyncio.get_running_loop()
+        self._wake = asyncio.Event()
+        self.svc.subscribe(topics.JOINT_COMMAND, lambda msg: self._post(self._on_command, msg))
+        self.svc.watch_alive(lambda name, alive: self._post(self._on_alive, name, alive))
+        if self.lockstep:
+            self.svc.subscribe(topics.SIM_TICK, lambda msg: self._post(self._on_sim_tick, msg))
+        self.transport = make_transport(self.servos, self.zenoh)
+        try:
+            self.controllers = make_controllers(self.servos, self.encoders, self.transport)
+            if not await self._startup():
+                return
+            self._publish(Event("ready", f"servos {self.ids} stopped without fault; "
+                                         f"{'lockstep' if self.lockstep else 'realtime'} at "
+                                         f"{1e9 / self.period_ns:.1f} Hz"), self._now_ns())
+            await (self._run_lockstep() if self.lockstep else self._run_realtime())
+        finally:
+            await self._cycle(STOP_ALL)
+            self._publish(Event("shutdown", "servos stopped"), self._now_ns())
+            self.transport.close()
+            self._loop = None
+
+
+def build_parser(parser: argparse.ArgumentParser) -> None:
+    add_common_args(parser)
+    parser.add_argument("--time-mode", choices=TIME_MODES, default="lockstep",
+                        help="lockstep with the simulator's SIM_TICK (default) or realtime at control.rate_hz")
+    parser.add_argument("--encoders", default="aux", metavar="SPEC",
+                        help="boom encoder source: aux (moteus aux encoders per config, default), none, "
+                             "or package.module:factory")
+    parser.add_argument("--controller", default="controller", metavar="NAME",
+                        help="service whose liveliness token must be present (default %(default)s)")
+    parser.add_argument("--startup-timeout", type=float, default=10.0, metavar="S",
+                        help="give up if the servos do not answer and clear faults within S seconds (default 10)")
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(SERVICE, args.log_level)
+    common = load_common(args)
+    encoders = make_encoder_source(args.encoders, common.robot.servos)
+    if not args.startup_timeout > 0:
+        raise ConfigError("--startup-timeout", "must be > 0", args.startup_timeout, source="cli")
+    with BridgeService(common.robot, common.zenoh, encoders, time_mode=args.time_mode, controller=args.controller,
+                       startup_timeout_s=args.startup_timeout) as bridge:
+        bridge.svc.install_signal_handlers()
+        asyncio.run(bridge.run())
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("hopper-motor-bridge", build_parser, run, argv, description=__doc__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
