@@ -1,9 +1,8 @@
 """Golden replays of the real robot (ROBOT_FACTS §6-§9): the core reproduces every logged phase and command.
 
 Data: ``../shared/data/thesis_runs`` beside the repo (skipped with a reason when absent).  The plans come
-from ``plans.json``; the contact points are chained from its t, v and launch angles with the planner
-model of the robot config (``plans.json`` rounds them to 1e-6 m, which would move the feedback torques by
-up to 6e-6 Nm).
+from ``plans.json`` (:func:`services.controller.replay.thesis_plan`: contact points chained at full
+precision); thesis feedback, 130 Hz, the robot config's gains, m = 1.12 kg, backflip as plans.json says.
 """
 
 from __future__ import annotations
@@ -11,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -34,25 +32,6 @@ pytestmark = pytest.mark.skipif(not (RUNS_DIR / "plans.json").is_file(),
                                 reason=f"thesis reference data absent: {RUNS_DIR} (clone shared/ beside the repo)")
 
 
-def plan_from_course(course: dict[str, Any], robot: RobotConfig) -> m.Plan:
-    """A Plan from a plans.json course, contacts chained from (t, v, launch angle) at full precision."""
-    pm = robot.planner
-    fx = pm.flight_r_m * math.cos(math.radians(pm.flight_theta_deg))
-    xs = [0.0]
-    for t, v, ang in zip(course["t"], course["v"], course["launch_angle_deg"]):
-        b = math.radians(ang)
-        xs.append(xs[-1] + pm.takeoff_r_m * math.cos(b) - fx + v * t * math.cos(b))
-    zs = course["contact_z"]
-    jumps = tuple(
-        m.PlanJump(t_s=course["t"][i], v_mps=course["v"][i], theta_deg=course["launch_angle_deg"][i],
-                   x_takeoff_m=xs[i], z_takeoff_m=zs[i], x_land_m=xs[i + 1], z_land_m=zs[i + 1], surface=0,
-                   surface_height_m=zs[i + 1], staging_theta_deg=course["staging_theta_deg"][i])
-        for i in range(course["n_jumps"]))
-    return m.Plan(stamp_ns=0, seq=0, plan_id=1, course_name="thesis", status="optimal", objective_s=sum(course["t"]),
-                  bound_s=0.0, gap=0.0, solve_time_s=0.0, start_x_m=0.0, start_z_m=0.0, first_jump=0, jumps=jumps,
-                  message="plans.json")
-
-
 def golden_setup(run_name: str, backflip: bool | None = None) -> tuple[ThesisRun, m.Plan, RobotConfig]:
     plans = load_plans(RUNS_DIR / "plans.json")
     course = plans["courses"][course_for_run(plans, run_name)]
@@ -60,7 +39,7 @@ def golden_setup(run_name: str, backflip: bool | None = None) -> tuple[ThesisRun
     flip = run_name in course["backflip_runs"] if backflip is None else backflip
     robot = dataclasses.replace(robot, control=dataclasses.replace(robot.control, feedback="thesis", backflip=flip,
                                                                    rate_hz=130.0))
-    return load_run(RUNS_DIR / run_name), plan_from_course(course, robot), robot
+    return load_run(RUNS_DIR / run_name), replay.thesis_plan(course, robot), robot
 
 
 def replay_csv(run: ThesisRun, plan: m.Plan, robot: RobotConfig) -> tuple[list[str], list[tuple[float, float]], int]:

@@ -1,7 +1,7 @@
 """``hopper-controller``: the controller service, a thin shell around :class:`ControllerCore`.
 
-Bus work only: FootState in (``control.trigger`` = ``estimate``: one tick per new estimate;
-``rate``: a fixed ``control.rate_hz`` timer on the latest estimate), Plan and StopRequest in,
+Bus work only: FootState in (``control.trigger`` = ``estimate``: one tick per new estimate, run in the
+subscriber's thread; ``rate``: a ``control.rate_hz`` timer on the latest estimate), Plan and StopRequest in,
 JointCommand (``source_seq`` = the estimate's seq), ControllerEvent and ReplanRequest out, and the
 ``CONTROLLER_STATE_QUERY`` queryable (one ``event="state"`` snapshot reply, then the last events as
 further replies: query with ``ConsolidationMode.NONE`` to get them all).
@@ -35,40 +35,38 @@ from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_arg
 RECENT_EVENTS = 32
 PLAN_RETRY_S = 1.0
 PLAN_QUERY_TIMEOUT_S = 0.5
+MIN_WAIT_NS = 1_000_000  # the stale watchdog never spins faster than 1 kHz
 
 
 class _Inbox:
-    """Latest FootState with its receive time and count, read atomically; ``poke`` wakes the loop."""
+    """The latest FootState and its receive time (monotonic ns); ``poke`` wakes the loop early."""
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
         self._msg: m.FootState | None = None
         self._rx_ns = 0
-        self.count = 0
         self._poked = False
 
     def put(self, msg: m.FootState) -> None:
         with self._cond:
             self._msg, self._rx_ns = msg, time.monotonic_ns()
-            self.count += 1
-            self._cond.notify_all()
 
     def poke(self) -> None:
         with self._cond:
             self._poked = True
             self._cond.notify_all()
 
-    def latest(self) -> tuple[m.FootState | None, int, int]:
-        """(message, receive time ns, count)."""
+    def latest(self) -> tuple[m.FootState | None, int]:
+        """(message, receive time ns)."""
         with self._cond:
-            return self._msg, self._rx_ns, self.count
+            return self._msg, self._rx_ns
 
-    def wait(self, after: int, timeout: float) -> tuple[m.FootState | None, int, int]:
-        """Wait for a message beyond count ``after`` (or a poke, or the timeout); then :meth:`latest`."""
+    def wait_poke(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for a poke; True if poked."""
         with self._cond:
-            self._cond.wait_for(lambda: self.count > after or self._poked, timeout)
+            poked = self._cond.wait_for(lambda: self._poked, timeout)
             self._poked = False
-            return self._msg, self._rx_ns, self.count
+            return poked
 
 
 def _finite_values(values: dict[str, float]) -> dict[str, float]:
@@ -83,6 +81,9 @@ class ControllerService:
         self.core = ControllerCore(robot)
         self.svc = Service("controller", settings, info=self._info)
         self._inbox = _Inbox()
+        self._on_arrival = robot.control.trigger == "estimate"
+        self._tick_lock = threading.Lock()
+        self._last_tick_ns = 0
         self._plans: collections.deque[m.Plan] = collections.deque()
         self._stop_requested = threading.Event()
         self._recent: collections.deque[m.ControllerEvent] = collections.deque(maxlen=RECENT_EVENTS)
@@ -97,7 +98,7 @@ class ControllerService:
             self._cmd_pub = svc.publisher(topics.JOINT_COMMAND)
             self._ev_pub = svc.publisher(topics.CONTROLLER_EVENTS)
             self._replan_pub = svc.publisher(topics.REPLAN_REQUEST)
-            svc.subscribe(topics.FOOT_STATE, self._inbox.put)
+            svc.subscribe(topics.FOOT_STATE, self._on_estimate)
             svc.subscribe(topics.PLAN, self._on_plan)
             svc.subscribe(topics.STOP, self._on_stop)
             svc.queryable(topics.CONTROLLER_STATE_QUERY, self._on_state_query)
@@ -113,6 +114,11 @@ class ControllerService:
         if self._fetcher is not None:
             self._fetcher.join(timeout=2.0)
         self.svc.close()
+
+    def _on_estimate(self, fs: m.FootState) -> None:
+        self._inbox.put(fs)
+        if self._on_arrival:  # trigger "estimate": tick right here, in the subscriber's thread
+            self.tick(fs, 0.0)
 
     def _on_plan(self, plan: m.Plan) -> None:
         self._plans.append(plan)
@@ -146,20 +152,23 @@ class ControllerService:
             self._run_at_rate()
 
     def _run_on_estimates(self) -> None:
-        stale_s = self.robot.control.input_staleness_s
-        seen = 0
+        """Estimates tick on arrival; this loop only re-ticks the last one when it went stale (or on stop)."""
+        stale_ns = round(self.robot.control.input_staleness_s * 1e9)
+        wait_ns = stale_ns
         while not self.svc.stop_event.is_set():
-            msg, rx_ns, count = self._inbox.wait(seen, stale_s)
-            if msg is None:
-                continue
-            seen = count
-            self.tick(msg, (time.monotonic_ns() - rx_ns) * 1e-9)
+            poked = self._inbox.wait_poke(wait_ns * 1e-9)
+            msg, rx_ns = self._inbox.latest()
+            now = time.monotonic_ns()
+            if msg is not None and (poked or now - self._last_tick_ns >= stale_ns):
+                self.tick(msg, (now - rx_ns) * 1e-9)
+                now = time.monotonic_ns()
+            wait_ns = max(MIN_WAIT_NS, self._last_tick_ns + stale_ns - now)
 
     def _run_at_rate(self) -> None:
         period = 1.0 / self.robot.control.rate_hz
         next_t = time.monotonic()
         while not self.svc.stop_event.is_set():
-            msg, rx_ns, _ = self._inbox.latest()
+            msg, rx_ns = self._inbox.latest()
             if msg is not None:
                 self.tick(msg, (time.monotonic_ns() - rx_ns) * 1e-9)
             next_t += period
@@ -170,6 +179,11 @@ class ControllerService:
 
     def tick(self, fs: m.FootState, age_s: float) -> Command:
         """One core step on estimate ``fs`` (``age_s`` since it arrived); publishes everything it yields."""
+        with self._tick_lock:
+            return self._tick(fs, age_s)
+
+    def _tick(self, fs: m.FootState, age_s: float) -> Command:
+        self._last_tick_ns = time.monotonic_ns()
         plan = self._plans.popleft() if self._plans else None
         inp = Inputs(time.monotonic(), fs.hip_pos_rad, fs.knee_pos_rad, fs.hip_vel_radps, fs.knee_vel_radps,
                      fs.hip_tau_nm, fs.knee_tau_nm, fs.yaw_pos_rad, foot_x_m=fs.foot_x_m, foot_z_m=fs.foot_z_m,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import struct
 import sys
 from dataclasses import dataclass, field
@@ -56,6 +57,30 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     add_robot_args(parser)
     parser.add_argument("--namespace", default=None, help="robot namespace of the log's keys")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def thesis_plan(course: dict[str, Any], robot: RobotConfig, plan_id: int = 1) -> m.Plan:
+    """A Plan from a plans.json course (``shared.thesis_runs.load_plans``), for replays and benchmarks.
+
+    The contact points are chained from the course's t, v and launch angles with the planner model of
+    ``robot`` (ROBOT_FACTS §10a) at full precision: plans.json rounds them to 1e-6 m, which would move
+    the thesis feedback's forces by up to 6e-6 Nm.
+    """
+    pm = robot.planner
+    foot_dx = pm.flight_r_m * math.cos(math.radians(pm.flight_theta_deg))
+    xs = [0.0]
+    for t, v, ang in zip(course["t"], course["v"], course["launch_angle_deg"]):
+        b = math.radians(ang)
+        xs.append(xs[-1] + pm.takeoff_r_m * math.cos(b) - foot_dx + v * t * math.cos(b))
+    zs = course["contact_z"]
+    jumps = tuple(
+        m.PlanJump(t_s=course["t"][i], v_mps=course["v"][i], theta_deg=course["launch_angle_deg"][i],
+                   x_takeoff_m=xs[i], z_takeoff_m=zs[i], x_land_m=xs[i + 1], z_land_m=zs[i + 1], surface=-1,
+                   surface_height_m=zs[i + 1], staging_theta_deg=course["staging_theta_deg"][i])
+        for i in range(course["n_jumps"]))
+    return m.Plan(stamp_ns=0, seq=0, plan_id=plan_id, course_name="thesis", status="recorded",
+                  objective_s=sum(course["t"]), bound_s=0.0, gap=0.0, solve_time_s=0.0, start_x_m=0.0, start_z_m=0.0,
+                  first_jump=0, jumps=jumps, message="plans.json, contacts chained from t, v, launch angle")
 
 
 def inputs_from(msg: m.JointState | m.FootState, plan: m.Plan | None) -> Inputs:
