@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from services.controller.core import HOLD_LABEL, ControllerCore, Inputs, State, leg_sample
 from shared import messages as m
 from shared.config import RobotConfig, load_robot
+from shared.errors import ConfigError
 from shared.kinematics import LegGeometry, leg_ik, leg_jacobian, leg_polar
 
 ROBOT = load_robot()
@@ -543,3 +544,28 @@ def test_leg_sample_matches_shared_kinematics(q1: float, q2: float, qd1: float, 
     assert s.theta_rad == pytest.approx(theta, abs=1e-12)
     assert (s.j00, s.j01, s.j10, s.j11) == pytest.approx(tuple(jac.ravel()), abs=1e-15)
     assert s.speed_mps == pytest.approx(math.hypot(*(jac @ (qd1, qd2))), rel=1e-12, abs=1e-12)
+
+
+# ------------------------------------------------------------------------------------- config
+def _states_with(name: str, **fields: Any) -> RobotConfig:
+    states = dataclasses.replace(ROBOT.states, **{name: dataclasses.replace(getattr(ROBOT.states, name), **fields)})
+    return dataclasses.replace(ROBOT, states=states)
+
+
+@pytest.mark.parametrize(("robot", "field"), [
+    (_states_with("staging", r_m=None), "states.staging.r_m"),
+    (_states_with("reposition", r_m=0.30), "states.reposition.r_m"),
+    (_states_with("flight", theta_deg=None), "states.flight.theta_deg"),
+    (robot_with(triggers={"takeoff_r_m": 0.14}), "triggers.takeoff_r_m"),
+])
+def test_unusable_targets_are_config_errors(robot: RobotConfig, field: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        ControllerCore(robot)
+    assert err.value.field == field
+
+
+def test_a_configured_state_angle_replaces_the_staging_angle_as_target() -> None:
+    core = core_in(State.TOUCHDOWN, _states_with("touchdown", theta_deg=95.0))
+    assert core._target == leg_ik(0.15, math.radians(95.0), LEG)
+    core.step(LANDED)  # REPOSITION has no angle configured: the plan's staging angle
+    assert core._target == leg_ik(0.14, math.radians(TH_S), LEG)

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 from shared.config import RobotConfig, StateGains
+from shared.errors import ConfigError
 from shared.kinematics import LegGeometry, leg_ik
 from shared.messages import JointTarget, Plan
 
@@ -161,6 +162,24 @@ class _Jump:
     contact_threshold_nm: float
 
 
+def _checked_targets(robot: RobotConfig, leg: LegGeometry) -> tuple[dict[State, float], float]:
+    """Target radius of every PD state (m) and the flight angle (deg); ConfigError when unusable."""
+    lo, hi = abs(leg.l1_m - leg.l2_m), leg.l1_m + leg.l2_m
+    radius = {}
+    for st in (State.STAGING, State.FLIGHT, State.TOUCHDOWN, State.REPOSITION):
+        r = getattr(robot.states, st.name.lower()).r_m
+        if r is None or not lo < r < hi:
+            raise ConfigError(f"states.{st.name.lower()}.r_m", f"needs a target radius in ({lo:g}, {hi:g}) m", r)
+        radius[st] = r
+    theta_f = robot.states.flight.theta_deg
+    if theta_f is None:
+        raise ConfigError("states.flight.theta_deg", "needs the flight target angle")
+    if robot.triggers.takeoff_r_m <= robot.triggers.launch_r_max_m:
+        raise ConfigError("triggers.takeoff_r_m", "must exceed launch_r_max_m (the exertion stroke)",
+                          robot.triggers.takeoff_r_m)
+    return radius, theta_f
+
+
 def _finite(*values: float) -> bool:
     return all(v - v == 0.0 for v in values)  # False for NaN and +-inf
 
@@ -187,6 +206,7 @@ class ControllerCore:
             State.STAGING: st.staging, State.EXERTION: st.exertion, State.FLIGHT: st.flight,
             State.TOUCHDOWN: st.touchdown, State.REPOSITION: st.reposition,
         }
+        self._radius, self._flight_theta_deg = _checked_targets(robot, self._leg)
         self._limit = robot.servos.torque_limit_nm
         self.state = State.STAGING
         self.k = 0
@@ -265,7 +285,7 @@ class ControllerCore:
 
     def _build_jumps(self, plan: Plan, keep: list[_Jump]) -> list[_Jump]:
         c = self.robot.contact
-        theta_f = math.radians(self.robot.states.flight.theta_deg or 0.0)
+        theta_f = math.radians(self._flight_theta_deg)
         jumps = keep[: plan.first_jump]
         for pj in plan.jumps:
             dz = pj.z_land_m - pj.z_takeoff_m
@@ -299,7 +319,7 @@ class ControllerCore:
         self.plan_id = plan.plan_id
         self._pending = None
         if self.state is not State.EXERTION and self.state is not State.FLIGHT:
-            self._set_target(self._gains[self.state].r_m, self._theta_s_deg(self.k))
+            self._set_target(self.state)
         self._event("plan_adopted", here, {**values, "n_jumps": float(len(self._jumps)), "t_s": t_s})
 
     def _replan_ask(self, inp: Inputs) -> ReplanAsk | None:
@@ -343,8 +363,11 @@ class ControllerCore:
         return self._finish(HOLD_LABEL, target, (0.0, 0.0), inp, kp=g.kp, kd=g.kd)
 
     # ------------------------------------------------------------------------------ state machine
-    def _set_target(self, r_m: float | None, theta_deg: float) -> None:
-        self._target = leg_ik(r_m or 0.0, math.radians(theta_deg), self._leg)
+    def _set_target(self, state: State) -> None:
+        """Joint target of ``state`` (not FLIGHT): its radius, at its configured angle or theta_s[k]."""
+        theta = self._gains[state].theta_deg
+        self._target = leg_ik(self._radius[state], math.radians(self._theta_s_deg(self.k) if theta is None else theta),
+                              self._leg)
 
     def _go(self, to: State, leg: LegSample, inp: Inputs, **extra: float) -> State:
         self._event("transition", to.value, {"r_m": leg.r_m, "theta_deg": math.degrees(leg.theta_rad),
@@ -365,23 +388,22 @@ class ControllerCore:
                 return self._enter_exertion(leg, inp)
         elif st is State.EXERTION:
             if r >= tr.takeoff_r_m:
-                self._target = leg_ik(self.robot.states.flight.r_m or 0.0, self._jumps[self.k].theta_f_rad,
-                                      self._leg)
+                self._target = leg_ik(self._radius[State.FLIGHT], self._jumps[self.k].theta_f_rad, self._leg)
                 self._go(State.FLIGHT, leg, inp)
                 self.k += 1
                 return State.FLIGHT
         elif st is State.FLIGHT:
             thr = self._jumps[self.k - 1].contact_threshold_nm
             if (abs(inp.hip_tau_nm) > thr or abs(inp.knee_tau_nm) > thr) and r <= tr.touchdown_r_max_m:
-                self._set_target(self.robot.states.touchdown.r_m, self._theta_s_deg(self.k))
+                self._set_target(State.TOUCHDOWN)
                 return self._go(State.TOUCHDOWN, leg, inp, threshold_nm=thr)
         elif st is State.TOUCHDOWN:
             if r <= tr.landed_r_max_m and leg.speed_mps < tr.landed_speed_max_mps:
-                self._set_target(self.robot.states.reposition.r_m, self._theta_s_deg(self.k))
+                self._set_target(State.REPOSITION)
                 return self._go(State.REPOSITION, leg, inp)
         elif (leg.speed_mps < tr.align_speed_max_mps
               and abs(math.degrees(leg.theta_rad) - self._theta_s_deg(self.k)) <= tr.align_theta_tol_deg):
-            self._set_target(self.robot.states.staging.r_m, self._theta_s_deg(self.k))
+            self._set_target(State.STAGING)
             self._thesis_feedback(leg, inp)
             return self._go(State.STAGING, leg, inp)
         return None
@@ -395,7 +417,7 @@ class ControllerCore:
         j = self._jumps[k]
         r = leg.r_m
         x_now = self.robot.geometry.parkour_length_per_turn_m * inp.yaw_pos_rad / TWO_PI - r * math.cos(leg.theta_rad)
-        rf = self.robot.states.flight.r_m or 0.0
+        rf = self._radius[State.FLIGHT]
         dx = abs((j.x_land_m - x_now) - (-r * math.cos(j.theta_s_rad) + rf * math.cos(j.theta_f_rad)))
         dz = j.dz_m - (-r * math.sin(j.theta_s_rad) + rf * math.sin(j.theta_f_rad))
         self._feedback = (k, dx, dz)
