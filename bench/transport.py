@@ -35,6 +35,7 @@ from shared.zenoh_config import ZenohSettings, open_session
 
 BIN = Path(sys.executable).parent
 UDP_SIZE = 64
+RAW_PING_KEY, RAW_PONG_KEY = "bench/raw/ping", "bench/raw/pong"  # outside hopper/**: not recorded
 
 
 def free_port() -> int:
@@ -73,6 +74,15 @@ def bus_pong(endpoint: str) -> None:
         svc.subscribe(t.JOINT_STATE, lambda s: pub.put(
             m.JointCommand(time.monotonic_ns(), pub.next_seq(), zero, zero, "staging", 0, s.seq)))
         svc.wait(120.0)
+
+
+def raw_pong(endpoint: str) -> None:
+    """Plain zenoh (no hopper codec, no Service): echo every payload from ping/raw to pong/raw for 120 s."""
+    with open_session(ZenohSettings(connect=(endpoint,))) as s:
+        pub = s.declare_publisher(RAW_PONG_KEY, congestion_control=zenoh.CongestionControl.BLOCK,
+                                  priority=zenoh.Priority.REAL_TIME, express=True)
+        s.declare_subscriber(RAW_PING_KEY, lambda smp: pub.put(smp.payload))
+        time.sleep(120.0)  # the parent terminates this child when done
 
 
 # ------------------------------------------------------------------------------------------ measurements
@@ -171,6 +181,37 @@ def bench_bus_rtt(endpoint: str, count: int, warmup: int) -> tuple[list[int], in
     return rtts, size
 
 
+def bench_raw_rtt(endpoint: str, count: int, warmup: int, size: int) -> list[int]:
+    """Round trips of ``size``-byte payloads through the same router with plain zenoh (FIFO handler recv)."""
+    pong = _child("--role", "raw-pong", "--endpoint", endpoint)
+    rtts: list[int] = []
+    try:
+        with open_session(ZenohSettings(connect=(endpoint,))) as s:
+            sub = s.declare_subscriber(RAW_PONG_KEY, zenoh.handlers.FifoChannel(16))
+            pub = s.declare_publisher(RAW_PING_KEY, congestion_control=zenoh.CongestionControl.BLOCK,
+                                      priority=zenoh.Priority.REAL_TIME, express=True)
+            deadline = time.monotonic() + 30.0
+            payload = b"x" * size
+            while True:  # handshake until the echo path is routed
+                pub.put(payload)
+                if sub.try_recv() is not None:
+                    break
+                if time.monotonic() > deadline:
+                    raise HopperError("raw pong never answered")
+                time.sleep(0.05)
+            while sub.try_recv() is not None:
+                pass
+            for i in range(count + warmup):
+                t0 = time.perf_counter_ns()
+                pub.put(payload)
+                sub.recv()
+                if i >= warmup:
+                    rtts.append(time.perf_counter_ns() - t0)
+    finally:
+        _stop(pong)
+    return rtts
+
+
 def _recorded(session: Any) -> float:
     for st in query_status(session, timeout=1.0):
         if st.service == "recorder":
@@ -215,7 +256,8 @@ def bench_recorder(endpoint: str, count: int, express: bool, out: Path) -> dict[
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--role", choices=["main", "udp-echo", "bus-pong"], default="main", help=argparse.SUPPRESS)
+    p.add_argument("--role", choices=["main", "udp-echo", "bus-pong", "raw-pong"], default="main",
+                   help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--endpoint", default="", help=argparse.SUPPRESS)
     p.add_argument("--count", type=int, default=5000, help="round trips per transport (default %(default)s)")
@@ -228,6 +270,9 @@ def main() -> int:
     if args.role == "bus-pong":
         bus_pong(args.endpoint)
         return 0
+    if args.role == "raw-pong":
+        raw_pong(args.endpoint)
+        return 0
 
     print(f"bench/transport.py: {args.count} round trips after {args.warmup} warm-up; 127.0.0.1 only")
     udp = bench_udp(args.count, args.warmup)
@@ -235,10 +280,13 @@ def main() -> int:
     router = _start_router(endpoint)
     try:
         bus, size = bench_bus_rtt(endpoint, args.count, args.warmup)
-        print(f"{'transport':<58} {'p50 µs':>8} {'p99 µs':>8}")
-        print(f"{f'raw UDP ping-pong, {UDP_SIZE} B':<58} {percentiles(udp)[0]:8.1f} {percentiles(udp)[1]:8.1f}")
-        label = f"hopper Service -> router -> Service and back, {size} B msgpack"
-        print(f"{label:<58} {percentiles(bus)[0]:8.1f} {percentiles(bus)[1]:8.1f}")
+        raw = bench_raw_rtt(endpoint, args.count, args.warmup, size)
+        rows = [(f"raw UDP ping-pong, {UDP_SIZE} B", udp),
+                (f"plain zenoh client -> router -> client and back, {size} B", raw),
+                (f"hopper Service -> router -> Service and back, {size} B msgpack", bus)]
+        print(f"{'transport':<62} {'p50 µs':>8} {'p99 µs':>8}")
+        for label, rtt in rows:
+            print(f"{label:<62} {percentiles(rtt)[0]:8.1f} {percentiles(rtt)[1]:8.1f}")
         with tempfile.TemporaryDirectory() as tmp:
             for express in (True, False):
                 r = bench_recorder(endpoint, args.recorder_count, express, Path(tmp) / f"rec{express}.mcap")
