@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import logging
 import math
 import sys
@@ -56,7 +57,20 @@ from shared.zenoh_config import ZenohSettings
 SERVICE = "motor_bridge"
 TIME_MODES = ("lockstep", "realtime")
 STOP_ALL = dict.fromkeys(SERVO_NAMES, STOP)
+CYCLE_WINDOW = 4096  # cycle durations kept for the status percentiles
+FINE_SLEEP_NS = 1_500_000  # asyncio timers fire up to ~1 ms late; the last 1.5 ms of a wait is a blocking sleep
 log = logging.getLogger(f"hopper.{SERVICE}")
+
+
+async def _sleep_until(t_ns: int) -> None:
+    """Sleep until monotonic ``t_ns``: asyncio's ~1 ms timer for the bulk, a blocking sleep for the rest."""
+    delay = t_ns - time.monotonic_ns()
+    if delay > FINE_SLEEP_NS:
+        await asyncio.sleep((delay - FINE_SLEEP_NS) * 1e-9)
+    delay = t_ns - time.monotonic_ns()
+    if delay > 0:
+        time.sleep(delay * 1e-9)
+    await asyncio.sleep(0)  # run the bus callbacks that queued up meanwhile
 
 
 def make_transport(servos: Servos, zenoh: ZenohSettings) -> moteus.Transport:
@@ -108,6 +122,7 @@ class BridgeService:
         self.missed_ticks = 0
         self.wait_timeouts = 0
         self.cycles = 0
+        self._cycle_ns: collections.deque[int] = collections.deque(maxlen=CYCLE_WINDOW)
         self._sim_tick = -1
         self._sim_time_ns = 0
         self._modes = dict.fromkeys(SERVO_NAMES, -1)
@@ -126,7 +141,11 @@ class BridgeService:
     def _info(self) -> dict[str, float]:
         out = self.core.info()
         out.update(missed_ticks=float(self.missed_ticks), wait_timeouts=float(self.wait_timeouts),
-                   cycles=float(self.cycles), lockstep=float(self.lockstep))
+                   cycles=float(self.cycles), lockstep=float(self.lockstep), rate_hz=1e9 / self.period_ns)
+        window = sorted(self._cycle_ns)
+        if window:
+            for name, q in (("p50", 0.5), ("p99", 0.99), ("max", 1.0)):
+                out[f"cycle_{name}_us"] = window[min(len(window) - 1, int(q * len(window)))] * 1e-3
         return out
 
     # ------------------------------------------------------------------------------ bus -> loop
@@ -182,6 +201,7 @@ class BridgeService:
 
     async def _cycle(self, commands: dict[str, ServoCommand]) -> dict[str, ServoReply] | None:
         """One transport cycle for both servos; None if either did not answer within the call timeout."""
+        t0 = time.perf_counter_ns()
         frames = [self._frame(self.controllers[name], commands[name]) for name in SERVO_NAMES]
         try:
             results = await asyncio.wait_for(self.transport.cycle(frames), self.servos.call_timeout_s)
@@ -191,6 +211,7 @@ class BridgeService:
             log.warning("CAN cycle failed: %s", exc)
             return None
         self.cycles += 1
+        self._cycle_ns.append(time.perf_counter_ns() - t0)
         by_id = {r.id: r.values for r in results}
         if any(self.ids[name] not in by_id for name in SERVO_NAMES):
             return None
@@ -257,9 +278,7 @@ class BridgeService:
         period = self.period_ns
         slot = time.monotonic_ns()
         while not self.svc.stop_event.is_set():
-            delay_ns = slot - time.monotonic_ns()
-            if delay_ns > 0:
-                await asyncio.sleep(delay_ns * 1e-9)
+            await _sleep_until(slot)
             now = time.monotonic_ns()
             behind = (now - slot) // period
             if behind > 0:  # whole slots passed: skip them, do not burst
