@@ -19,18 +19,19 @@ import math
 import sys
 import threading
 import time
-from typing import Any
 
 import zenoh
 
 from services.controller.core import HOLD_LABEL, Command, ControllerCore, Event, Inputs
-from services.controller.settings import add_robot_args, robot_from_args
+from services.controller.settings import add_mode_args, apply_modes
 from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig
-from shared.errors import DecodeError, HopperError
+from shared.errors import DecodeError
 from shared.runtime import Service, setup_logging
-from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_args
+from shared.service_cli import add_common_args, load_common, run_main
+from shared.typed_config import override
+from shared.zenoh_config import ZenohSettings
 
 RECENT_EVENTS = 32
 PLAN_RETRY_S = 1.0
@@ -234,22 +235,26 @@ class ControllerService:
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
-    add_robot_args(parser)
+    add_common_args(parser)
+    add_mode_args(parser)
     parser.add_argument("--trigger", choices=["estimate", "rate"], default=None,
                         help="tick on every new estimate or at control.rate_hz (default: control.trigger)")
     parser.add_argument("--rate-hz", type=float, default=None, help="control rate (default: control.rate_hz)")
-    parser.add_argument("--log-level", default="INFO")
-    add_zenoh_args(parser)
+
+
+def robot_from_args(args: argparse.Namespace) -> tuple[RobotConfig, ZenohSettings]:
+    """Robot config (TOML, ``--set``, then the controller flags) and zenoh settings."""
+    common = load_common(args)
+    robot = apply_modes(common.robot, args)
+    if args.trigger is not None:
+        robot = override(robot, "control.trigger", f'"{args.trigger}"')
+    if args.rate_hz is not None:
+        robot = override(robot, "control.rate_hz", repr(args.rate_hz))
+    return robot, common.zenoh
 
 
 def run(args: argparse.Namespace) -> int:
-    extra: dict[str, Any] = {}
-    if args.trigger is not None:
-        extra["control.trigger"] = f'"{args.trigger}"'
-    if args.rate_hz is not None:
-        extra["control.rate_hz"] = repr(args.rate_hz)
-    robot = robot_from_args(args, **extra)
-    settings = settings_from_args(args)
+    robot, settings = robot_from_args(args)
     setup_logging("controller", args.log_level)
     with ControllerService(robot, settings) as service:
         service.svc.install_signal_handlers()
@@ -261,16 +266,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hopper-controller", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    build_parser(parser)
-    try:
-        return run(parser.parse_args(argv))
-    except HopperError as exc:
-        print(f"hopper-controller: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+    return run_main("hopper-controller", build_parser, run, argv, description=__doc__)
 
 
 if __name__ == "__main__":

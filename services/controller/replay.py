@@ -22,12 +22,13 @@ from pathlib import Path
 from typing import Any
 
 from services.controller.core import Command, ControllerCore, Inputs
-from services.controller.settings import add_robot_args, robot_from_args
+from services.controller.settings import add_mode_args, apply_modes
 from shared import messages as m
 from shared import topics
-from shared.config import RobotConfig
+from shared.config import RobotConfig, load_robot, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log
+from shared.service_cli import apply_overrides, run_main
 
 MAX_LISTED_MISMATCHES = 100
 
@@ -54,7 +55,10 @@ class ReplayReport:
 def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", type=Path, metavar="RUN.mcap", help="log with JointState (or FootState), Plan, "
                         "JointCommand messages, e.g. from 'hopper import-csv'")
-    add_robot_args(parser)
+    parser.add_argument("--robot", default="thesis_leg_v2", help="robot config name or TOML path (default %(default)s)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                        help="override a robot config field, e.g. control.feedback=off (repeatable)")
+    add_mode_args(parser)
     parser.add_argument("--namespace", default=None, help="robot namespace of the log's keys")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -175,7 +179,7 @@ def _compare(report: ReplayReport, cmd: Command, st: Any, recorded: m.JointComma
 
 
 def run(args: argparse.Namespace) -> int:
-    robot = robot_from_args(args)
+    robot = apply_modes(apply_overrides(load_robot(resolve_robot_path(args.robot)), args.overrides), args)
     report = replay(load(args.log, args.namespace), robot)
     if args.json:
         print(json.dumps(report.to_json()))
@@ -190,13 +194,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hopper replay-controller", description=__doc__)
-    build_parser(parser)
-    try:
-        return run(parser.parse_args(argv))
-    except HopperError as exc:
-        print(f"hopper replay-controller: error: {exc}", file=sys.stderr)
-        return 2
+    return run_main("hopper replay-controller", build_parser, run, argv, description=__doc__)
 
 
 if __name__ == "__main__":
