@@ -569,3 +569,12 @@ def test_a_configured_state_angle_replaces_the_staging_angle_as_target() -> None
     assert core._target == leg_ik(0.15, math.radians(95.0), LEG)
     core.step(LANDED)  # REPOSITION has no angle configured: the plan's staging angle
     assert core._target == leg_ik(0.14, math.radians(TH_S), LEG)
+
+
+def test_a_non_finite_command_is_never_sent() -> None:
+    core = ControllerCore(robot_with(masses={"exertion_mass_kg": 1e308}), make_plan())
+    cmd, events = core.step(LAUNCH)  # F = m v^2 / (2 d) overflows
+    assert core.state is State.EXERTION and core.hold_reason == "numeric"
+    assert cmd.state == HOLD_LABEL and "hold" in [e.event for e in events]
+    fields = [getattr(t, f.name) for t in (cmd.hip, cmd.knee) for f in dataclasses.fields(t)]
+    assert all(math.isfinite(v) for v in fields)

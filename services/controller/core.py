@@ -236,7 +236,7 @@ class ControllerCore:
 
     @property
     def hold_reason(self) -> str:
-        """Why the core holds its safe posture ('' when running): stop, invalid, stale or no_plan."""
+        """Why the core holds its safe posture ('' when running): stop, invalid, stale, no_plan or numeric."""
         return self._hold_reason
 
     def snapshot(self) -> dict[str, float]:
@@ -269,6 +269,8 @@ class ControllerCore:
         leg = leg_sample(q1, q2, inp.hip_vel_radps, inp.knee_vel_radps, l1=self._l1, l2=self._l2)
         entered = self._transition(inp, leg)
         cmd = self._command(inp, leg)
+        if not _finite(cmd.tau_hip_nm, cmd.tau_knee_nm):  # a degenerate pose: never send a non-finite command
+            return self._hold("numeric", inp), events
         if entered is State.STAGING and self.robot.control.feedback == "replan":
             ask = self._replan_ask(inp)
             if ask is not None:
