@@ -23,7 +23,7 @@ from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig, load_robot
 from shared.kinematics import LegGeometry, leg_ik
-from shared.runtime import Service
+from shared.runtime import Service, query_status
 from shared.zenoh_config import ZenohSettings
 
 ROBOT = load_robot()
@@ -206,6 +206,9 @@ def test_state_queryable_answers_state_jump_and_last_events(router: ZenohSetting
         names = [(r.event, r.to_state) for r in replies if r.event != "state"]
         assert ("plan_adopted", "STAGING") in names
         assert names[-2:] == [("transition", "EXERTION"), ("transition", "FLIGHT")]
+        (status,) = [st for st in query_status(t.svc.session) if st.service == "controller"]
+        assert status.info["jump"] == 1.0 and status.info["clip_count"] == 0.0
+        assert status.info["commands"] >= status.received["foot_state"] >= 3  # + stale re-ticks, if any
 
 
 def test_replan_request_and_answer_over_the_bus(router: ZenohSettings, wait_until: Callable[..., Any]) -> None:

@@ -89,7 +89,7 @@ class ControllerService:
         self._stop_requested = threading.Event()
         self._recent: collections.deque[m.ControllerEvent] = collections.deque(maxlen=RECENT_EVENTS)
         self._commands = 0
-        self._snapshot = self._state_reply()
+        self._last_label = HOLD_LABEL
         self._fetcher: threading.Thread | None = None
 
     # lifecycle -------------------------------------------------------------------------------
@@ -201,7 +201,7 @@ class ControllerService:
             self._replan_pub.put(m.ReplanRequest(stamp_ns=now, seq=self._replan_pub.next_seq(),
                                                  request_id=r.request_id, x_m=r.x_m, z_m=r.z_m,
                                                  next_jump=r.next_jump))
-        self._snapshot = self._state_reply(cmd)
+        self._last_label = cmd.state
         return cmd
 
     def _publish_event(self, ev: Event, now_ns: int) -> None:
@@ -215,23 +215,23 @@ class ControllerService:
                               {k: round(v, 4) for k, v in msg.values.items()})
 
     # queries ---------------------------------------------------------------------------------
-    def _state_reply(self, cmd: Command | None = None) -> m.ControllerEvent:
-        core = self.core
-        label = cmd.state if cmd is not None else (HOLD_LABEL if core.plan_id < 0 else core.state.value)
-        values = core.snapshot()
-        values["commands"] = float(self._commands)
-        return m.ControllerEvent(stamp_ns=time.monotonic_ns(), seq=0, event="state", from_state=core.state.value,
-                                 to_state=label, jump=core.k, values=values)
+    def state_reply(self) -> m.ControllerEvent:
+        """The snapshot: ``from_state`` = the machine's state, ``to_state`` = the last command's label."""
+        with self._tick_lock:
+            core = self.core
+            values = {**core.snapshot(), "commands": float(self._commands)}
+            return m.ControllerEvent(stamp_ns=time.monotonic_ns(), seq=0, event="state",
+                                     from_state=core.state.value, to_state=self._last_label, jump=core.k,
+                                     values=values)
 
     def _on_state_query(self, query: zenoh.Query) -> m.Message:
-        """Snapshot (event "state": from_state = machine state, to_state = what the command says) + events."""
-        snap = self._snapshot
+        """The recent events (one reply each), then the snapshot."""
         for ev in list(self._recent):
             query.reply(query.key_expr, m.encode(ev), encoding="application/msgpack")
-        return snap
+        return self.state_reply()
 
     def _info(self) -> dict[str, float]:
-        return dict(self._snapshot.values)
+        return self.state_reply().values
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
