@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 
@@ -67,36 +68,48 @@ def service_argv(name: str, args: argparse.Namespace, extra: dict[str, list[str]
     return argv + extra.get(name, [])
 
 
-def _check_children(group: ProcessGroup) -> None:
+def _raise_if_dead(group: ProcessGroup) -> None:
     dead = group.dead()
     if dead:
         p = dead[0]
         raise HopperError(f"{p.name} exited with code {p.popen.returncode} ({' '.join(p.argv)})")
 
 
-def _connect(args: argparse.Namespace, group: ProcessGroup, deadline: float) -> zenoh.Session:
-    """An observer session to the router, retried until the router accepts it or the deadline passes."""
-    settings = ZenohSettings(mode="client", connect=(args.connect,), namespace=args.namespace)
-    while True:
-        try:
-            return open_session(settings)
-        except HopperError:
-            _check_children(group)
-            if time.monotonic() >= deadline:
-                raise HopperError(f"no router reachable at {args.connect} within {args.timeout} s") from None
-            time.sleep(POLL_S)
+@dataclass
+class _Startup:
+    """Bounded start-up waits that watch the children and honour a stop request."""
 
+    args: argparse.Namespace
+    group: ProcessGroup
+    stop: threading.Event
+    deadline: float
 
-def _wait_up(session: zenoh.Session, names: set[str], args: argparse.Namespace, group: ProcessGroup,
-             deadline: float) -> None:
-    missing = set(names)
-    while missing:
-        _check_children(group)
-        missing = names - alive_services(session, args.namespace, timeout=0.5)
-        if missing and time.monotonic() >= deadline:
-            raise HopperError(f"not alive after {args.timeout} s: {', '.join(sorted(missing))}")
-        if missing:
+    def _go_on(self, what: str) -> bool:
+        """False if asked to stop; raises if a child exited on its own or the deadline passed."""
+        _raise_if_dead(self.group)
+        if time.monotonic() >= self.deadline:
+            raise HopperError(f"{what} after {self.args.timeout} s")
+        return not self.stop.is_set()
+
+    def connect(self) -> zenoh.Session | None:
+        """An observer session to the router, retried until it accepts (None: asked to stop)."""
+        settings = ZenohSettings(mode="client", connect=(self.args.connect,), namespace=self.args.namespace)
+        while self._go_on(f"no router reachable at {self.args.connect}"):
+            try:
+                return open_session(settings)
+            except HopperError:
+                time.sleep(POLL_S)
+        return None
+
+    def wait_alive(self, session: zenoh.Session, names: set[str]) -> bool:
+        """Wait for every liveliness token; False if asked to stop first."""
+        missing = set(names)
+        while self._go_on(f"not alive: {', '.join(sorted(missing))}"):
+            missing = names - alive_services(session, self.args.namespace, timeout=0.5)
+            if not missing:
+                return True
             time.sleep(POLL_S)
+        return False
 
 
 def _install_stop(stop: threading.Event) -> None:
@@ -105,6 +118,16 @@ def _install_stop(stop: threading.Event) -> None:
 
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
+
+
+def _run_until_stopped(services: list[str], args: argparse.Namespace, group: ProcessGroup,
+                       stop: threading.Event) -> None:
+    print(f"hopper up: {' '.join(services)} alive (router {args.connect}); Ctrl-C stops them", flush=True)
+    end = None if args.duration is None else time.monotonic() + args.duration
+    while not stop.wait(POLL_S):
+        _raise_if_dead(group)
+        if end is not None and time.monotonic() >= end:
+            return
 
 
 def run(args: argparse.Namespace) -> int:
@@ -118,21 +141,18 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--log-dir", "parent folder does not exist", args.log_dir, source="cli")
     stop = threading.Event()
     _install_stop(stop)
-    deadline = time.monotonic() + args.timeout
     with ProcessGroup(log_dir=Path(args.log_dir) if args.log_dir else None) as group:
+        startup = _Startup(args, group, stop, time.monotonic() + args.timeout)
         if "router" in services:
             group.start("router", service_argv("router", args, extra))
-        with _connect(args, group, deadline) as session:
-            for name in services:
-                if name != "router":
-                    group.start(name, service_argv(name, args, extra))
-            _wait_up(session, set(services), args, group, deadline)
-            print(f"hopper up: {' '.join(services)} alive (router {args.connect}); Ctrl-C stops them", flush=True)
-            end = None if args.duration is None else time.monotonic() + args.duration
-            while not stop.wait(POLL_S):
-                _check_children(group)
-                if end is not None and time.monotonic() >= end:
-                    break
+        session = startup.connect()
+        if session is not None:
+            with session:
+                for name in services:
+                    if name != "router":
+                        group.start(name, service_argv(name, args, extra))
+                if startup.wait_alive(session, set(services)):
+                    _run_until_stopped(services, args, group, stop)
         codes = group.stop_all()
     bad = {name: rc for name, rc in codes.items() if rc not in (0, -signal.SIGTERM)}
     if bad:
