@@ -224,10 +224,11 @@ def test_trigger_table(case: Case) -> None:
         assert core.k == k_before
     else:
         (ev,) = transitions
-        assert (ev.from_state, ev.to_state, ev.jump) == (case.state.value, case.expect.value, k_before)
+        flight = case.expect is State.FLIGHT  # k goes up on entry to FLIGHT; events carry k after the entry
+        assert (ev.from_state, ev.to_state, ev.jump) == (case.state.value, case.expect.value, k_before + flight)
         assert ev.values["r_m"] == pytest.approx(seen(inp).r_m, abs=0.0)
         assert ev.values["speed_mps"] == seen(inp).speed_mps
-        assert core.k == k_before + (case.expect is State.FLIGHT)
+        assert core.k == k_before + flight
 
 
 SAFETY = [

@@ -17,6 +17,12 @@ the robot config (``states.*``, ``triggers.*``, ``contact.*``, ``control.*``, ``
   put its exact 0.2 m climbs a hair below 0.2 m, which the recorded phases confirm).
 - Exertion: force ``F = m v^2 / (2 d)`` frozen on entry along the leg, ``tau = J(q)^T F`` every tick.
 
+Events (``Event.event``): ``transition`` (values: r, theta, foot speed, measured torques; on entry to
+EXERTION also v_des, v_real, force, stroke), ``hold``/``resume`` (safe posture on and off, values name the
+reason), ``stop``, ``torque_clip`` (first tick of each clipping episode), ``plan_adopted``,
+``plan_ignored``, ``plan_rejected``, ``replan_request``, ``replan_timeout``.  An event's ``jump`` is k
+after it (the FLIGHT entry already counts the jump it starts), like the command's.
+
 Torques are in Nm, angles in rad unless a name says ``_deg``, lengths in m, speeds in m/s, times in s.
 """
 
@@ -391,9 +397,8 @@ class ControllerCore:
         elif st is State.EXERTION:
             if r >= tr.takeoff_r_m:
                 self._target = leg_ik(self._radius[State.FLIGHT], self._jumps[self.k].theta_f_rad, self._leg)
-                self._go(State.FLIGHT, leg, inp)
                 self.k += 1
-                return State.FLIGHT
+                return self._go(State.FLIGHT, leg, inp)
         elif st is State.FLIGHT:
             thr = self._jumps[self.k - 1].contact_threshold_nm
             if (abs(inp.hip_tau_nm) > thr or abs(inp.knee_tau_nm) > thr) and r <= tr.touchdown_r_max_m:
