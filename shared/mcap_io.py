@@ -8,6 +8,7 @@ most one flush interval; :func:`repair` turns such a truncated file into a valid
 
 from __future__ import annotations
 
+import struct
 import threading
 import time
 import warnings
@@ -141,7 +142,7 @@ def read_log(path: str | Path, keys: Iterable[str] | None = None, decode: bool =
         for channel, message in _iter_raw(p, keys):
             yield LogRecord(channel.topic, message.log_time, message.publish_time, message.sequence,
                             message.data, _decode(message.data) if decode else None)
-    except (McapError, OSError, ValueError, EOFError) as exc:
+    except (McapError, OSError, ValueError, EOFError, struct.error) as exc:
         raise HopperError(f"{p}: cannot read log ({type(exc).__name__}: {exc}); try 'hopper log repair'") from None
 
 
@@ -170,7 +171,7 @@ def repair(src: str | Path, dst: str | Path) -> int:
                                                          schemas.get(ch.schema_id, 0), dict(ch.metadata))
                 w.add_message(channels[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
                 count += 1
-        except (McapError, EOFError, ValueError):
+        except (McapError, EOFError, ValueError, struct.error):
             pass  # the truncated tail: everything complete before it was copied
         w.finish()
     return count
