@@ -7,21 +7,24 @@ Two modes:
   a publisher with its topic's QoS from the registry; payloads are sent byte for byte, undecodable ones
   are skipped.  ``--namespace`` moves the keys into another robot namespace.
 - **Service replay** (``--service NAME --record OUT.mcap``): send one live service only its inputs from the
-  log and record what it publishes.  estimator: JointState -> FootState; controller: FootState, Plan,
+  log and record what it publishes.  estimator: JointState, Plan -> FootState; controller: FootState, Plan,
   StopRequest -> JointCommand, ControllerEvent, ReplanRequest; planner: CourseSpec, ReplanRequest -> Plan.
   By default it runs in lockstep: after each primary input (JointState, FootState, CourseSpec or
   ReplanRequest) it waits for the answer (FootState with the same seq, JointCommand with
   ``source_seq`` = seq, any Plan) up to ``--timeout`` s; after each other input it waits until the
-  service's status counters show it arrived.  Outputs are logged with the log time of the input that
-  was sent last, so two replays of one log give comparable files.
+  service's status counters show it arrived.  Outputs are logged 1 ns after the log time of the input
+  sent last, so two replays of one log give comparable files; ``--with-inputs`` also logs the inputs,
+  so the file can feed the next service (estimator, then controller).
 
 Before sending, the tool waits until the service is alive and its input subscriptions match, and
-does a status round trip so the service knows the recording subscriptions.
+does a status round trip so the service knows the recording subscriptions.  Start the service fresh
+for a service replay: its state (the controller's state machine, the estimator's filters) carries over.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import queue
@@ -50,6 +53,7 @@ ALIVE_TIMEOUT_S = 10.0
 MAX_CONSECUTIVE_MISSES = 25
 STATUS_TIMEOUT_S = 1.0
 POLL_S = 0.01
+QUIET_S = 0.02  # outputs of one input arrive within this of each other; the controller's stale hold is 50 ms
 
 
 # ----------------------------------------------------------------------------------- service table
@@ -82,7 +86,7 @@ class ServiceIO:
 
 
 SERVICES: dict[str, ServiceIO] = {
-    "estimator": ServiceIO((t.JOINT_STATE,), (t.JOINT_STATE,), (t.FOOT_STATE,), _same_seq, 1.0),
+    "estimator": ServiceIO((t.JOINT_STATE, t.PLAN), (t.JOINT_STATE,), (t.FOOT_STATE,), _same_seq, 1.0),
     "controller": ServiceIO((t.FOOT_STATE, t.PLAN, t.STOP), (t.FOOT_STATE,),
                             (t.JOINT_COMMAND, t.CONTROLLER_EVENTS, t.REPLAN_REQUEST), _answers_estimate, 1.0),
     "planner": ServiceIO((t.COURSE, t.REPLAN_REQUEST), (t.COURSE, t.REPLAN_REQUEST), (t.PLAN,), _any_plan, 60.0),
@@ -105,10 +109,12 @@ class ReplayStats:
 
 @dataclass
 class ServiceReplayResult:
-    """A service replay: inputs sent (undecodable skipped), primaries answered / not in time, outputs per key."""
+    """A service replay: inputs sent (undecodable skipped), primaries answered / not in time, outputs per key
+    (``ignored``: outputs that came before the first input and were not recorded)."""
 
     inputs: int = 0
     skipped: int = 0
+    ignored: int = 0
     primaries: int = 0
     answered: int = 0
     missed: int = 0
@@ -256,9 +262,20 @@ class _Outputs:
             if done is not None and done(msg):
                 return True
 
-    def settle(self, quiet_s: float) -> None:
-        """Record outputs until none arrives for ``quiet_s``."""
-        while self.take(quiet_s) is not None:
+    def discard(self) -> int:
+        """Drop what arrived so far (outputs no input of this replay caused); returns how many."""
+        n = 0
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self._q.get_nowait()
+                n += 1
+        return n
+
+    def settle(self, quiet_s: float, max_s: float) -> None:
+        """Record outputs until none arrives for ``quiet_s``, for at most ``max_s`` (a controller holding on a
+        stale input re-publishes forever)."""
+        deadline = time.monotonic() + max_s
+        while (left := deadline - time.monotonic()) > 0 and self.take(min(quiet_s, left)) is not None:
             pass
 
 
@@ -335,14 +352,15 @@ class _ServiceReplay:
 
 def replay_service(path: str | Path, service: str, out: str | Path, settings: ZenohSettings, *,
                    timeout_s: float | None = None, lockstep: bool = True, speed: float | None = 1.0,
-                   settle_s: float = 0.5, alive_timeout_s: float = ALIVE_TIMEOUT_S,
+                   settle_s: float = 1.0, alive_timeout_s: float = ALIVE_TIMEOUT_S, with_inputs: bool = False,
                    stop: threading.Event | None = None) -> ServiceReplayResult:
     """Send a live service its inputs from ``path`` and record its outputs to ``out``.
 
     :param timeout_s: wait for each answer (s; default per service, see :data:`SERVICES`).
     :param lockstep: wait for each answer before the next input; else pace by ``speed`` (None = fast).
-    :param settle_s: after the last input, keep recording until no output came for this long (s).
+    :param settle_s: after the last input, record stragglers until none came for 20 ms, at most this long (s).
     :param alive_timeout_s: how long to wait for the service to appear on the bus (s).
+    :param with_inputs: also write the inputs sent into ``out`` (it can then feed the next service's replay).
     :param stop: set it to end the replay early (the outputs so far are kept).
     """
     io = SERVICES.get(service)
@@ -358,6 +376,7 @@ def replay_service(path: str | Path, service: str, out: str | Path, settings: Ze
         pubs = {r.key: _declare(svc.session, r.topic, r.key) for r in routes.values()}
         run = _ServiceReplay(svc, service, io, outputs, io.timeout_s if timeout_s is None else timeout_s)
         run.start(pubs, alive_timeout_s)
+        run.result.ignored = outputs.discard()
         pacer, stop = _Pacer(None if lockstep else speed), stop or svc.stop_event
         for rec in read_log(p, list(routes)):
             if stop.is_set():
@@ -367,14 +386,16 @@ def replay_service(path: str | Path, service: str, out: str | Path, settings: Ze
                 continue
             outputs.until(time.monotonic() + pacer.delay_s(rec.log_time_ns))
             route = routes[rec.key]
-            outputs.log_ns = rec.log_time_ns
+            outputs.log_ns = rec.log_time_ns + 1
             pubs[route.key].put(rec.payload)
+            if with_inputs:
+                writer.write(route.key, rec.payload, rec.log_time_ns, rec.publish_time_ns, rec.sequence)
             run.result.inputs += 1
             if lockstep and route.topic in io.primaries:
                 run.after_primary(rec.msg)
             elif lockstep:
                 run.after_secondary(route.topic)
-        outputs.settle(settle_s)
+        outputs.settle(QUIET_S, settle_s)
         run.result.outputs = dict(outputs.counts)
         run.result.wall_s = time.monotonic() - t_start
     return run.result
@@ -391,6 +412,8 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", type=Path, metavar="OUT.mcap", help="with --service: record its outputs here")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="with --service: wait this long for each answer (default 1 s; planner 60 s)")
+    parser.add_argument("--with-inputs", action="store_true",
+                        help="with --service: also record the inputs sent (the file can feed the next service)")
     parser.add_argument("--no-lockstep", action="store_true",
                         help="with --service: pace the inputs by --speed/--fast instead of waiting for answers")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -404,6 +427,8 @@ def _check_args(args: argparse.Namespace) -> None:
         raise HopperError("--service needs --record OUT.mcap")
     if args.record is not None and not args.service:
         raise HopperError("--record needs --service NAME")
+    if args.with_inputs and not args.service:
+        raise HopperError("--with-inputs needs --service NAME")
     if args.service and args.topics:
         raise HopperError("--topics does not apply to --service (the service's inputs are replayed)")
     if args.timeout is not None and not args.timeout > 0:
@@ -434,7 +459,7 @@ def run(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     if args.service:
         res = replay_service(args.log, args.service, args.record, settings, timeout_s=args.timeout,
-                             lockstep=not args.no_lockstep, speed=speed, stop=stop)
+                             lockstep=not args.no_lockstep, speed=speed, with_inputs=args.with_inputs, stop=stop)
         outs = ", ".join(f"{k} {n}" for k, n in sorted(res.outputs.items())) or "none"
         print(f"{args.service}: sent {res.inputs} inputs, {res.answered}/{res.primaries} answered "
               f"({res.missed} timed out) in {res.wall_s:.1f} s; recorded to {args.record}: {outs}")

@@ -139,6 +139,7 @@ def fake_estimator(router: ZenohSettings) -> Iterator[Service]:
     """Answers every JointState with a FootState of the same seq (foot x = 2 * hip angle); drops seq 5."""
     with Service("estimator", router) as svc:
         pub = svc.publisher(t.FOOT_STATE)
+        svc.subscribe(t.PLAN, lambda plan: None)
 
         def on_joint(js: m.JointState) -> None:
             if js.seq != 5:
@@ -162,7 +163,8 @@ def fake_controller(router: ZenohSettings) -> Iterator[Service]:
 
         def on_foot(f: m.FootState) -> None:
             target = m.JointTarget(f.hip_pos_rad, 0.0, 0.0, 0.0, float(plan[0]))
-            cmd.put(m.JointCommand(stamp_ns=f.stamp_ns, seq=cmd.next_seq(), hip=target, knee=target,
+            foot = m.JointTarget(f.foot_x_m, 0.0, 0.0, 0.0, 0.0)
+            cmd.put(m.JointCommand(stamp_ns=f.stamp_ns, seq=cmd.next_seq(), hip=target, knee=foot,
                                    state="STAGING", jump=0, source_seq=f.seq))
 
         svc.subscribe(t.PLAN, on_plan)
@@ -180,12 +182,12 @@ def test_estimator_lockstep_records_one_answer_per_input(router: ZenohSettings, 
     out = tmp_path / "est.mcap"
     res = rp.replay_service(log_path, "estimator", out, router, timeout_s=0.3, settle_s=0.05)
     feet = _recorded(out, t.FOOT_STATE)
-    assert (res.inputs, res.primaries, res.answered, res.missed, res.skipped) == (N, N, N - 1, 1, 1)
+    assert (res.inputs, res.primaries, res.answered, res.missed, res.skipped) == (N + 2, N, N - 1, 1, 1)
     assert [f.seq for f in feet] == [i for i in range(N) if i != 5]
     assert next(f for f in feet if f.seq == 10).foot_x_m == pytest.approx(2.0 * 0.01 * 10)
     assert res.outputs == {t.FOOT_STATE.key(): N - 1}
     log_ns = [r.log_time_ns for r in read_log(out)]
-    assert log_ns[0] == T0_NS and log_ns == sorted(log_ns)  # outputs carry the log time of their input
+    assert log_ns[0] == T0_NS + 1 and log_ns == sorted(log_ns)  # 1 ns after the input they answer
 
 
 def test_controller_sees_each_plan_before_the_next_estimate(router: ZenohSettings, fake_controller: Service,
@@ -202,6 +204,21 @@ def test_controller_sees_each_plan_before_the_next_estimate(router: ZenohSetting
     assert runs[0] == runs[1]  # two replays of one log give identical controller outputs
 
 
+def test_estimator_record_with_inputs_feeds_the_controller(router: ZenohSettings, fake_estimator: Service,
+                                                          fake_controller: Service, log_path: Path,
+                                                          tmp_path: Path) -> None:
+    est = tmp_path / "est.mcap"
+    rp.replay_service(log_path, "estimator", est, router, timeout_s=0.3, settle_s=0.05, with_inputs=True)
+    assert {r.key for r in read_log(est)} == {t.JOINT_STATE.key(), t.PLAN.key(), t.FOOT_STATE.key()}
+    ctl = tmp_path / "ctl.mcap"
+    res = rp.replay_service(est, "controller", ctl, router, timeout_s=2.0, settle_s=0.05)
+    cmds = _recorded(ctl, t.JOINT_COMMAND)
+    assert (res.primaries, res.answered) == (N - 1, N - 1)
+    assert [c.source_seq for c in cmds] == [i for i in range(N) if i != 5]
+    assert [c.hip.tau_ff_nm for c in cmds] == [1.0] * (PLAN_SWITCH - 1) + [2.0] * (N - PLAN_SWITCH)
+    assert cmds[10].knee.q_des_rad == pytest.approx(2.0 * 0.01 * 11)  # the estimator's foot x, not the log's
+
+
 def test_missing_service_is_a_clear_error(router: ZenohSettings, log_path: Path, tmp_path: Path) -> None:
     with pytest.raises(HopperError, match="service planner is not on the bus"):
         rp.replay_service(log_path, "planner", tmp_path / "p.mcap", router, alive_timeout_s=0.3)
@@ -210,6 +227,7 @@ def test_missing_service_is_a_clear_error(router: ZenohSettings, log_path: Path,
 def test_service_that_stops_answering_ends_the_replay(router: ZenohSettings, log_path: Path, tmp_path: Path) -> None:
     with Service("estimator", router) as mute:
         mute.subscribe(t.JOINT_STATE, lambda js: None)  # receives, never answers
+        mute.subscribe(t.PLAN, lambda plan: None)
         with pytest.raises(HopperError, match="answered none of the last 25 inputs"):
             rp.replay_service(log_path, "estimator", tmp_path / "e.mcap", router, timeout_s=0.01, settle_s=0.01)
 
