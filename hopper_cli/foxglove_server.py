@@ -70,7 +70,6 @@ class FoxgloveServer:
         self._channels: dict[str, foxglove.Channel] = {}
         self._scene_channel: SceneUpdateChannel | None = None
         self._server: Any = None
-        self._sub: Any = None
         self._forwarded = 0
         self._bad_log_next = 0.0
 
@@ -98,21 +97,18 @@ class FoxgloveServer:
                 self._channel(topic.key(ns), topic.msg)
         if self._scene is not None:
             self._scene_channel = SceneUpdateChannel(SCENE_TOPIC, context=self._ctx)
-        self._sub = self.service.session.declare_subscriber(t.all_keys(ns), self._on_sample)
+        self.service.subscribe_raw(t.all_keys(ns), self._on_sample)
         return self
 
     def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
         self.close()
 
     def close(self) -> None:
-        """Stop forwarding, stop the WebSocket server and leave the bus (idempotent)."""
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._sub = None
+        """Leave the bus (no more forwarding), then stop the WebSocket server (idempotent)."""
+        self.service.close()
         if self._server is not None:
             self._server.stop()
             self._server = None
-        self.service.close()
 
     def _channel(self, key: str, cls: type[m.Message]) -> foxglove.Channel:
         with self._lock:

@@ -509,6 +509,13 @@ def plot_log(path: str | Path, out_dir: str | Path | None = None, course: Course
     return PlotResult(files, errors_x, errors_z, len(run.touchdowns), len(run.planned), run.warnings)
 
 
+def make_plots(log: str | Path, out_dir: str | Path, *, course_path: str | Path | None = None,
+               robot: RobotConfig | None = None) -> list[Path]:
+    """The figures of a run (what ``hopper run`` calls): ``course_path`` is a course name or TOML path."""
+    course = load_course(resolve_course_path(course_path)) if course_path is not None else None
+    return plot_log(log, out_dir, course, robot).files
+
+
 # ----------------------------------------------------------------------------------- CLI
 def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", type=Path, metavar="RUN.mcap", help="the log to plot")

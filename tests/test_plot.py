@@ -323,3 +323,8 @@ def test_a_robot_config_that_does_not_match_the_plan_is_flagged(full_log: Path, 
     assert plot.plot_log(full_log, tmp_path, robot=ROBOT).warnings == []
     warnings = plot.plot_log(full_log, tmp_path, robot=light).warnings
     assert len(warnings) == 1 and "planned jump 1" in warnings[0] and "g = 4.5" in warnings[0]
+
+
+def test_make_plots_takes_a_course_by_name(full_log: Path, tmp_path: Path) -> None:
+    files = plot.make_plots(full_log, tmp_path / "run", course_path="seed_parkour")
+    assert [f.name for f in files] == list(plot.FIGURES) and all(f.is_file() for f in files)
