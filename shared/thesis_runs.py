@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.config import PlannerModel
 from shared.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -182,3 +184,18 @@ def course_for_run(plans: dict[str, Any], run_name: str) -> str | None:
         if run_name in c.get("runs", []):
             return str(cid)
     return None
+
+
+def chain_contacts(t_s: list[float], v_mps: list[float], launch_deg: list[float], pm: PlannerModel,
+                   x0_m: float = 0.0) -> list[float]:
+    """Contact x (m) of a plan chained from its t, v and launch angles with the planner model (ROBOT_FACTS §10a).
+
+    plans.json rounds ``contact_x`` to 1e-6 m, which moves the thesis feedback's forces by up to 6e-6 Nm;
+    chaining at full precision reproduces the logged commands to < 1e-6 Nm.
+    """
+    foot_dx = pm.flight_r_m * math.cos(math.radians(pm.flight_theta_deg))
+    xs = [x0_m]
+    for t, v, ang in zip(t_s, v_mps, launch_deg):
+        b = math.radians(ang)
+        xs.append(xs[-1] + pm.takeoff_r_m * math.cos(b) - foot_dx + v * t * math.cos(b))
+    return xs

@@ -183,6 +183,5 @@ def test_replay_of_hopper_import_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
     out = replay_json([str(log), "--json", "--backflip"], capsys)
     assert out["rows"] == 2858 and out["jumps"] == 12
     assert out["phase_mismatches"] == 0
-    # plans.json rounds the contact points to 1e-6 m; the importer's Plan carries them as they are, which
-    # moves the feedback jumps' forces by a few 1e-6 Nm (full-precision contacts: see the tests above)
-    assert out["max_torque_error_nm"] <= 1e-5
+    # the importer chains the contact points at full precision (shared.thesis_runs.chain_contacts)
+    assert out["max_torque_error_nm"] <= 1e-6

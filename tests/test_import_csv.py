@@ -96,7 +96,8 @@ def test_full_run_import_with_plan(shared_dir: Path, tmp_path: Path) -> None:
     assert plan.status == "recorded" and "backflip" in plan.message and len(plan.jumps) == 12
     assert [j.v_mps for j in plan.jumps] == src["v"]
     assert [j.theta_deg for j in plan.jumps] == [float(a) for a in src["launch_angle_deg"]]
-    assert [j.x_land_m for j in plan.jumps] == src["contact_x"][1:]
+    # contacts are chained from t, v, angle at full precision; plans.json rounds them to 1e-6 m
+    assert [j.x_land_m for j in plan.jumps] == pytest.approx(src["contact_x"][1:], abs=2e-6)
     assert [j.staging_theta_deg for j in plan.jumps] == src["staging_theta_deg"][:12]
     assert plan.objective_s == pytest.approx(5.6516627, abs=1e-6)
     assert [j.surface for j in plan.jumps] == [-1, 0, -1, 2, -1, -1, 3, 4, -1, 5, -1, -1]

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import struct
 import sys
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from shared.config import RobotConfig, load_robot, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log
 from shared.service_cli import apply_overrides, run_main
+from shared.thesis_runs import chain_contacts
 
 MAX_LISTED_MISMATCHES = 100
 
@@ -70,12 +70,7 @@ def thesis_plan(course: dict[str, Any], robot: RobotConfig, plan_id: int = 1) ->
     ``robot`` (ROBOT_FACTS §10a) at full precision: plans.json rounds them to 1e-6 m, which would move
     the thesis feedback's forces by up to 6e-6 Nm.
     """
-    pm = robot.planner
-    foot_dx = pm.flight_r_m * math.cos(math.radians(pm.flight_theta_deg))
-    xs = [0.0]
-    for t, v, ang in zip(course["t"], course["v"], course["launch_angle_deg"]):
-        b = math.radians(ang)
-        xs.append(xs[-1] + pm.takeoff_r_m * math.cos(b) - foot_dx + v * t * math.cos(b))
+    xs = chain_contacts(course["t"], course["v"], course["launch_angle_deg"], robot.planner)
     zs = course["contact_z"]
     jumps = tuple(
         m.PlanJump(t_s=course["t"][i], v_mps=course["v"][i], theta_deg=course["launch_angle_deg"][i],

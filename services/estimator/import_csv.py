@@ -27,11 +27,11 @@ from pathlib import Path
 from typing import Any
 
 from shared import topics
-from shared.config import load_robot, resolve_robot_path
+from shared.config import RobotConfig, load_robot, resolve_robot_path
 from shared.errors import ConfigError
 from shared.mcap_io import McapLogWriter
 from shared.messages import CourseSpec, JointCommand, JointState, JointTarget, ObstacleSpec, Plan, PlanJump
-from shared.thesis_runs import EncoderLog, MotorRecord, course_for_run, load_plans, load_run
+from shared.thesis_runs import EncoderLog, MotorRecord, chain_contacts, course_for_run, load_plans, load_run
 
 MODE_POSITION = 10  # moteus Mode.POSITION: the mode the servos run in (pure torque through kp = kd = 0)
 FLIGHT = "FLIGHT"
@@ -127,19 +127,21 @@ def _obstacles(course: dict[str, Any]) -> list[ObstacleSpec]:
         raise ConfigError("plans.json obstacles", "each needs numbers x, h, w", course.get("obstacles")) from None
 
 
-def plan_and_course(plans: dict[str, Any], course_id: str | None, run: str, robot_name: str) -> tuple[Plan, CourseSpec]:
+def plan_and_course(plans: dict[str, Any], course_id: str | None, run: str,
+                    robot: RobotConfig) -> tuple[Plan, CourseSpec]:
     """The run's Plan and CourseSpec from plans.json (stamp 0, seq 0)."""
     cid, c = _course_entry(plans, course_id, run)
     n = len(_floats(c, "t", 1))
     t, v, ang = _floats(c, "t", n), _floats(c, "v", n), _floats(c, "launch_angle_deg", n)
-    xs, zs, staging = _floats(c, "contact_x", n + 1), _floats(c, "contact_z", n + 1), _floats(c, "staging_theta_deg", n)
+    zs, staging = _floats(c, "contact_z", n + 1), _floats(c, "staging_theta_deg", n)
+    xs = chain_contacts(t, v, ang, robot.planner, _floats(c, "contact_x", 1)[0])
     obstacles = _obstacles(c)
     jumps = tuple(PlanJump(t_s=t[k], v_mps=v[k], theta_deg=ang[k], x_takeoff_m=xs[k], z_takeoff_m=zs[k],
                            x_land_m=xs[k + 1], z_land_m=zs[k + 1], surface=_surface(xs[k + 1], obstacles),
                            surface_height_m=zs[k + 1], staging_theta_deg=staging[k]) for k in range(n))
     backflip = run in c.get("backflip_runs", [])
     name = f"course{cid}"
-    message = f"thesis run {run}, plans.json course {cid}, robot {robot_name}" + (", backflip" if backflip else "")
+    message = f"thesis run {run}, plans.json course {cid}, robot {robot.name}" + (", backflip" if backflip else "")
     plan = Plan(stamp_ns=0, seq=0, plan_id=0, course_name=name, status=PLAN_STATUS, objective_s=sum(t[:n]),
                 bound_s=sum(t[:n]), gap=0.0, solve_time_s=0.0, start_x_m=xs[0], start_z_m=zs[0], first_jump=0,
                 jumps=jumps, message=message)
@@ -150,7 +152,7 @@ def plan_and_course(plans: dict[str, Any], course_id: str | None, run: str, robo
 
 
 def import_run(run_dir: str | Path, output: str | Path, *, plans_path: str | Path | None = None,
-               course_id: str | None = None, robot_name: str = "thesis_leg_v2",
+               course_id: str | None = None, robot: RobotConfig | None = None,
                namespace: str | None = None) -> dict[str, int]:
     """Write the MCAP; returns the number of messages per topic name."""
     run = load_run(run_dir)
@@ -158,7 +160,8 @@ def import_run(run_dir: str | Path, output: str | Path, *, plans_path: str | Pat
         raise ConfigError("RUN_DIR", "needs both the encoder CSV and record.csv", str(run_dir))
     states = joint_states(run.encoder, run.record)
     commands = joint_commands(run.record)
-    extra = plan_and_course(load_plans(plans_path), course_id, run.name, robot_name) if plans_path else None
+    robot = robot or load_robot()
+    extra = plan_and_course(load_plans(plans_path), course_id, run.name, robot) if plans_path else None
     with McapLogWriter(output) as log:
         if extra is not None:
             log.write_msg(topics.COURSE.key(namespace), extra[1])
@@ -183,6 +186,6 @@ def run(args: argparse.Namespace) -> int:
     if args.course is not None and args.plans is None:
         raise ConfigError("--course", "needs --plans")
     counts = import_run(args.run_dir, args.output, plans_path=args.plans, course_id=args.course,
-                        robot_name=robot.name, namespace=args.namespace)
+                        robot=robot, namespace=args.namespace)
     print(f"wrote {args.output}: " + ", ".join(f"{v} {k}" for k, v in counts.items()))
     return 0
