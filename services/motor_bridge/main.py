@@ -33,6 +33,7 @@ from typing import Any
 
 import can
 import moteus
+import zenoh
 from moteus.protocol import Mode
 
 from services.motor_bridge.core import (
@@ -130,7 +131,10 @@ class BridgeService:
         self._wake: asyncio.Event | None = None
 
     def __enter__(self) -> BridgeService:
-        self.svc.__enter__()
+        try:
+            self.svc.__enter__()
+        except zenoh.ZError as exc:
+            raise HopperError(f"cannot join the bus at {', '.join(self.zenoh.connect)}: {exc}") from None
         self._state_pub = self.svc.publisher(topics.JOINT_STATE)
         self._event_pub = self.svc.publisher(topics.BRIDGE_EVENTS)
         return self

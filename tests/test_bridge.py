@@ -1,0 +1,286 @@
+"""Motor bridge + simulator in separate processes on a loopback router (the real ``hopper-sim``).
+
+Stack per test: an in-process router, ``hopper-sim`` (flat floor), ``hopper-motor-bridge`` and a stand-in
+controller (``python -m services.motor_bridge.hold``) as subprocesses; a probe session in the test
+records joint states, sim truth, bridge events and commands.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+
+from services.sim.model import default_start_pose
+from shared import messages as m
+from shared import topics
+from shared.config import load_robot
+from shared.kinematics import RigKinematics
+from shared.runtime import Service, query_status
+from shared.zenoh_config import ZenohSettings
+
+ROBOT = load_robot()
+SERVOS = ROBOT.servos
+PERIOD_NS = round(1e9 / ROBOT.sim.rate_hz)
+STALE_NS = round(SERVOS.command_staleness_s * 1e9)
+WAIT_S = 60.0  # generous: process start-up on a loaded 2-core CI box
+HELD_NM = 0.2  # the static joint torque of the leg carrying the boom on the floor exceeds this
+F32_ANGLE_RAD = 2 * math.pi * 2.0**-23  # one float32 ulp of a position below 1 rev, in rad
+
+
+class Probe:
+    """Records the bus in the test process."""
+
+    def __init__(self, settings: ZenohSettings) -> None:
+        self.svc = Service("probe", settings).__enter__()
+        self.states: list[m.JointState] = []
+        self.truth: dict[int, m.SimTruth] = {}
+        self.events: list[m.SafetyEvent] = []
+        self.commands: list[m.JointCommand] = []
+        self._lock = threading.Lock()
+        self.svc.subscribe(topics.JOINT_STATE, self.states.append)
+        self.svc.subscribe(topics.SIM_TRUTH, lambda t: self.truth.__setitem__(t.stamp_ns, t))
+        self.svc.subscribe(topics.BRIDGE_EVENTS, self.events.append)
+        self.svc.subscribe(topics.JOINT_COMMAND, self.commands.append)
+        self.control = self.svc.publisher(topics.SIM_CONTROL)
+
+    def close(self) -> None:
+        self.svc.close()
+
+    def event(self, kind: str, after: int = 0) -> m.SafetyEvent | None:
+        """The first event of ``kind`` at index >= ``after``."""
+        return next((e for e in self.events[after:] if e.kind == kind), None)
+
+    def status(self, service: str) -> dict[str, float]:
+        for st in query_status(self.svc.session, timeout=2.0):
+            if st.service == service:
+                return st.info
+        return {}
+
+    def state_by_seq(self, seq: int) -> m.JointState:
+        return next(s for s in self.states if s.seq == seq)
+
+
+@pytest.fixture
+def probe(router: ZenohSettings) -> Iterator[Probe]:
+    p = Probe(router)
+    try:
+        yield p
+    finally:
+        p.close()
+
+
+class Stack:
+    """Starts the processes of one test."""
+
+    def __init__(self, spawn: Any, endpoint: str, probe: Probe, wait_until: Callable[..., Any]) -> None:
+        self.spawn, self.endpoint, self.probe, self.wait_until = spawn, endpoint, probe, wait_until
+
+    def start(self, mode: str, *bridge_args: str, hold: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+              ) -> tuple[Any, Any, Any]:
+        """Sim, then the stand-in controller (if ``hold``), then the bridge; returns once the bridge is ready."""
+        sim = self.spawn("hopper-sim", "--connect", self.endpoint, "--time-mode", mode, "--flat")
+        ctl = None if hold is None else self.hold(*hold)
+        if ctl is not None:
+            self.wait_until(lambda: "controller" in self.probe.svc.alive(), WAIT_S, what="controller up")
+        bridge = self.spawn("hopper-motor-bridge", "--connect", self.endpoint, "--time-mode", mode, *bridge_args)
+        self.wait_until(lambda: self.probe.event("ready") or bridge.poll() is not None, WAIT_S, what="bridge ready")
+        assert bridge.poll() is None, bridge.stderr()[-2000:]
+        self.wait_until(lambda: self.probe.states, WAIT_S, what="first joint state")
+        return sim, bridge, ctl
+
+    def hold(self, hip: tuple[float, ...], knee: tuple[float, ...]) -> Any:
+        return self.spawn.module("services.motor_bridge.hold", "--connect", self.endpoint,
+                                 "--hip", *map(str, hip), "--knee", *map(str, knee))
+
+    def wait_active(self, ticks: int) -> None:
+        start = len(self.probe.commands)
+        self.wait_until(lambda: len(self.probe.commands) >= start + ticks, WAIT_S, what=f"{ticks} commands")
+
+
+def start_pose_hold(hip_ff: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """PD hold of the sim's start pose with the thesis staging gains, plus a feedforward on the hip (Nm)."""
+    pose = default_start_pose(ROBOT)
+    kp, kd = ROBOT.states.staging.kp, ROBOT.states.staging.kd
+    return (pose.hip_rad, 0.0, kp[0], kd[0], hip_ff), (pose.knee_rad, 0.0, kp[1], kd[1], 0.0)
+
+
+@pytest.fixture
+def stack(spawn: Any, router_endpoint: str, probe: Probe, wait_until: Callable[..., Any]) -> Stack:
+    return Stack(spawn, router_endpoint, probe, wait_until)
+
+
+def pd_torque(t: m.JointTarget, q: float, qd: float) -> float:
+    tau = t.kp_nm_per_rad * (t.q_des_rad - q) + t.kd_nms_per_rad * (t.qd_des_radps - qd) + t.tau_ff_nm
+    return max(-SERVOS.torque_limit_nm, min(SERVOS.torque_limit_nm, tau))
+
+
+def holding_torque(s: m.JointState) -> float:
+    """The larger joint torque (Nm): the leg carries the boom on the floor."""
+    return max(abs(s.hip_tau_nm), abs(s.knee_tau_nm))
+
+
+def last_answered_stamp(probe: Probe, before_stamp: int) -> int:
+    """Stamp of the joint state answered by the last command the bridge could have used."""
+    seqs = [c.source_seq for c in probe.commands]
+    stamps = [probe.state_by_seq(s).stamp_ns for s in seqs]
+    return max(t for t in stamps if t < before_stamp)
+
+
+# ------------------------------------------------------------------------------------------- tests
+def test_bridge_reads_back_what_the_sim_simulates(stack: Stack, probe: Probe, wait_until: Callable[..., Any]) -> None:
+    """Positions, velocities, torques and both boom encoders agree with the sim's ground truth."""
+    _, bridge, hold = stack.start("lockstep", hold=start_pose_hold(hip_ff=1.0))
+    stack.wait_active(300)
+    cmd = probe.commands[-1]
+    states = [s for s in probe.states if s.hip_mode == 10]  # position mode: commanded by the bridge
+    assert len(states) >= 250
+    assert [s.stamp_ns for s in states] == [states[0].stamp_ns + i * PERIOD_NS for i in range(len(states))]
+    kin = RigKinematics.from_config(ROBOT.geometry)
+    lag = 1.0 / ROBOT.sim.substeps  # one physics sub-step, as a fraction of the period
+    period_s = PERIOD_NS * 1e-9
+    worst = dict.fromkeys(("boom", "foot", "hip_z", "tau", "vel"), 0.0)
+    for prev, s in itertools.pairwise(states):
+        truth = probe.truth[s.stamp_ns]
+        worst["boom"] = max(worst["boom"], abs(s.pitch_pos_rad - truth.pitch_rad), abs(s.yaw_pos_rad - truth.yaw_rad))
+        # The sim's foot/hip truth is MuJoCo's xpos after mj_step, computed at the start of the last physics
+        # sub-step: compare it with the joint states' FK at t and at t - one sub-step (interpolated).
+        now = kin.cylinder_pose(s.pitch_pos_rad, s.yaw_pos_rad, s.hip_pos_rad, s.knee_pos_rad)
+        before = kin.cylinder_pose(prev.pitch_pos_rad, prev.yaw_pos_rad, prev.hip_pos_rad, prev.knee_pos_rad)
+        foot = (now.foot_x_m, now.foot_z_m, now.hip_z_m)
+        lagged = tuple(a - lag * (a - b) for a, b in zip(foot, (before.foot_x_m, before.foot_z_m, before.hip_z_m)))
+        for name, i in (("foot", 0), ("foot", 1), ("hip_z", 2)):
+            err = min(abs(p[i] - (truth.foot_x_m, truth.foot_z_m, truth.hip_z_m)[i]) for p in (foot, lagged))
+            worst[name] = max(worst[name], err)
+        # the torque a servo reports is the PD the bridge evaluated on the previous state
+        for tau, target, q, qd in ((s.hip_tau_nm, cmd.hip, prev.hip_pos_rad, prev.hip_vel_radps),
+                                   (s.knee_tau_nm, cmd.knee, prev.knee_pos_rad, prev.knee_vel_radps)):
+            worst["tau"] = max(worst["tau"], abs(tau - pd_torque(target, q, qd)))
+        # velocities integrate to the positions: trapezoid over one period, up to the sub-step integration
+        # (semi-implicit Euler), whose difference from the trapezoid is at most half a period times dv
+        for q0, q1, v0, v1 in ((prev.hip_pos_rad, s.hip_pos_rad, prev.hip_vel_radps, s.hip_vel_radps),
+                               (prev.knee_pos_rad, s.knee_pos_rad, prev.knee_vel_radps, s.knee_vel_radps),
+                               (prev.pitch_pos_rad, s.pitch_pos_rad, prev.pitch_vel_radps, s.pitch_vel_radps),
+                               (prev.yaw_pos_rad, s.yaw_pos_rad, prev.yaw_vel_radps, s.yaw_vel_radps)):
+            err = abs((q1 - q0) - 0.5 * (v0 + v1) * period_s)
+            worst["vel"] = max(worst["vel"], err / (1e-6 + 0.5 * period_s * abs(v1 - v0)))
+    print("worst disagreement:", worst)
+    assert worst["boom"] <= 2 * F32_ANGLE_RAD
+    assert worst["foot"] <= 5e-5 and worst["hip_z"] <= 5e-5
+    assert worst["tau"] <= 1e-4
+    assert worst["vel"] <= 1.0  # as a fraction of the allowed error
+    moved = max(abs(s.hip_vel_radps) + abs(s.knee_vel_radps) + abs(s.pitch_vel_radps) for s in states)
+    assert moved > 0.05, "the leg never moved: the velocity check would be vacuous"
+    assert min(holding_torque(s) for s in states[-50:]) > HELD_NM
+    hold.stop()
+    assert bridge.stop() == 0
+    shutdown = probe.event("shutdown")
+    assert shutdown is not None
+    status = probe.status("sim")
+    assert status[f"servo{SERVOS.hip.id}_mode"] == 0 and status[f"servo{SERVOS.knee.id}_mode"] == 0
+
+
+def test_watchdog_lockstep(stack: Stack, probe: Probe, wait_until: Callable[..., Any]) -> None:
+    """Stale commands (controller frozen) and a dead controller (SIGKILL) -> damping within 20 ms of sim
+    time; then with the bridge killed too the simulated servos time out on their own watchdog."""
+    _, bridge, hold = stack.start("lockstep", hold=start_pose_hold(hip_ff=1.0))
+    stack.wait_active(40)
+    assert holding_torque(probe.states[-1]) > HELD_NM
+    n_ev = len(probe.events)
+    hold.signal(signal.SIGSTOP)  # alive (token present) but silent: staleness must catch it
+    wait_until(lambda: probe.event("safe_state", n_ev), WAIT_S, what="safe state (stale)")
+    ev = probe.event("safe_state", n_ev)
+    assert ev is not None and "stale" in ev.reason and ev.safe_state == "damping"
+    assert 0 < ev.stamp_ns - last_answered_stamp(probe, ev.stamp_ns) <= STALE_NS
+    wait_until(lambda: probe.states[-1].stamp_ns >= ev.stamp_ns + 20 * PERIOD_NS, WAIT_S, what="damped states")
+    damped = [s for s in probe.states if s.stamp_ns >= ev.stamp_ns]
+    for prev, s in itertools.pairwise(damped):  # torque = -kd * the velocity measured one tick earlier
+        assert s.hip_tau_nm == pytest.approx(-SERVOS.damping_kd * prev.hip_vel_radps, abs=1e-4)
+        assert s.knee_tau_nm == pytest.approx(-SERVOS.damping_kd * prev.knee_vel_radps, abs=1e-4)
+
+    n_ev = len(probe.events)
+    hold.signal(signal.SIGCONT)
+    wait_until(lambda: probe.event("recovered", n_ev), WAIT_S, what="recovery")
+    stack.wait_active(20)
+    n_ev = len(probe.events)
+    hold.signal(signal.SIGKILL)
+    wait_until(lambda: probe.event("safe_state", n_ev), WAIT_S, what="safe state (controller gone)")
+    ev = probe.event("safe_state", n_ev)
+    assert ev is not None
+    assert 0 < ev.stamp_ns - last_answered_stamp(probe, ev.stamp_ns) <= STALE_NS, ev.reason
+
+    bridge.signal(signal.SIGKILL)
+    hip, knee = f"servo{SERVOS.hip.id}_mode", f"servo{SERVOS.knee.id}_mode"
+    wait_until(lambda: (st := probe.status("sim")) and st[hip] == 11 and st[knee] == 11, WAIT_S,
+               what="servo watchdog timeout (mode 11)")
+
+
+def test_watchdog_realtime(stack: Stack, probe: Probe, wait_until: Callable[..., Any]) -> None:
+    """Real time: SIGKILL the controller -> both servos damped within 20 ms wall time of its last command;
+    SIGKILL the bridge -> the servos time out on their own watchdog."""
+    _, bridge, hold = stack.start("realtime", "--set", f"control.rate_hz={ROBOT.sim.rate_hz}",
+                                  hold=start_pose_hold(hip_ff=1.0))
+    stack.wait_active(40)
+    n_ev = len(probe.events)
+    hold.signal(signal.SIGKILL)
+    wait_until(lambda: probe.event("safe_state", n_ev), WAIT_S, what="safe state")
+    ev = probe.event("safe_state", n_ev)
+    assert ev is not None
+    last_cmd_ns = max(c.stamp_ns for c in probe.commands)  # CLOCK_MONOTONIC of the sender, same host
+    latency_ms = (ev.stamp_ns - last_cmd_ns) * 1e-6
+    print(f"safe state {latency_ms:.2f} ms after the last command ({ev.reason})")
+    assert 0 < latency_ms <= SERVOS.command_staleness_s * 1e3
+    t_kill = time.monotonic()
+    bridge.signal(signal.SIGKILL)
+    hip, knee = f"servo{SERVOS.hip.id}_mode", f"servo{SERVOS.knee.id}_mode"
+    wait_until(lambda: (st := probe.status("sim")) and st[hip] == 11 and st[knee] == 11, WAIT_S,
+               what="servo watchdog timeout (mode 11)")
+    print(f"servo watchdog seen {time.monotonic() - t_kill:.2f} s after the bridge was killed")
+
+
+def test_torque_clamp_and_injected_fault(stack: Stack, probe: Probe, wait_until: Callable[..., Any]) -> None:
+    """Over-limit torque is clamped and counted; an injected servo fault -> fault event and the safe state
+    (here ``stop``)."""
+    over = 1.5 * SERVOS.torque_limit_nm
+    stack.start("lockstep", "--set", 'servos.safe_mode="stop"', hold=((0.0,) * 5, (0.0, 0.0, 0.0, 0.0, over)))
+    wait_until(lambda: probe.event("clamp"), WAIT_S, what="clamp event")
+    stack.wait_active(10)
+    # the first ticks, before the knee spins up into the simulated motor's torque-speed limit
+    clamped = [s for s in probe.states if s.knee_mode == 10][:5]
+    assert all(s.knee_tau_nm == pytest.approx(SERVOS.torque_limit_nm, abs=1e-3) for s in clamped)
+    assert probe.status("motor_bridge")["torque_clamps"] > 0
+    n_ev = len(probe.events)
+    probe.control.put(m.SimControl(stamp_ns=time.monotonic_ns(), seq=0, command="inject_fault",
+                                   servo_id=SERVOS.knee.id, value=33.0))
+    wait_until(lambda: probe.event("fault", n_ev), WAIT_S, what="fault event")
+    ev = probe.event("fault", n_ev)
+    assert ev is not None and "fault 33" in ev.reason and f"id {SERVOS.knee.id}" in ev.reason
+    assert ev.safe_state == "stop" and ev.knee_mode == 1
+    wait_until(lambda: probe.states[-1].stamp_ns > ev.stamp_ns + 5 * PERIOD_NS, WAIT_S, what="states after fault")
+    after = [s for s in probe.states if s.stamp_ns > ev.stamp_ns]
+    assert all(s.hip_mode == 0 and s.knee_mode == 0 for s in after)  # both stopped (stop clears the sim fault)
+    assert probe.status("motor_bridge")["state_faulted"] == 1.0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--set", "servos.safe_mode=bogus"], "safe_mode"),
+    (["--encoders", "nope"], "--encoders"),
+    (["--startup-timeout", "0.3"], "not ready"),
+])
+def test_cli_errors_exit_2_with_one_line(spawn: Any, router_endpoint: str, args: list[str], message: str) -> None:
+    proc = spawn("hopper-motor-bridge", "--connect", router_endpoint, *args)
+    assert proc.wait(WAIT_S) == 2
+    err = [line for line in proc.stderr().splitlines() if "error" in line]
+    assert len(err) == 1 and message in err[0] and "Traceback" not in proc.stderr()
+
+
+def test_unreachable_router_exits_2(spawn: Any, free_port: int) -> None:
+    proc = spawn("hopper-motor-bridge", "--connect", f"tcp/127.0.0.1:{free_port}")
+    assert proc.wait(WAIT_S) == 2
+    assert "Traceback" not in proc.stderr() and "error" in proc.stderr()
