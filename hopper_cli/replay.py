@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import logging
 import math
 import queue
@@ -240,8 +241,10 @@ class _Outputs:
         self.log_ns = 0
         self.counts: dict[str, int] = {}
         for topic in io.outputs:
-            key = topic.key(svc.ns)
-            svc.subscribe(topic, lambda msg, key=key: self._q.put((key, msg)))
+            svc.subscribe(topic, functools.partial(self._put, topic.key(svc.ns)))
+
+    def _put(self, key: str, msg: m.Message) -> None:
+        self._q.put((key, msg))
 
     def take(self, timeout_s: float) -> m.Message | None:
         """Record the next output (waiting up to ``timeout_s``); None if none came."""

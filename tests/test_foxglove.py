@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 from websockets.sync.client import ClientConnection, connect
+from websockets.typing import Subprotocol
 
 from hopper_cli.foxglove_server import FoxgloveServer, is_loopback_host
 from hopper_cli.logtools import SCENE_TOPIC, SceneBuilder, json_schema, to_json_dict
@@ -21,7 +22,7 @@ from shared.config import load_robot
 from shared.runtime import Service
 from shared.zenoh_config import ZenohSettings
 
-SUBPROTOCOL = "foxglove.sdk.v1"
+SUBPROTOCOL = Subprotocol("foxglove.sdk.v1")
 MESSAGE_DATA = 0x01
 TIMEOUT_S = 10.0
 

@@ -253,7 +253,8 @@ def test_plot_writes_three_readable_pngs(full_log: Path, tmp_path: Path) -> None
 def test_course_file_overrides_the_log(full_log: Path, tmp_path: Path) -> None:
     course = load_course(Path(plot.__file__).resolve().parents[1] / "config" / "courses" / "seed_parkour.toml")
     run = plot.load_run(full_log, ROBOT, course)
-    assert run.name == "seed_parkour" and len(run.course.obstacles) == 6 and len(run.course.restricted) == 4
+    assert run.course is not None and run.name == "seed_parkour"
+    assert (len(run.course.obstacles), len(run.course.restricted)) == (6, 4)
 
 
 def test_cli_plots_and_reports(full_log: Path, tmp_path: Path) -> None:

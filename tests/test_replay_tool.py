@@ -6,6 +6,7 @@ tool is tested without the real estimator, controller or planner.
 
 from __future__ import annotations
 
+import functools
 import subprocess
 import sys
 import threading
@@ -78,7 +79,7 @@ class Listener:
         self.got: dict[str, list[Any]] = {tp.name: [] for tp in topics}
         self._cond = threading.Condition()
         for tp in topics:
-            svc.subscribe(tp, lambda msg, name=tp.name: self._add(name, msg))
+            svc.subscribe(tp, functools.partial(self._add, tp.name))
 
     def _add(self, name: str, msg: Any) -> None:
         with self._cond:
