@@ -239,6 +239,30 @@ class Sim:
     counterweight_arm_m: float = field(metadata={"min": 0.0})
     friction: float = field(metadata={"min": 0.0})
     servo_watchdog_s: float = field(metadata=_pos("s"))
+    # added by the sim (issue 6); the defaults keep older robot files loadable.  Units in the names;
+    # *_per_s2 / *_per_s are MuJoCo's mass-normalised contact stiffness / damping (solref < 0).
+    gravity_mps2: float = field(default=9.80665, metadata=_pos("m/s^2"))
+    boom_com_m: float = field(default=0.2, metadata={"min": 0.0, "unit": "m"})
+    counterbalance_nm: float = field(default=0.0, metadata={"min": 0.0, "unit": "Nm"})
+    boom_damping_nms: tuple[float, float] = (0.0, 0.0)
+    joint_damping_nms: tuple[float, float] = (0.0, 0.0)
+    joint_frictionloss_nm: tuple[float, float] = (0.0, 0.0)
+    armature_kgm2: tuple[float, float] = (0.0, 0.0)
+    contact_stiffness_per_s2: float = field(default=2500.0, metadata=_pos("1/s^2"))
+    contact_damping_per_s: float = field(default=10.0, metadata=_pos("1/s"))
+    servo_kp_nm_per_rev: float = field(default=50.0, metadata={"min": 0.0, "unit": "Nm/rev"})
+    servo_kd_nms_per_rev: float = field(default=1.0, metadata={"min": 0.0, "unit": "Nm s/rev"})
+    servo_stall_torque_nm: float = field(default=1e6, metadata=_pos("Nm"))
+    servo_no_load_speed_rps: float = field(default=1e6, metadata=_pos("rev/s"))
+    start_theta_deg: float = field(default=115.0, metadata={"gt": 0.0, "max": 180.0, "unit": "deg"})
+    obstacle_depth_m: float = field(default=0.4, metadata=_pos("m"))
+    lockstep_stall_s: float = field(default=1.0, metadata={"min": 0.0, "unit": "s"})
+
+    def validate(self) -> None:
+        for name in ("boom_damping_nms", "joint_damping_nms", "joint_frictionloss_nm", "armature_kgm2"):
+            for i, v in enumerate(getattr(self, name)):
+                if v < 0:
+                    raise ConfigError(f"{name}[{i}]", "must be >= 0", v)
 
 
 @dataclass(frozen=True)
