@@ -1,0 +1,220 @@
+"""``hopper-sim``: the MuJoCo rig with simulated moteus servos, on the bus.
+
+The servos answer moteus CAN-FD frames on a ``hopper_zenoh`` python-can bus (sender ``sim``, channel
+``servos.channel``), exactly as the real servos answer the bridge on socketcan.  Time modes:
+
+* ``lockstep`` (default, deterministic): each frame is applied and answered at once with the state at
+  sim time t_k; when every servo has had its frame of the tick the sim advances one control period
+  (``1 / sim.rate_hz``, ``sim.substeps`` physics steps) and publishes ``SIM_TICK`` (tick k+1) and
+  ``SIM_TRUTH``.  If no frame arrives for ``sim.lockstep_stall_s`` of wall time (the bridge died), the sim
+  runs on in real time until frames come back, so the servos' own watchdogs still fire.
+* ``realtime``: the sim steps on a monotonic timer at ``sim.rate_hz`` and answers frames at any time from
+  its current state.
+
+``SIM_CONTROL`` requests: ``inject_fault`` (servo id, fault code), ``pause``, ``resume``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+
+import can
+
+from services.sim.core import SimCore
+from shared import messages as m
+from shared import topics as t
+from shared.errors import ConfigError
+from shared.runtime import Publisher, Service, setup_logging
+from shared.service_cli import add_common_args, load_common, run_main
+
+log = logging.getLogger("hopper.sim")
+RECV_POLL_S = 0.05  # longest wait for a frame before checking the stop event
+BAD_LOG_INTERVAL_S = 1.0
+
+
+class SimShell:
+    """Owns the core, the CAN bus and the publishers; all core access is under :attr:`lock`."""
+
+    def __init__(self, core: SimCore, svc: Service, bus: can.BusABC) -> None:
+        self.core = core
+        self.svc = svc
+        self.bus = bus
+        self.lock = threading.Lock()
+        self.paused = False
+        self.counts = {"frames": 0, "replies": 0, "ignored": 0, "bad_frames": 0, "stalls": 0, "overruns": 0,
+                       "controls": 0, "bad_controls": 0}
+        self._bad_log_next = 0.0
+        self._tick_pub: Publisher[m.SimTick] = svc.publisher(t.SIM_TICK)
+        self._truth_pub: Publisher[m.SimTruth] = svc.publisher(t.SIM_TRUTH)
+        svc.subscribe(t.SIM_CONTROL, self.on_control)
+
+    # ---------------------------------------------------------------------------------- inputs
+    def on_frame(self, msg: can.Message) -> None:
+        """Apply one received frame and send the reply, if any (caller holds the lock)."""
+        self.counts["frames"] += 1
+        try:
+            reply = self.core.handle_frame(msg.arbitration_id, bytes(msg.data))
+        except ValueError as exc:
+            self._bad(str(exc))
+            return
+        if reply is None:
+            return
+        self.bus.send(can.Message(arbitration_id=reply.arbitration_id, data=reply.data, is_extended_id=True,
+                                  is_fd=True, bitrate_switch=True))
+        self.counts["replies"] += 1
+
+    def _bad(self, error: str) -> None:
+        self.counts["bad_frames"] += 1
+        now = time.monotonic()
+        if now >= self._bad_log_next:
+            log.warning("dropped bad frame (%d so far): %s", self.counts["bad_frames"], error)
+            self._bad_log_next = now + BAD_LOG_INTERVAL_S
+
+    def on_control(self, msg: m.SimControl) -> None:
+        """A ``SIM_CONTROL`` request (zenoh callback thread)."""
+        with self.lock:
+            if msg.command == "inject_fault" and self.core.inject_fault(msg.servo_id, int(msg.value)):
+                log.info("fault %d injected into servo %d", int(msg.value), msg.servo_id)
+            elif msg.command in ("pause", "resume"):
+                self.paused = msg.command == "pause"
+                log.info("%s at tick %d", "paused" if self.paused else "resumed", self.core.tick)
+            else:
+                self.counts["bad_controls"] += 1
+                log.warning("ignored sim control %r (servo %d)", msg.command, msg.servo_id)
+                return
+            self.counts["controls"] += 1
+
+    # ---------------------------------------------------------------------------------- outputs
+    def advance(self) -> None:
+        """Step one control period and publish the tick and the truth (caller holds the lock)."""
+        self.core.step()
+        tick, now_ns = self.core.tick, self.core.time_ns
+        self._tick_pub.put(m.SimTick(stamp_ns=now_ns, seq=self._tick_pub.next_seq(), tick=tick, sim_time_ns=now_ns))
+        self.publish_truth()
+
+    def publish_truth(self) -> None:
+        tr = self.core.truth()
+        self._truth_pub.put(m.SimTruth(stamp_ns=tr.sim_time_ns, seq=self._truth_pub.next_seq(),
+                                       sim_time_s=tr.sim_time_ns * 1e-9, foot_x_m=tr.foot_x_m, foot_z_m=tr.foot_z_m,
+                                       hip_z_m=tr.hip_z_m, contact=tr.contact, pitch_rad=tr.pitch_pos_rad,
+                                       yaw_rad=tr.yaw_pos_rad))
+
+    def info(self) -> dict[str, float]:
+        """Status-queryable values: counters, tick, sim time, servo modes and faults."""
+        with self.lock:
+            out = {k: float(v) for k, v in self.counts.items()}
+            out.update(tick=float(self.core.tick), sim_time_s=self.core.time_s, paused=float(self.paused))
+            for sid, servo in self.core.servos.items():
+                out[f"servo{sid}_mode"] = float(servo.mode)
+                out[f"servo{sid}_fault"] = float(servo.fault)
+            return out
+
+    # ---------------------------------------------------------------------------------- loops
+    def run_lockstep(self, stop: threading.Event, stall_s: float) -> None:
+        """Advance when every servo had its frame.  Once frames have flowed, ``stall_s`` (wall) without one
+        means the bridge is gone: run on in real time until frames come back (0 disables)."""
+        period_s = self.core.period_ns * 1e-9
+        last_frame: float | None = None
+        next_free: float | None = None
+        while not stop.is_set():
+            now = time.monotonic()
+            if next_free is None and stall_s > 0.0 and last_frame is not None and now - last_frame >= stall_s:
+                self.counts["stalls"] += 1
+                log.warning("no frames for %.2f s: running on in real time", stall_s)
+                next_free = now
+            wait = RECV_POLL_S if next_free is None else min(RECV_POLL_S, max(0.0, next_free - now))
+            msg = self.bus.recv(wait)
+            with self.lock:
+                if msg is not None:
+                    last_frame, next_free = time.monotonic(), None
+                    self.on_frame(msg)
+                    if self.core.all_commanded and not self.paused:
+                        self.advance()
+                elif next_free is not None and time.monotonic() >= next_free:
+                    if not self.paused:
+                        self.advance()
+                    next_free = max(next_free + period_s, time.monotonic() - period_s)
+
+    def run_realtime(self, stop: threading.Event) -> None:
+        """Step on a monotonic timer in a thread; answer frames here as they come."""
+        stepper = threading.Thread(target=self._step_on_timer, args=(stop,), name="sim-clock", daemon=True)
+        stepper.start()
+        try:
+            while not stop.is_set():
+                msg = self.bus.recv(RECV_POLL_S)
+                if msg is not None:
+                    with self.lock:
+                        self.on_frame(msg)
+        finally:
+            stop.set()
+            stepper.join(timeout=1.0)
+
+    def _step_on_timer(self, stop: threading.Event) -> None:
+        period_s = self.core.period_ns * 1e-9
+        deadline = time.monotonic() + period_s
+        while not stop.wait(max(0.0, deadline - time.monotonic())):
+            with self.lock:
+                if not self.paused:
+                    self.advance()
+            deadline += period_s
+            if time.monotonic() - deadline > period_s:  # more than a period late: re-anchor, don't burst
+                self.counts["overruns"] += 1
+                deadline = time.monotonic() + period_s
+
+
+# ------------------------------------------------------------------------------------------- CLI
+def build_parser(parser: argparse.ArgumentParser) -> None:
+    add_common_args(parser, course=True)
+    parser.add_argument("--time-mode", choices=["lockstep", "realtime"], default="lockstep",
+                        help="lockstep: advance one period per tick of frames (default); realtime: wall clock")
+    parser.add_argument("--channel", default=None, help="CAN channel (default servos.channel)")
+    parser.add_argument("--flat", action="store_true", help="no obstacles (ignore --course)")
+
+
+def _open_bus(channel: str, endpoint: str, namespace: str | None) -> can.BusABC:
+    try:
+        return can.Bus(interface="hopper_zenoh", channel=channel, zenoh_connect=endpoint, sender="sim",
+                       namespace=namespace)
+    except can.CanError as exc:
+        raise ConfigError("--connect", f"cannot open the CAN link: {exc}", endpoint, source="cli") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging("sim", args.log_level)
+    common = load_common(args)
+    robot = common.robot
+    core = SimCore(robot, None if args.flat else common.course)
+    channel = args.channel or robot.servos.channel
+    shell: SimShell | None = None
+
+    def info() -> dict[str, float]:
+        return shell.info() if shell is not None else {}
+
+    bus = _open_bus(channel, common.zenoh.connect[0], common.zenoh.namespace)
+    try:
+        with Service("sim", common.zenoh, info=info) as svc:
+            svc.install_signal_handlers()
+            shell = SimShell(core, svc, bus)
+            with shell.lock:
+                shell.publish_truth()
+            log.info("ready: %s mode, %.0f Hz x %d substeps, servos %s on %s", args.time_mode, robot.sim.rate_hz,
+                     robot.sim.substeps, sorted(core.servo_ids), channel)
+            if args.time_mode == "lockstep":
+                shell.run_lockstep(svc.stop_event, robot.sim.lockstep_stall_s)
+            else:
+                shell.run_realtime(svc.stop_event)
+    finally:
+        bus.shutdown()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("hopper-sim", build_parser, run, argv, description=__doc__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
