@@ -47,6 +47,7 @@ from shared.mcap_io import read_log
 FIGURES = ("trajectory.png", "torques.png", "foot_xz.png")
 WANTED = (t.JOINT_STATE, t.FOOT_STATE, t.JOINT_COMMAND, t.SIM_TRUTH, t.PLAN, t.COURSE, t.CONTROLLER_EVENTS)
 TOUCHDOWN = "TOUCHDOWN"
+TRANSITION_EVENT = "transition"
 STATE_COLOURS = {"STAGING": "tab:blue", "EXERTION": "tab:red", "FLIGHT": "tab:green", "TOUCHDOWN": "tab:orange",
                  "REPOSITION": "tab:purple"}
 SPARE_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
@@ -247,10 +248,11 @@ def _measured_tau(data: dict[type, _Stamped], t0_ns: int) -> tuple[np.ndarray, n
 
 def _touchdown_times(data: dict[type, _Stamped], commands: Commands | None,
                      t0_ns: int) -> list[tuple[float, int]]:
-    """(time [s], log time [ns]) of each measured landing: controller events, else state labels, else contact."""
+    """(time [s], log time [ns]) of each measured landing: the controller's transition events into TOUCHDOWN,
+    else the state labels of its commands, else the estimator's contact edges."""
     events = data.get(m.ControllerEvent, _Stamped())
     found = [((e.stamp_ns - t0_ns) * 1e-9, ln) for e, ln in zip(events.msgs, events.log_ns)
-             if e.to_state.upper() == TOUCHDOWN and e.from_state.upper() != TOUCHDOWN]
+             if e.event == TRANSITION_EVENT and e.to_state.upper() == TOUCHDOWN and e.from_state.upper() != TOUCHDOWN]
     if found:
         return sorted(found)
     if commands is not None:

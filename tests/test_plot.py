@@ -116,6 +116,9 @@ def _synth(plan: m.Plan) -> Synth:
         if prev is not None and state != prev:
             out.events.append(m.ControllerEvent(stamp_ns=stamp, seq=len(out.events), event="transition",
                                                 from_state=prev, to_state=state, jump=k, values={}))
+            if state == "TOUCHDOWN":  # not a landing: a resume from hold into the same state
+                out.events.append(m.ControllerEvent(stamp_ns=stamp + 1, seq=len(out.events), event="resume",
+                                                    from_state="HOLD", to_state=state, jump=k, values={}))
         prev = state
     return out
 
@@ -198,7 +201,7 @@ def test_pd_torque_uses_velocity_error() -> None:
 def test_touchdowns_from_controller_events_win(tmp_path: Path, synth: Synth, plan: m.Plan) -> None:
     path = write_log(tmp_path / "ev.mcap", synth, [(0, plan)], events=True)
     run = plot.load_run(path, ROBOT)
-    td_events = [e for e in synth.events if e.to_state == "TOUCHDOWN"]
+    td_events = [e for e in synth.events if e.to_state == "TOUCHDOWN" and e.event == "transition"]
     t0 = synth.joints[0].stamp_ns
     assert [td.t_s for td in run.touchdowns] == pytest.approx([(e.stamp_ns - t0) * 1e-9 for e in td_events])
 
