@@ -7,6 +7,7 @@ tool is tested without the real estimator, controller or planner.
 from __future__ import annotations
 
 import functools
+import re
 import subprocess
 import sys
 import threading
@@ -279,3 +280,40 @@ def test_cli_missing_log_and_dead_router(tmp_path: Path, free_port: int, log_pat
     assert proc.returncode == 2 and "cannot open a zenoh client session" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
 
+
+
+def test_service_that_leaves_the_bus_ends_the_replay(router: ZenohSettings, log_path: Path, tmp_path: Path) -> None:
+    est = Service("estimator", router).__enter__()
+    pub = est.publisher(t.FOOT_STATE)
+    answered = threading.Event()
+
+    def on_joint(js: m.JointState) -> None:
+        if js.seq < 10:
+            pub.put(_foot(js.seq))
+        elif not answered.is_set():
+            answered.set()
+            threading.Thread(target=est.close).start()  # the process "dies" after ten answers
+
+    est.subscribe(t.JOINT_STATE, on_joint)
+    est.subscribe(t.PLAN, lambda plan: None)
+    try:  # the Plan and 11 joint states went out when the 11th answer failed to come
+        with pytest.raises(HopperError, match="service estimator left the bus after 12 inputs"):
+            rp.replay_service(log_path, "estimator", tmp_path / "e.mcap", router, timeout_s=0.5, settle_s=0.01)
+    finally:
+        est.close()
+    assert [f.seq for f in _recorded(tmp_path / "e.mcap", t.FOOT_STATE)] == list(range(10))
+
+
+def test_cli_replay_stops_cleanly_on_sigterm(router: ZenohSettings, router_endpoint: str, log_path: Path,
+                                             spawn: Any) -> None:
+    with Service("listener", router) as svc:
+        lis = Listener(svc, t.JOINT_STATE)
+        proc = spawn("hopper", "replay", str(log_path), "--speed", "0.01", "--topics", "joint_state",
+                     "--connect", router_endpoint)
+        lis.wait("joint_state", 2, timeout=30.0)
+        assert proc.stop(timeout=10.0) == 0
+        found = re.search(r"replayed (\d+) messages on 1 keys", proc.stdout())
+        assert found is not None, proc.stdout() + proc.stderr()
+        replayed = int(found.group(1))
+        assert 2 <= replayed < N
+        assert [j.seq for j in lis.wait("joint_state", replayed)] == list(range(replayed))
