@@ -137,8 +137,10 @@ class FoxgloveServer:
             self._bad(f"{key}: {exc}")
             return
         self.service.counters.rx(topic.name)
-        self._channel(key, type(msg)).log(json.dumps(to_json_dict(msg), separators=(",", ":"), allow_nan=False))
-        self._forwarded += 1
+        channel = self._channel(key, type(msg))
+        if channel.has_sinks():  # no JSON work while no client subscribed to this topic
+            channel.log(json.dumps(to_json_dict(msg), separators=(",", ":"), allow_nan=False))
+            self._forwarded += 1
         self._log_scene(msg)
 
     def _log_scene(self, msg: m.Message) -> None:

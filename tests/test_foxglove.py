@@ -85,16 +85,24 @@ def _subscribe(ws: ClientConnection, sub_id: int, channel: dict[str, Any]) -> No
 
 
 def test_bus_message_reaches_a_websocket_client_as_schema_json(router: ZenohSettings, server: FoxgloveServer,
-                                                               client: ClientConnection) -> None:
+                                                               client: ClientConnection,
+                                                               wait_until: Callable[..., Any]) -> None:
     info = json.loads(client.recv(timeout=TIMEOUT_S))
     assert info["op"] == "serverInfo" and info["name"] == "hopper"
     ch = _channels(client, {t.JOINT_STATE.key()})[t.JOINT_STATE.key()]
     assert (ch["encoding"], ch["schemaEncoding"], ch["schemaName"]) == ("json", "jsonschema", "hopper.JointState")
     assert json.loads(ch["schema"]) == json_schema(m.JointState)
-    _subscribe(client, 1, ch)
     with Service("fox-test-pub", router) as pub_svc:
         pub = pub_svc.publisher(t.JOINT_STATE)
         sent: list[m.JointState] = []
+
+        def received() -> float:
+            pub.put(_joint(0))
+            return server.service.status().received.get("joint_state", 0.0)
+
+        wait_until(received, timeout=TIMEOUT_S, what="the server receiving joint states")
+        assert server.service.status().info["forwarded"] == 0  # nobody subscribed: no JSON work
+        _subscribe(client, 1, ch)
 
         def publish() -> None:
             sent.append(_joint(len(sent)))
