@@ -372,61 +372,81 @@ def _from_plain(cls: type, d: Any, path: str, skip: tuple[str, ...] = ()) -> Any
     if not isinstance(d, dict):
         raise DecodeError(path or "<payload>", f"expected a map, got {type(d).__name__}")
     specs = _specs(cls)
-    names = {s.name for s in specs}
-    for k in d:
-        if k not in names and k not in skip:
-            raise DecodeError(f"{path}{k}" if isinstance(k, str) else f"{path}<key>", "unexpected field")
+    if len(d) != len(specs) + len(skip):
+        names = {s.name for s in specs}
+        for k in d:
+            if k not in names and k not in skip:
+                raise DecodeError(f"{path}{k}" if isinstance(k, str) else f"{path}<key>", "unexpected field")
     kwargs: dict[str, Any] = {}
     for s in specs:
-        p = f"{path}{s.name}"
-        if s.name not in d:
-            raise DecodeError(p, "missing field")
-        v = d[s.name]
-        if s.kind == "float":
-            kwargs[s.name] = _float(v, p, s.nan_ok)
-        elif s.kind == "int":
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise DecodeError(p, f"expected an integer, got {type(v).__name__}")
-            if not -(1 << 63) <= v < (1 << 64):
-                raise DecodeError(p, "integer out of range")
+        try:
+            v = d[s.name]
+        except KeyError:
+            raise DecodeError(f"{path}{s.name}", "missing field") from None
+        kind = s.kind
+        tv = type(v)
+        # fast path for well-typed scalars; anything unusual takes the checked path in _field
+        if _plain_ok(kind, tv, v, s.nan_ok):
             kwargs[s.name] = v
-        elif s.kind == "bool":
-            if not isinstance(v, bool):
-                raise DecodeError(p, f"expected a bool, got {type(v).__name__}")
-            kwargs[s.name] = v
-        elif s.kind == "str":
-            if not isinstance(v, str):
-                raise DecodeError(p, f"expected a string, got {type(v).__name__}")
-            if len(v) > MAX_STR_LEN:
-                raise DecodeError(p, f"string longer than {MAX_STR_LEN}")
-            kwargs[s.name] = v
-        elif s.kind == "bytes":
-            if not isinstance(v, bytes):
-                raise DecodeError(p, f"expected bytes, got {type(v).__name__}")
-            kwargs[s.name] = v
-        elif s.kind in ("floats", "parts"):
-            if not isinstance(v, (list, tuple)):
-                raise DecodeError(p, f"expected an array, got {type(v).__name__}")
-            if len(v) > MAX_ARRAY_LEN:
-                raise DecodeError(p, f"array longer than {MAX_ARRAY_LEN}")
-            if s.kind == "floats":
-                kwargs[s.name] = tuple(_float(x, f"{p}[{i}]", s.nan_ok) for i, x in enumerate(v))
-            else:
-                kwargs[s.name] = tuple(_from_plain(s.part, x, f"{p}[{i}].") for i, x in enumerate(v))  # type: ignore[arg-type]
-        elif s.kind == "fdict":
-            if not isinstance(v, dict):
-                raise DecodeError(p, f"expected a map, got {type(v).__name__}")
-            if len(v) > MAX_ARRAY_LEN:
-                raise DecodeError(p, f"map larger than {MAX_ARRAY_LEN}")
-            out = {}
-            for k, x in v.items():
-                if not isinstance(k, str):
-                    raise DecodeError(f"{p}.<key>", f"expected string keys, got {type(k).__name__}")
-                out[k] = _float(x, f"{p}.{k}", s.nan_ok)
-            kwargs[s.name] = out
-        elif s.kind == "part":
-            kwargs[s.name] = _from_plain(s.part, v, f"{p}.")  # type: ignore[arg-type]
+        else:
+            kwargs[s.name] = _field(s, v, f"{path}{s.name}")
     return cls(**kwargs)
+
+
+def _plain_ok(kind: str, tv: type, v: Any, nan_ok: bool) -> bool:
+    if kind == "float":
+        return tv is float and (nan_ok or v - v == 0.0)
+    if kind == "int":
+        return tv is int and -(1 << 63) <= v < (1 << 64)
+    if kind == "bool":
+        return tv is bool
+    return kind == "str" and tv is str and len(v) <= MAX_STR_LEN
+
+
+def _field(s: _Spec, v: Any, p: str) -> Any:
+    """Checked conversion of one field value (raises DecodeError naming ``p``)."""
+    if s.kind == "float":
+        return _float(v, p, s.nan_ok)
+    if s.kind == "int":
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise DecodeError(p, f"expected an integer, got {type(v).__name__}")
+        if not -(1 << 63) <= v < (1 << 64):
+            raise DecodeError(p, "integer out of range")
+        return v
+    if s.kind == "bool":
+        if not isinstance(v, bool):
+            raise DecodeError(p, f"expected a bool, got {type(v).__name__}")
+        return v
+    if s.kind == "str":
+        if not isinstance(v, str):
+            raise DecodeError(p, f"expected a string, got {type(v).__name__}")
+        if len(v) > MAX_STR_LEN:
+            raise DecodeError(p, f"string longer than {MAX_STR_LEN}")
+        return v
+    if s.kind == "bytes":
+        if not isinstance(v, bytes):
+            raise DecodeError(p, f"expected bytes, got {type(v).__name__}")
+        return v
+    if s.kind in ("floats", "parts"):
+        if not isinstance(v, (list, tuple)):
+            raise DecodeError(p, f"expected an array, got {type(v).__name__}")
+        if len(v) > MAX_ARRAY_LEN:
+            raise DecodeError(p, f"array longer than {MAX_ARRAY_LEN}")
+        if s.kind == "floats":
+            return tuple(_float(x, f"{p}[{i}]", s.nan_ok) for i, x in enumerate(v))
+        return tuple(_from_plain(s.part, x, f"{p}[{i}].") for i, x in enumerate(v))  # type: ignore[arg-type]
+    if s.kind == "fdict":
+        if not isinstance(v, dict):
+            raise DecodeError(p, f"expected a map, got {type(v).__name__}")
+        if len(v) > MAX_ARRAY_LEN:
+            raise DecodeError(p, f"map larger than {MAX_ARRAY_LEN}")
+        out = {}
+        for k, x in v.items():
+            if not isinstance(k, str):
+                raise DecodeError(f"{p}.<key>", f"expected string keys, got {type(k).__name__}")
+            out[k] = _float(x, f"{p}.{k}", s.nan_ok)
+        return out
+    return _from_plain(s.part, v, f"{p}.")  # type: ignore[arg-type]
 
 
 def from_dict(d: Any, expected: type[M] | None = None) -> Any:
