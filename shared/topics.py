@@ -59,7 +59,8 @@ JOINT_COMMAND = _rt("joint_command", "controller/command", m.JointCommand, 500.0
 FOOT_STATE = _rt("foot_state", "estimator/foot_state", m.FootState, 500.0, "state")
 CAN_FRAMES = _rt("can_frames", "can/{channel}", m.CanFrame, 2000.0, "command")
 SIM_TICK = _rt("sim_tick", "sim/tick", m.SimTick, 500.0, "event")
-SIM_TRUTH = Topic("sim_truth", "sim/truth", m.SimTruth, 500.0, "state", priority="DATA_HIGH", express=True)
+# SIM_TRUTH is batched (express off): ground truth is off the control path
+SIM_TRUTH = Topic("sim_truth", "sim/truth", m.SimTruth, 500.0, "state", priority="DATA_HIGH")
 SIM_CONTROL = Topic("sim_control", "sim/control", m.SimControl, None, "command", priority="INTERACTIVE_HIGH")
 BRIDGE_EVENTS = Topic("bridge_events", "bridge/events", m.SafetyEvent, None, "event", priority="INTERACTIVE_HIGH")
 CONTROLLER_EVENTS = Topic("controller_events", "controller/events", m.ControllerEvent, None, "event",
