@@ -1,0 +1,95 @@
+"""Rigorous lower bound: branch-and-bound over landing cells with a Lagrangian-shifted min-plus DP.
+
+Each round bounds every arc (cell pair) rigorously, runs the DP, prunes arcs that cannot beat the incumbent and
+halves the cells whose best chain is still below the target ``ub·(1 - tol)``. The shift ``mu`` (the incumbent's
+marginal cost of each landing) telescopes out of the chain sum, so it changes no value, only how tight the
+per-arc bounds are near the incumbent.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.planner import cells
+from services.planner.course_model import CourseModel
+from services.planner.jump import FloatArray, JumpModel, flight
+from services.planner.primal import Candidate, max_reach, min_angle
+
+FD_STEP_M = 1e-6
+MIN_CELL_M = 1e-7
+
+
+@dataclass(frozen=True)
+class BoundResult:
+    """The best proven lower bound (s), the surviving layers and arcs, and the rounds run."""
+
+    lower_s: float
+    layers: list[cells.Layer]
+    arcs: list[cells.Arcs]
+    rounds: int
+
+
+def _jump_time(cm: CourseModel, jm: JumpModel, start: tuple[float, float], end: tuple[float, float]) -> float:
+    """Cheapest flight time (s) from landing ``start`` to ``end`` (m), NaN if none is found."""
+    (xp, zp), (x, z) = start, end
+    th = min_angle(jm, np.array([xp]), np.array([zp]), np.array([x]), np.array([z]), edges=cm.crossed(xp, x))
+    if np.isnan(th[0]):
+        return np.nan
+    return float(flight(jm, xp, zp, x, z, theta=th)[0][0])
+
+
+def _derivative(f: Callable[[float], float], x: float, lo: float, hi: float) -> float:
+    """Central (else one-sided) finite difference of ``f`` at ``x`` inside ``[lo, hi]``; NaN if undefined."""
+    a, b = max(x - FD_STEP_M, lo), min(x + FD_STEP_M, hi)
+    fa, fx, fb = f(a), f(x), f(b)
+    for (p, fp), (q, fq) in (((a, fa), (b, fb)), ((x, fx), (b, fb)), ((a, fa), (x, fx))):
+        if q > p and np.isfinite(fp) and np.isfinite(fq):
+            return (fq - fp) / (q - p)
+    return np.nan
+
+
+def marginal_costs(cm: CourseModel, jm: JumpModel, cand: Candidate) -> FloatArray:
+    """``mu[n] = -d t_n / d x_n`` (s/m) at the incumbent (else ``d t_{n+1} / d x_n``), 0 at start and goal."""
+    n = len(cand.segs)
+    mu = np.zeros(n + 1)
+    x, z = cand.x, cand.z
+    for k in range(1, n):
+        seg = cm.segments[cand.segs[k - 1]]
+        d_in = _derivative(lambda v, k=k: _jump_time(cm, jm, (x[k - 1], z[k - 1]), (v, z[k])), x[k], seg.lo_m, seg.hi_m)
+        d_out = _derivative(lambda v, k=k: _jump_time(cm, jm, (v, z[k]), (x[k + 1], z[k + 1])), x[k], seg.lo_m,
+                            seg.hi_m)
+        mu[k] = -d_in if np.isfinite(d_in) else (d_out if np.isfinite(d_out) else 0.0)
+    return mu
+
+
+def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, tol: float, cell_m: float,
+                budget_s: float) -> BoundResult:
+    """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub`` or time runs out."""
+    t_end = time.perf_counter() + budget_s
+    n = len(cand.segs)
+    mu = marginal_costs(cm, jm, cand)
+    reach = max_reach(jm, cm)
+    cache = cells.BoundCache()
+    layers = cells.initial_layers(cm, n, cell_m)
+    target = ub * (1.0 - tol)
+    best = -np.inf
+    rounds = 0
+    while True:
+        rounds += 1
+        arcs = cells.build_arcs(cm, jm, layers, reach, cache)
+        costs = cells.shifted_costs(jm, layers, arcs, mu)
+        lb, through, _ = cells.dp_bound(layers, arcs, costs)
+        best = max(best, lb)
+        if best >= target or time.perf_counter() > t_end:
+            return BoundResult(best, layers, arcs, rounds)
+        layers, arcs = cells.prune(layers, arcs, through, ub + 1e-9)
+        costs = cells.shifted_costs(jm, layers, arcs, mu)
+        _, _, cell_value = cells.dp_bound(layers, arcs, costs)
+        grown = [layers[0]]
+        for layer, value in zip(layers[1:-1], cell_value[1:-1]):
+            grown.append(cells.split(layer, (value < target) & (layer.hi - layer.lo > MIN_CELL_M)))
+        layers = [*grown, layers[-1]]

@@ -1,0 +1,175 @@
+"""``hopper-planner``: the planner process.
+
+- publishes the active plan on ``topics.PLAN`` at start-up and whenever the course changes
+  (a :class:`CourseSpec` on ``topics.COURSE``, e.g. an obstacle moved);
+- replans the rest of the course on every :class:`ReplanRequest` (sent by the controller after a
+  landing) and publishes the result with ``first_jump`` set;
+- answers the ``topics.PLAN_QUERY`` queryable: a CourseSpec payload plans that course from its start,
+  a ReplanRequest payload replans the active course, no payload returns the active plan.
+
+Solving happens on one worker thread; the newest course always wins over queued ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from services.planner.core import Plan as CorePlan
+from services.planner.core import plan as solve_plan
+from shared import messages as m
+from shared import topics as t
+from shared.config import Course, RobotConfig, course_from_spec
+from shared.errors import ConfigError, DecodeError, HopperError
+from shared.runtime import Service, setup_logging
+from shared.service_cli import add_common_args, load_common, run_main
+
+
+def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int) -> m.Plan:
+    """The core result as the bus message."""
+    jumps = tuple(m.PlanJump(t_s=j.t_s, v_mps=j.v_mps, theta_deg=j.theta_deg, x_takeoff_m=j.x_takeoff_m,
+                             z_takeoff_m=j.z_takeoff_m, x_land_m=j.x_land_m, z_land_m=j.z_land_m,
+                             surface=j.surface, surface_height_m=j.surface_height_m,
+                             staging_theta_deg=j.staging_theta_deg) for j in p.jumps)
+    return m.Plan(stamp_ns=stamp_ns, seq=plan_id, plan_id=plan_id, course_name=p.course_name, status=p.status,
+                  objective_s=p.objective_s, bound_s=p.bound_s, gap=p.gap, solve_time_s=p.solve_time_s,
+                  start_x_m=p.start_x_m, start_z_m=p.start_z_m, first_jump=first_jump, jumps=jumps,
+                  message=p.message)
+
+
+@dataclass(frozen=True)
+class _Job:
+    course: Course
+    start: tuple[float, float] | None
+    n_jumps: int | None
+    first_jump: int
+    reply: queue.Queue[m.Plan] | None = None
+
+
+class PlannerShell:
+    """Owns the active course and plan; runs the pure core on a worker thread."""
+
+    def __init__(self, svc: Service, robot: RobotConfig, course: Course) -> None:
+        self.svc, self.robot, self.course = svc, robot, course
+        self.active: m.Plan | None = None
+        self._jobs: queue.Queue[_Job] = queue.Queue()
+        self._pub = svc.publisher(t.PLAN)
+        self._ids = 0
+        self._lock = threading.Lock()
+
+    # inputs -----------------------------------------------------------------------------------
+    def on_course(self, spec: m.CourseSpec) -> None:
+        try:
+            course = course_from_spec(spec)
+        except ConfigError as exc:
+            self.svc.counters.bad(f"course rejected: {exc}")
+            self.svc.log.warning("course rejected: %s", exc)
+            return
+        self.svc.log.info("new course %s", course.name)
+        self._jobs.put(_Job(course, None, course.n_jumps, 0))
+
+    def on_replan(self, req: m.ReplanRequest) -> None:
+        self._jobs.put(self._replan_job(req))
+
+    def _replan_job(self, req: m.ReplanRequest, reply: queue.Queue[m.Plan] | None = None) -> _Job:
+        total = self.course.n_jumps or (self.active.first_jump + len(self.active.jumps) if self.active else None)
+        remaining = None if total is None else max(1, total - req.next_jump)
+        return _Job(self.course, (req.x_m, req.z_m), remaining, req.next_jump, reply)
+
+    def on_query(self, query: zenoh.Query) -> m.Plan | None:
+        if query.payload is None:
+            return self.active
+        try:
+            msg = m.decode(query.payload.to_bytes())
+        except DecodeError as exc:
+            raise HopperError(f"bad query payload: {exc}") from None
+        reply: queue.Queue[m.Plan] = queue.Queue(1)
+        if isinstance(msg, m.CourseSpec):
+            course = course_from_spec(msg)
+            job = _Job(course, None, course.n_jumps, 0, reply)
+        elif isinstance(msg, m.ReplanRequest):
+            job = self._replan_job(msg, reply)
+        else:
+            raise HopperError(f"query payload must be CourseSpec or ReplanRequest, got {type(msg).__name__}")
+        self._jobs.put(job)
+        return reply.get(timeout=30.0)
+
+    # worker -----------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._jobs.put(_Job(self.course, None, self.course.n_jumps, 0))
+        threading.Thread(target=self._work, name="planner-worker", daemon=True).start()
+
+    def _work(self) -> None:
+        while not self.svc.stop_event.is_set():
+            try:
+                job = self._jobs.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if job.reply is None and job.first_jump == 0 and self._newer_course_queued():
+                continue
+            self._solve(job)
+
+    def _newer_course_queued(self) -> bool:
+        with self._jobs.mutex:
+            return any(j.first_jump == 0 and j.reply is None for j in self._jobs.queue)
+
+    def _solve(self, job: _Job) -> None:
+        try:
+            result = solve_plan(job.course, self.robot, start=job.start, n_jumps=job.n_jumps)
+        except HopperError as exc:
+            self.svc.log.error("planning failed: %s", exc)
+            self.svc.counters.bad(str(exc))
+            return
+        with self._lock:
+            self._ids += 1
+            msg = to_message(result, self._ids, job.first_jump, time.monotonic_ns())
+        self.svc.log.info("plan %d: %s, %d jumps from jump %d, objective %.6f s, gap %.2e, %.1f ms",
+                          msg.plan_id, msg.status, len(msg.jumps), job.first_jump, msg.objective_s, msg.gap,
+                          1e3 * msg.solve_time_s)
+        if job.reply is not None:
+            job.reply.put(msg)
+            return
+        if msg.status != "infeasible":
+            self.course = job.course
+            self.active = msg
+        self._pub.put(msg)
+
+    def info(self) -> dict[str, Any]:
+        a = self.active
+        return {"plans": float(self._ids), "objective_s": a.objective_s if a else float("nan"),
+                "gap": a.gap if a else float("nan")}
+
+
+def build_parser(parser: argparse.ArgumentParser) -> None:
+    add_common_args(parser, course=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    common = load_common(args)
+    assert common.course is not None
+    setup_logging("planner", args.log_level)
+    shell: PlannerShell | None = None
+    with Service("planner", common.zenoh, info=lambda: shell.info() if shell else {}) as svc:
+        svc.install_signal_handlers()
+        shell = PlannerShell(svc, common.robot, common.course)
+        svc.subscribe(t.COURSE, shell.on_course)
+        svc.subscribe(t.REPLAN_REQUEST, shell.on_replan)
+        svc.queryable(t.PLAN_QUERY, shell.on_query)
+        shell.start()
+        svc.wait()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("hopper-planner", build_parser, run, argv, description=__doc__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""The formulation of record: a cvxpy mixed-integer relaxation over landing-cell arcs, solved by HiGHS.
+
+Binary ``y[e]`` picks arc ``e`` (jump ``n`` from a cell of landing ``n-1`` to a cell of landing ``n``); which
+cells are picked fixes the surfaces and therefore the issue's ``δa``/``δb`` (past front/back edge) binaries.
+Continuous, disaggregated ``xp[e]``, ``x[e]``, ``t[e]`` hold the take-off and landing x (m) and the flight time
+(s) of the picked arc. Flow conservation makes the picks a chain; per-cell x conservation makes consecutive
+jumps share their landing exactly. The time obeys the arc's constant bound and its secant under-estimator in
+``a = x - xp + dx_foot`` (valid on the arc's box, see :mod:`services.planner.arcs`). The optimum is a valid lower
+bound on Σt, at least as tight as the cell DP it refines.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from services.planner.cells import Arcs, Layer
+from services.planner.course_model import CourseModel
+from services.planner.jump import JumpModel
+
+
+def _incidence(arcs: list[Arcs], layers: list[Layer], offsets: list[int], n_arcs: int,
+               k: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """(into, out of) cell matrices for inner layer ``k``: rows are cells, columns are arcs."""
+    into = sp.csr_matrix((np.ones(arcs[k - 1].dst.size), (arcs[k - 1].dst, offsets[k - 1] + np.arange(
+        arcs[k - 1].dst.size))), shape=(layers[k].size, n_arcs))
+    out = sp.csr_matrix((np.ones(arcs[k].src.size), (arcs[k].src, offsets[k] + np.arange(arcs[k].src.size))),
+                        shape=(layers[k].size, n_arcs))
+    return into, out
+
+
+def build_problem(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs]) -> cp.Problem:
+    """The mixed-integer relaxation; its optimal value is a lower bound on the N-jump optimum (s)."""
+    sizes = [a.src.size for a in arcs]
+    offsets = [0, *np.cumsum(sizes).tolist()]
+    m = offsets[-1]
+    cat = lambda f: np.concatenate([f(k, a) for k, a in enumerate(arcs)])  # noqa: E731
+    p_lo, p_hi = cat(lambda k, a: layers[k].lo[a.src]), cat(lambda k, a: layers[k].hi[a.src])
+    x_lo, x_hi = cat(lambda k, a: layers[k + 1].lo[a.dst]), cat(lambda k, a: layers[k + 1].hi[a.dst])
+    b = {f: cat(lambda k, a, f=f: getattr(a.bounds, f)) for f in ("a_lo", "a_hi", "t_lb", "a0", "t0", "slope")}
+    y = cp.Variable(m, boolean=True)
+    xp, x, t = cp.Variable(m), cp.Variable(m), cp.Variable(m)
+    a = x - xp + jm.dx_foot * y
+    cons = [xp >= cp.multiply(p_lo, y), xp <= cp.multiply(p_hi, y),
+            x >= cp.multiply(x_lo, y), x <= cp.multiply(x_hi, y),
+            a >= cp.multiply(b["a_lo"], y), a <= cp.multiply(b["a_hi"], y),
+            t >= cp.multiply(b["t_lb"], y),
+            t >= cp.multiply(b["t0"] - b["slope"] * b["a0"], y) + cp.multiply(b["slope"], a),
+            cp.sum(y[offsets[0]:offsets[1]]) == 1]
+    for k in range(1, len(layers) - 1):
+        into, out = _incidence(arcs, layers, offsets, m, k)
+        cons += [into @ y == out @ y, into @ x == out @ xp]
+    return cp.Problem(cp.Minimize(cp.sum(t)), cons)
+
+
+def milp_bound(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs]) -> float:
+    """Solve the relaxation with HiGHS; returns its proven dual bound (s), ``-inf`` if it did not solve."""
+    prob = build_problem(cm, jm, layers, arcs)
+    try:
+        prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9)
+    except cp.SolverError:
+        return -np.inf
+    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or prob.value is None:
+        return -np.inf
+    extra = prob.solver_stats.extra_stats if prob.solver_stats is not None else None
+    dual = getattr(extra, "mip_dual_bound", None) if extra is not None else None
+    value = float(prob.value)
+    return float(dual) if dual is not None and np.isfinite(dual) else value - 1e-9 * abs(value)
