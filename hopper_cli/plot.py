@@ -53,6 +53,8 @@ STATE_COLOURS = {"STAGING": "tab:blue", "EXERTION": "tab:red", "FLIGHT": "tab:gr
 SPARE_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 ARC_POINTS = 60
 ARC_MISMATCH_WARN_M = 0.02
+CLOCK_SLACK_S = 1.0
+SAME_CLOCK_FRACTION = 0.9
 
 
 # ----------------------------------------------------------------------------------- data
@@ -153,6 +155,34 @@ class _Stamped:
     log_ns: list[int] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class _TimeBase:
+    """Puts every stream on the joint samples' clock: t = (stamp - t0) in s.
+
+    A stream stamped by another clock (the controller stamps with its own monotonic clock, the sim with sim
+    time) is mapped through the recorder's log time instead, which every message shares.
+    """
+
+    t0_ns: int
+    ref_log_ns: np.ndarray
+    ref_t_s: np.ndarray
+
+    @classmethod
+    def of(cls, ref: _Stamped) -> _TimeBase:
+        order = np.argsort(np.asarray(ref.log_ns, dtype=np.int64), kind="stable")
+        stamps = np.asarray([msg.stamp_ns for msg in ref.msgs], dtype=np.int64)
+        t0 = int(stamps.min())
+        return cls(t0, np.asarray(ref.log_ns, dtype=np.float64)[order], (stamps[order] - t0) * 1e-9)
+
+    def times(self, stamps_ns: Sequence[int], log_ns: Sequence[int]) -> np.ndarray:
+        """Times [s] of messages with these stamps and log times."""
+        t = (np.asarray(stamps_ns, dtype=np.int64) - self.t0_ns) * 1e-9
+        lo, hi = self.ref_t_s.min() - CLOCK_SLACK_S, self.ref_t_s.max() + CLOCK_SLACK_S
+        if t.size == 0 or np.mean((t >= lo) & (t <= hi)) >= SAME_CLOCK_FRACTION:
+            return t
+        return np.interp(np.asarray(log_ns, dtype=np.float64), self.ref_log_ns, self.ref_t_s)
+
+
 def _collect(path: Path) -> dict[type, _Stamped]:
     wanted = {tp.msg for tp in WANTED}
     keys = [k for k in log_keys(path) if (s := split_key(k)) is not None and s[0].msg in wanted]
@@ -173,25 +203,35 @@ def _course_view(src: Course | m.CourseSpec) -> CourseView:
     return CourseView(src.name, src.start_x_m, src.goal_x_m, obstacles, restricted)
 
 
-def _foot_track(data: dict[type, _Stamped], robot: RobotConfig, t0_ns: int) -> Track:
-    feet = [f for f in data.get(m.FootState, _Stamped()).msgs if f.valid]
-    if feet:
-        feet.sort(key=lambda f: f.stamp_ns)
-        return Track(np.array([(f.stamp_ns - t0_ns) * 1e-9 for f in feet]), np.array([f.foot_x_m for f in feet]),
-                     np.array([f.foot_z_m for f in feet]), "estimator")
-    joints = sorted(data.get(m.JointState, _Stamped()).msgs, key=lambda j: j.stamp_ns)
+def _track(bucket: _Stamped, base: _TimeBase, keep: Any, xz: Any, source: str) -> Track:
+    """A time-sorted track of the messages ``keep`` accepts, positions from ``xz(msgs) -> (xs, zs)``."""
+    pairs = [(msg, ln) for msg, ln in zip(bucket.msgs, bucket.log_ns) if keep(msg)]
+    ts = base.times([msg.stamp_ns for msg, _ in pairs], [ln for _, ln in pairs])
+    order = np.argsort(ts, kind="stable")
+    xs, zs = xz([msg for msg, _ in pairs])
+    return Track(ts[order], np.asarray(xs, dtype=np.float64)[order], np.asarray(zs, dtype=np.float64)[order], source)
+
+
+def _foot_track(data: dict[type, _Stamped], robot: RobotConfig, base: _TimeBase) -> Track:
+    feet = data.get(m.FootState, _Stamped())
+    if any(f.valid for f in feet.msgs):
+        return _track(feet, base, lambda f: f.valid, lambda fs: ([f.foot_x_m for f in fs], [f.foot_z_m for f in fs]),
+                      "estimator")
     rig = kin.RigKinematics.from_config(robot.geometry)
-    poses = [rig.cylinder_pose(j.pitch_pos_rad, j.yaw_pos_rad, j.hip_pos_rad, j.knee_pos_rad) for j in joints]
-    return Track(np.array([(j.stamp_ns - t0_ns) * 1e-9 for j in joints]), np.array([p.foot_x_m for p in poses]),
-                 np.array([p.foot_z_m for p in poses]), "joint kinematics")
+
+    def fk(joints: list[m.JointState]) -> tuple[list[float], list[float]]:
+        poses = [rig.cylinder_pose(j.pitch_pos_rad, j.yaw_pos_rad, j.hip_pos_rad, j.knee_pos_rad) for j in joints]
+        return [p.foot_x_m for p in poses], [p.foot_z_m for p in poses]
+
+    return _track(data.get(m.JointState, _Stamped()), base, lambda j: True, fk, "joint kinematics")
 
 
-def _truth_track(data: dict[type, _Stamped], t0_ns: int) -> Track | None:
-    truths = sorted(data.get(m.SimTruth, _Stamped()).msgs, key=lambda s: s.stamp_ns)
-    if not truths:
+def _truth_track(data: dict[type, _Stamped], base: _TimeBase) -> Track | None:
+    truths = data.get(m.SimTruth)
+    if truths is None:
         return None
-    return Track(np.array([(s.stamp_ns - t0_ns) * 1e-9 for s in truths]), np.array([s.foot_x_m for s in truths]),
-                 np.array([s.foot_z_m for s in truths]), "sim truth")
+    return _track(truths, base, lambda s: True, lambda ss: ([s.foot_x_m for s in ss], [s.foot_z_m for s in ss]),
+                  "sim truth")
 
 
 def _joint_lookup(data: dict[type, _Stamped]) -> dict[int, tuple[int, float, float, float, float]]:
@@ -213,20 +253,24 @@ def _is_pure_torque(c: m.JointCommand) -> bool:
     return all(j.kp_nm_per_rad == 0.0 and j.kd_nms_per_rad == 0.0 for j in (c.hip, c.knee))
 
 
-def _commands(data: dict[type, _Stamped], t0_ns: int, warnings: list[str]) -> Commands | None:
+def _commands(data: dict[type, _Stamped], base: _TimeBase, warnings: list[str]) -> Commands | None:
+    """Commanded torques at the time of the joint state each command answers (``source_seq``); a pure-torque
+    command without one is placed by its log time."""
     bucket = data.get(m.JointCommand)
     if bucket is None:
         return None
     states = _joint_lookup(data)
-    rows: list[tuple[int, float, float, str, int]] = []
+    rows: list[tuple[float, float, float, str, int]] = []
     unmatched = 0
     for c, log_ns in zip(bucket.msgs, bucket.log_ns):
         s = states.get(c.source_seq)
         if s is not None:
             stamp, qh, qk, qdh, qdk = s
-            rows.append((stamp, _pd_torque(c.hip, qh, qdh), _pd_torque(c.knee, qk, qdk), c.state.upper(), log_ns))
+            rows.append(((stamp - base.t0_ns) * 1e-9, _pd_torque(c.hip, qh, qdh), _pd_torque(c.knee, qk, qdk),
+                         c.state.upper(), log_ns))
         elif _is_pure_torque(c):
-            rows.append((c.stamp_ns, c.hip.tau_ff_nm, c.knee.tau_ff_nm, c.state.upper(), log_ns))
+            rows.append((float(np.interp(log_ns, base.ref_log_ns, base.ref_t_s)), c.hip.tau_ff_nm,
+                         c.knee.tau_ff_nm, c.state.upper(), log_ns))
         else:
             unmatched += 1
     if unmatched:
@@ -234,33 +278,39 @@ def _commands(data: dict[type, _Stamped], t0_ns: int, warnings: list[str]) -> Co
     if not rows:
         return None
     rows.sort(key=lambda r: r[0])
-    return Commands(np.array([(r[0] - t0_ns) * 1e-9 for r in rows]), np.array([r[1] for r in rows]),
-                    np.array([r[2] for r in rows]), [r[3] for r in rows], np.array([r[4] for r in rows]))
+    return Commands(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), np.array([r[2] for r in rows]),
+                    [r[3] for r in rows], np.array([r[4] for r in rows]))
 
 
-def _measured_tau(data: dict[type, _Stamped], t0_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    joints = sorted(data.get(m.JointState, _Stamped()).msgs, key=lambda j: j.stamp_ns)
-    if not joints:
+def _measured_tau(data: dict[type, _Stamped], base: _TimeBase) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    joints = data.get(m.JointState)
+    if joints is None:
         return None
-    return (np.array([(j.stamp_ns - t0_ns) * 1e-9 for j in joints]), np.array([j.hip_tau_nm for j in joints]),
-            np.array([j.knee_tau_nm for j in joints]))
+    ts = base.times([j.stamp_ns for j in joints.msgs], joints.log_ns)
+    order = np.argsort(ts, kind="stable")
+    return (ts[order], np.array([j.hip_tau_nm for j in joints.msgs])[order],
+            np.array([j.knee_tau_nm for j in joints.msgs])[order])
+
+
+def _is_landing(e: m.ControllerEvent) -> bool:
+    return e.event == TRANSITION_EVENT and e.to_state.upper() == TOUCHDOWN and e.from_state.upper() != TOUCHDOWN
 
 
 def _touchdown_times(data: dict[type, _Stamped], commands: Commands | None,
-                     t0_ns: int) -> list[tuple[float, int]]:
-    """(time [s], log time [ns]) of each measured landing: the controller's transition events into TOUCHDOWN,
-    else the state labels of its commands, else the estimator's contact edges."""
-    events = data.get(m.ControllerEvent, _Stamped())
-    found = [((e.stamp_ns - t0_ns) * 1e-9, ln) for e, ln in zip(events.msgs, events.log_ns)
-             if e.event == TRANSITION_EVENT and e.to_state.upper() == TOUCHDOWN and e.from_state.upper() != TOUCHDOWN]
-    if found:
-        return sorted(found)
+                     base: _TimeBase) -> list[tuple[float, int]]:
+    """(time [s], log time [ns]) of each measured landing: the commands' state labels entering TOUCHDOWN (timed by
+    the state they answer), else the controller's transition events, else the estimator's contact edges."""
     if commands is not None:
         return [(float(commands.t_s[i]), int(commands.log_ns[i])) for i, s in enumerate(commands.states)
                 if s == TOUCHDOWN and (i == 0 or commands.states[i - 1] != TOUCHDOWN)]
+    events = data.get(m.ControllerEvent, _Stamped())
+    landings = [(e, ln) for e, ln in zip(events.msgs, events.log_ns) if _is_landing(e)]
+    if landings:
+        ts = base.times([e.stamp_ns for e, _ in landings], [ln for _, ln in landings])
+        return sorted((float(tt), ln) for tt, (_, ln) in zip(ts, landings))
     feet = data.get(m.FootState, _Stamped())
     pairs = sorted(zip(feet.msgs, feet.log_ns), key=lambda p: p[0].stamp_ns)
-    return [((f.stamp_ns - t0_ns) * 1e-9, ln) for i, (f, ln) in enumerate(pairs)
+    return [((f.stamp_ns - base.t0_ns) * 1e-9, ln) for i, (f, ln) in enumerate(pairs)
             if f.contact and i > 0 and not pairs[i - 1][0].contact]
 
 
@@ -295,19 +345,21 @@ def load_run(path: str | Path, robot: RobotConfig, course: Course | None = None)
     if not p.is_file():
         raise HopperError(f"{p}: no such log file")
     data = _collect(p)
-    stamps = [s.stamp_ns for tp in (m.JointState, m.FootState) for s in data.get(tp, _Stamped()).msgs]
-    if not stamps:
+    ref = data.get(m.JointState) or data.get(m.FootState)
+    if ref is None:
         raise HopperError(f"{p}: the log holds no JointState or FootState messages; nothing to plot")
-    t0_ns = min(stamps)
+    base = _TimeBase.of(ref)
     warnings: list[str] = []
-    foot = _foot_track(data, robot, t0_ns)
-    commands = _commands(data, t0_ns, warnings)
-    touchdowns = _touchdowns(_touchdown_times(data, commands, t0_ns), foot)
+    foot = _foot_track(data, robot, base)
+    if foot.t_s.size == 0:
+        raise HopperError(f"{p}: no valid foot estimate and no joint states; nothing to plot")
+    commands = _commands(data, base, warnings)
+    touchdowns = _touchdowns(_touchdown_times(data, commands, base), foot)
     specs = data.get(m.CourseSpec, _Stamped()).msgs
     view = _course_view(course) if course is not None else (_course_view(specs[-1]) if specs else None)
     plans = data.get(m.Plan, _Stamped())
-    return RunData(name=view.name if view else p.stem, foot=foot, truth=_truth_track(data, t0_ns), commands=commands,
-                   measured_tau=_measured_tau(data, t0_ns), course=view,
+    return RunData(name=view.name if view else p.stem, foot=foot, truth=_truth_track(data, base), commands=commands,
+                   measured_tau=_measured_tau(data, base), course=view,
                    planned=_plans_in_force(plans, touchdowns), touchdowns=touchdowns, n_plans=len(plans.msgs),
                    warnings=warnings)
 

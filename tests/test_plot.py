@@ -132,8 +132,11 @@ def plan_arc(j: m.PlanJump) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_log(path: Path, synth: Synth, plans: list[tuple[int, m.Plan]], *, course: m.CourseSpec | None = COURSE,
-              feet: bool = True, commands: bool = True, events: bool = False) -> Path:
-    """Write a log; ``plans`` are (index of the sample after which the plan is logged, plan)."""
+              feet: bool = True, commands: bool = True, events: bool = False, event_clock_ns: int = 0) -> Path:
+    """Write a log; ``plans`` are (index of the sample after which the plan is logged, plan).
+
+    ``event_clock_ns`` shifts the controller events' stamps (another clock), not their log times.
+    """
     with McapLogWriter(path) as w:
         if course is not None:
             w.write_msg(t.COURSE.key(), course, log_time_ns=1)
@@ -148,7 +151,8 @@ def write_log(path: Path, synth: Synth, plans: list[tuple[int, m.Plan]], *, cour
                 w.write_msg(t.JOINT_COMMAND.key(), synth.commands[i], log_time_ns=js.stamp_ns + 2)
         if events:
             for e in synth.events:
-                w.write_msg(t.CONTROLLER_EVENTS.key(), e, log_time_ns=e.stamp_ns + 3)
+                w.write_msg(t.CONTROLLER_EVENTS.key(), dataclasses.replace(e, stamp_ns=e.stamp_ns + event_clock_ns),
+                            log_time_ns=e.stamp_ns + 3)
     return path
 
 
@@ -198,12 +202,18 @@ def test_pd_torque_uses_velocity_error() -> None:
     assert plot._pd_torque(target, q=0.5, qd=1.0) == pytest.approx(0.25 + 3.0 * 0.5 + 0.5 * 1.0)
 
 
-def test_touchdowns_from_controller_events_win(tmp_path: Path, synth: Synth, plan: m.Plan) -> None:
-    path = write_log(tmp_path / "ev.mcap", synth, [(0, plan)], events=True)
+@pytest.mark.parametrize("event_clock_ns", [0, 3600 * 10**9])
+def test_touchdowns_from_controller_events_without_commands(tmp_path: Path, synth: Synth, plan: m.Plan,
+                                                            event_clock_ns: int) -> None:
+    """Events stamped by another clock (the controller's monotonic one) are placed by their log time."""
+    path = write_log(tmp_path / "ev.mcap", synth, [(0, plan)], commands=False, events=True,
+                     event_clock_ns=event_clock_ns)
     run = plot.load_run(path, ROBOT)
     td_events = [e for e in synth.events if e.to_state == "TOUCHDOWN" and e.event == "transition"]
     t0 = synth.joints[0].stamp_ns
-    assert [td.t_s for td in run.touchdowns] == pytest.approx([(e.stamp_ns - t0) * 1e-9 for e in td_events])
+    assert [td.t_s for td in run.touchdowns] == pytest.approx([(e.stamp_ns - t0) * 1e-9 for e in td_events],
+                                                              abs=1.5 / RATE_HZ)
+    assert plot.landing_errors(run)[0] == pytest.approx(LANDING_ERRORS, abs=1e-9)
 
 
 def test_touchdowns_from_contact_edges_without_commands(tmp_path: Path, synth: Synth, plan: m.Plan) -> None:
