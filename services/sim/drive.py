@@ -2,8 +2,10 @@
 
 It stands in for the motor bridge where only the servo link matters (the watchdog test, the lockstep
 benchmark): per tick it sends both servos a pure-torque position command with a watchdog and a query,
-and in lockstep it then waits for the sim's ``SIM_TICK`` before the next cycle.  It prints one JSON line
-with counts and timings when done (``--ticks 0`` runs until SIGINT/SIGTERM/SIGKILL).
+and in lockstep it then waits for the sim's ``SIM_TICK`` before the next cycle.  It first queries one
+servo until the sim answers; a single-servo frame never completes a tick, so start-up retries leave the
+sim clock alone.  It prints one JSON line with counts and timings when done (``--ticks 0`` runs until
+SIGINT/SIGTERM/SIGKILL).
 
     python -m services.sim.drive --connect tcp/127.0.0.1:7447 --ticks 11000 --knee-torque 0.5
 """
@@ -20,6 +22,7 @@ import time
 
 import moteus
 
+from shared import messages as m
 from shared import topics as t
 from shared.config import Servos
 from shared.errors import HopperError
@@ -27,6 +30,7 @@ from shared.runtime import Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
 
 FIRST_CYCLE_TIMEOUT_S = 5.0  # the sim's subscription may take a moment to reach the router
+CONNECT_RETRY_S = 0.2
 
 
 def _query_resolution(servos: Servos, servo: str) -> moteus.QueryResolution:
@@ -37,6 +41,31 @@ def _query_resolution(servos: Servos, servo: str) -> moteus.QueryResolution:
     qr._extra = {r: moteus.F32 for enc in (servos.pitch_encoder, servos.yaw_encoder) if enc.servo == servo
                  for r in regs[enc.aux]}
     return qr
+
+
+async def _connect(transport: moteus.Transport, hip: moteus.Controller) -> None:
+    """Query one servo until the sim answers: a single-servo frame never completes a lockstep tick, so the
+    retries (while the sim's subscription propagates) leave the sim clock alone."""
+    deadline = time.monotonic() + FIRST_CYCLE_TIMEOUT_S
+    while True:
+        try:
+            await asyncio.wait_for(transport.cycle([hip.make_query()]), CONNECT_RETRY_S)
+            return
+        except TimeoutError:
+            if time.monotonic() > deadline:
+                raise HopperError(f"the simulated servos did not answer within {FIRST_CYCLE_TIMEOUT_S} s") from None
+
+
+def _wait_tick(ticks: queue.Queue[m.SimTick], last: int, timeout_s: float) -> int:
+    """Wait for the SIM_TICK after ``last`` (older ones are skipped); its tick number."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            tick = ticks.get(timeout=max(0.0, deadline - time.monotonic())).tick
+        except queue.Empty:
+            raise HopperError(f"no SIM_TICK after tick {last} within {timeout_s} s") from None
+        if tick > last:
+            return tick
 
 
 def _percentile_ms(sorted_s: list[float], q: float) -> float:
@@ -53,34 +82,27 @@ async def _drive(args: argparse.Namespace, svc: Service) -> dict[str, float]:
                                     query_resolution=_query_resolution(servos, name)) for name in ("hip", "knee")}
     torque = {"hip": args.hip_torque / servos.hip.gear_ratio * servos.hip.sign,
               "knee": args.knee_torque / servos.knee.gear_ratio * servos.knee.sign}
-    ticks: queue.Queue[object] = svc.fifo(t.SIM_TICK)
+    ticks: queue.Queue[m.SimTick] = svc.fifo(t.SIM_TICK)
     period = 1.0 / common.robot.sim.rate_hz
+    await _connect(transport, ctrl["hip"])
     cycle_s: list[float] = []
     deadline = time.monotonic()
-    first = True
     k = 0
+    last_tick = -1
     t0 = time.monotonic()
-    while args.ticks == 0 or k < args.ticks:
-        if svc.stop_event.is_set():
-            break
+    while (args.ticks == 0 or k < args.ticks) and not svc.stop_event.is_set():
         cmds = [c.make_position(position=math.nan, kp_scale=0.0, kd_scale=0.0, feedforward_torque=torque[n],
                                 maximum_torque=servos.torque_limit_nm / getattr(servos, n).gear_ratio,
                                 watchdog_timeout=servos.watchdog_timeout_s, query=True) for n, c in ctrl.items()]
         start = time.monotonic()
         try:
-            await asyncio.wait_for(transport.cycle(cmds), FIRST_CYCLE_TIMEOUT_S if first else args.timeout)
+            await asyncio.wait_for(transport.cycle(cmds), args.timeout)
         except TimeoutError:
-            if first:
-                continue  # re-send until the sim answers
-            raise HopperError(f"no servo reply within {args.timeout} s at tick {k}") from None
+            raise HopperError(f"no servo reply within {args.timeout} s at cycle {k}") from None
         cycle_s.append(time.monotonic() - start)
-        first = False
         k += 1
         if args.time_mode == "lockstep":
-            try:
-                ticks.get(timeout=args.timeout)
-            except queue.Empty:
-                raise HopperError(f"no SIM_TICK within {args.timeout} s after cycle {k}") from None
+            last_tick = _wait_tick(ticks, last_tick, args.timeout)
         else:
             deadline += period
             await asyncio.sleep(max(0.0, deadline - time.monotonic()))
