@@ -108,7 +108,10 @@ class SafetyEvent(Message):
 
 @dataclass(frozen=True, slots=True)
 class SimTruth(Message):
-    """Simulator ground truth, in the parkour frame (x along the unrolled circle, z up)."""
+    """Simulator ground truth, in the parkour frame (x along the unrolled circle, z up; the foot point is at
+    z = 0 on the floor).  ``contact``: the foot touches floor or obstacle.  ``pitch_rad`` / ``yaw_rad``: the
+    boom angles in the thesis logging convention, i.e. what perfect boom encoders read (pitch + = hip up,
+    zero at ``geometry.pitch_zero_deg``; yaw + = direction of travel, zero at ``geometry.yaw_zero_deg``)."""
 
     sim_time_s: float
     foot_x_m: float
