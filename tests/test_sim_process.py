@@ -10,6 +10,7 @@ import math
 import queue
 import signal
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import can
@@ -20,6 +21,7 @@ from moteus.protocol import Mode, Register
 from shared import messages as m
 from shared import topics as t
 from shared.config import load_robot
+from shared.mcap_io import McapLogWriter, read_log
 from shared.runtime import Service, query_status, wait_alive
 from shared.zenoh_config import ZenohSettings
 
@@ -149,15 +151,27 @@ def test_replies_match_the_ground_truth_tick_by_tick(spawn: Any, client: Service
     assert max(abs(r[KNEE_ID][Register.VELOCITY]) for r in replies) > 0.5  # the knee torque moved the leg
 
 
-def test_two_lockstep_runs_are_identical(spawn: Any, client: Service, router_endpoint: str, wait_until: Any) -> None:
-    runs = []
-    for _ in range(2):
+def test_two_lockstep_runs_are_identical(spawn: Any, client: Service, router_endpoint: str, wait_until: Any,
+                                        tmp_path: Path) -> None:
+    logs = []
+    for i in range(2):
         proc = start_sim(spawn, client, router_endpoint)
-        runs.append(lockstep_run(router_endpoint, client, 150))
+        out = lockstep_run(router_endpoint, client, 150)
         assert proc.stop() == 0
-        wait_until(lambda: "sim" not in client.alive(0.5), timeout=10.0, what="the first sim gone")
-    assert runs[0] == runs[1]
-    assert len({str(r) for r in runs[0] if isinstance(r, m.SimTruth)}) > 100
+        wait_until(lambda: "sim" not in client.alive(0.5), timeout=10.0, what="the sim gone")
+        logs.append(tmp_path / f"run{i}.mcap")
+        with McapLogWriter(logs[-1]) as log:  # the sim's outputs, logged at sim time
+            for msg in out:
+                if isinstance(msg, m.SimTick):
+                    log.write_msg(t.SIM_TICK.key(), msg, log_time_ns=msg.sim_time_ns)
+                elif isinstance(msg, m.SimTruth):
+                    log.write_msg(t.SIM_TRUTH.key(), msg, log_time_ns=msg.stamp_ns)
+                else:  # this cycle's replies, as moteus parsed them
+                    log.write(t.CAN_FRAMES.key(channel="replies"), repr(sorted(msg.items())).encode(), 0, 0)
+    first, second = ([(r.key, r.log_time_ns, r.payload) for r in read_log(p)] for p in logs)
+    assert first == second
+    assert logs[0].read_bytes() == logs[1].read_bytes()
+    assert len({r[2] for r in first if r[0] == t.SIM_TRUTH.key()}) > 100  # and the rig moved
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
