@@ -111,7 +111,7 @@ def lockstep_run(endpoint: str, client: Service, ticks: int) -> list[Any]:
         return out
 
     out = run_async(go)
-    truths = []
+    truths: list[m.SimTruth] = []
     while len(truths) < ticks + 1:  # ticks 1..ticks+1 (the start-up truth may precede our subscription)
         tr = truth_q.get(timeout=REPLY_TIMEOUT_S)
         if tr.stamp_ns > 0:
