@@ -261,6 +261,15 @@ def test_pause_holds_the_clock_and_bad_frames_are_counted(spawn: Any, client: Se
     assert sim_info(client)["tick"] == 0
     wait_until(lambda: request("resume", 0.0), timeout=5.0, what="the sim resumed")
 
+    async def one_tick() -> None:
+        bridge = Bridge(router_endpoint)
+        await bridge.connect()
+        await bridge.cycle([c.make_query() for c in bridge.ctrl.values()])
+        bridge.transport.close()
+
+    run_async(one_tick)
+    assert ticks.get(timeout=REPLY_TIMEOUT_S).tick == 1  # the paused cycles were not counted
+
 
 @pytest.mark.parametrize("args", [["--set", "sim.rate_hz=-5"], ["--set", "sim.no_such=1"], ["--robot", "/nope.toml"]])
 def test_bad_configuration_exits_2_with_one_line(spawn: Any, args: list[str], router_endpoint: str) -> None:

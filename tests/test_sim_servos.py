@@ -122,6 +122,12 @@ def test_torque_is_clipped_to_the_command_limit_and_the_configured_limit() -> No
     assert servo.torque_nm(0.0, 0.0, 0.0) == pytest.approx(-PARAMS.max_torque_nm)
 
 
+def test_a_negative_maximum_torque_allows_no_torque() -> None:
+    servo = SimServo(PARAMS)
+    position(servo, position=math.nan, kp_scale=0.0, kd_scale=0.0, feedforward_torque=1.0, maximum_torque=-1.0)
+    assert servo.torque_nm(0.0, 0.0, 0.0) == 0.0
+
+
 def test_torque_speed_line_limits_motoring_but_not_braking() -> None:
     servo = SimServo(PARAMS)
     position(servo, position=math.nan, kp_scale=0.0, kd_scale=0.0, feedforward_torque=5.0)

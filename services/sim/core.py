@@ -117,6 +117,10 @@ class SimCore:
         """Every servo received a frame since the last :meth:`step` (lockstep: time to advance)."""
         return self._pending == self.servo_ids
 
+    def discard_tick(self) -> None:
+        """Forget the frames of this tick without advancing (a paused lockstep clock)."""
+        self._pending.clear()
+
     def readout(self, servo_id: int) -> Readout:
         """What servo ``servo_id`` measures now (servo side), including its aux encoders."""
         j = self.joints[servo_id]

@@ -132,7 +132,9 @@ class SimShell:
                 if msg is not None:
                     last_frame, next_free = time.monotonic(), None
                     self.on_frame(msg)
-                    if self.core.all_commanded and not self.paused:
+                    if self.core.all_commanded and self.paused:
+                        self.core.discard_tick()
+                    elif self.core.all_commanded:
                         self.advance()
                 elif next_free is not None and time.monotonic() >= next_free:
                     if not self.paused:

@@ -206,8 +206,8 @@ class SimServo:
             target += self.velocity_rps * (now_s - self._t_cmd)
             tau = (self.p.kp_nm_per_rev * self.kp_scale * (target - pos_rev)
                    + self.p.kd_nms_per_rev * self.kd_scale * (self.velocity_rps - vel_rps) + self.feedforward_nm)
-            limit = self.p.max_torque_nm if math.isnan(self.max_torque_nm) else min(self.max_torque_nm,
-                                                                                    self.p.max_torque_nm)
+            limit = self.p.max_torque_nm if math.isnan(self.max_torque_nm) else max(0.0, min(self.max_torque_nm,
+                                                                                             self.p.max_torque_nm))
         elif mode == Mode.TIMEOUT or mode in DAMPING_MODES:
             tau, limit = -self.p.kd_nms_per_rev * vel_rps, self.p.max_torque_nm
         else:
