@@ -16,6 +16,10 @@ The floor and the obstacle tops sit ``foot_radius_m`` below their nominal height
 of the foot sphere -- the kinematic foot point of the thesis FK -- is at z = 0 on the floor and at
 z = h on an obstacle of height h, exactly as in the recorded runs and the planner.
 
+The boom's counterbalance (``sim.counterbalance_nm``, identified by :mod:`services.sim.calibrate`) is
+MuJoCo gravity compensation of the boom body: a lifting moment that scales with cos(pitch) like a
+counterweight's, without adding inertia.  Only the foot and the leg links collide, with the world only.
+
 Obstacles are boxes on the parkour circle (radius ``parkour_length_per_turn_m / 2 pi``): an obstacle
 at parkour x spans the angles front_m / R ... back_m / R, its width along the arc, its radial depth
 ``sim.obstacle_depth_m``.
@@ -66,6 +70,7 @@ class Pose:
 
 
 def _sub(parent: ET.Element, tag: str, **attrs: str) -> ET.Element:
+    """A child element with string attributes."""
     return ET.SubElement(parent, tag, attrs)
 
 
@@ -126,7 +131,7 @@ def _boom(pitch: ET.Element, robot: RobotConfig) -> None:
     pitch.set("gravcomp", _fmt(boom_gravcomp(robot)))
     _inertial(pitch, m.boom_mass_kg, (0.0, -s.boom_com_m, 0.0), (i_perp, POINT_INERTIA_KGM2, i_perp))
     _sub(pitch, "geom", name="boom", type="capsule", size=_fmt(m.foot_radius_m),
-                  fromto=_fmt(0.0, 0.0, 0.0, 0.0, -g.boom_to_hip_m, 0.0), mass="0", **_VISUAL)
+         fromto=_fmt(0.0, 0.0, 0.0, 0.0, -g.boom_to_hip_m, 0.0), mass="0", **_VISUAL)
     if s.counterweight_kg > 0.0:
         cw = _sub(pitch, "body", name="counterweight", pos=_fmt(0.0, s.counterweight_arm_m, 0.0))
         _inertial(cw, s.counterweight_kg, (0.0, 0.0, 0.0), (POINT_INERTIA_KGM2,) * 3)
@@ -138,23 +143,23 @@ def _leg(pitch: ET.Element, robot: RobotConfig) -> None:
     bracket = _sub(pitch, "body", name="hip_bracket", pos=_fmt(g.hip_tangential_offset_m, -g.boom_to_hip_m, 0))
     _link_inertial(bracket, m.hip_bracket)
     _sub(bracket, "geom", name="hip_bracket", type="sphere", size=_fmt(2.0 * m.foot_radius_m), mass="0",
-                  **_LINK)
+         **_LINK)
     thigh = _sub(bracket, "body", name="thigh")
     _sub(thigh, "joint", name="hip", type="hinge", axis="0 1 0", armature=_fmt(s.armature_kgm2[0]),
-                  damping=_fmt(s.joint_damping_nms[0]), frictionloss=_fmt(s.joint_frictionloss_nm[0]))
+         damping=_fmt(s.joint_damping_nms[0]), frictionloss=_fmt(s.joint_frictionloss_nm[0]))
     _link_inertial(thigh, m.thigh)
     knee_pos = (0.0, -g.leg_plane_offset_m, -g.thigh_length_m)
     _sub(thigh, "geom", name="thigh", type="capsule", size=_fmt(robot.masses.foot_radius_m / 2.0),
-                  fromto=_fmt(0.0, 0.0, 0.0, *knee_pos), mass="0", **_LINK)
+         fromto=_fmt(0.0, 0.0, 0.0, *knee_pos), mass="0", **_LINK)
     shank = _sub(thigh, "body", name="shank", pos=_fmt(*knee_pos))
     _sub(shank, "joint", name="knee", type="hinge", axis="0 1 0", armature=_fmt(s.armature_kgm2[1]),
-                  damping=_fmt(s.joint_damping_nms[1]), frictionloss=_fmt(s.joint_frictionloss_nm[1]))
+         damping=_fmt(s.joint_damping_nms[1]), frictionloss=_fmt(s.joint_frictionloss_nm[1]))
     _link_inertial(shank, m.shank)
     _sub(shank, "geom", name="shank", type="capsule", size=_fmt(robot.masses.foot_radius_m / 2.0),
-                  fromto=_fmt(0.0, 0.0, 0.0, 0.0, 0.0, -g.shank_length_m), mass="0", **_LINK)
+         fromto=_fmt(0.0, 0.0, 0.0, 0.0, 0.0, -g.shank_length_m), mass="0", **_LINK)
     _sub(shank, "geom", name=FOOT_GEOM, type="sphere", size=_fmt(m.foot_radius_m),
-                  pos=_fmt(0.0, 0.0, -g.shank_length_m), mass="0", friction=_fmt(s.friction, 0.005, 0.0001),
-                  **_FOOT)
+         pos=_fmt(0.0, 0.0, -g.shank_length_m), mass="0", friction=_fmt(s.friction),
+         **_FOOT)
     _sub(shank, "site", name="foot", pos=_fmt(0.0, 0.0, -g.shank_length_m))
 
 
@@ -169,9 +174,9 @@ def _obstacles(world: ET.Element, robot: RobotConfig, course: Course | None) -> 
         half_height = ob.height_m / 2.0
         centre = (radius * math.sin(angle), -radius * math.cos(angle), half_height - r_foot)
         _sub(world, "geom", name=f"obstacle{i}", type="box",
-                      size=_fmt(half_width, robot.sim.obstacle_depth_m / 2.0, half_height),
-                      pos=_fmt(*centre), euler=_fmt(0.0, 0.0, angle), friction=_fmt(robot.sim.friction, 0.005, 0.0001),
-                      rgba="0.8 0.5 0.2 1", **_WORLD)
+             size=_fmt(half_width, robot.sim.obstacle_depth_m / 2.0, half_height),
+             pos=_fmt(*centre), euler=_fmt(0.0, 0.0, angle), friction=_fmt(robot.sim.friction),
+             rgba="0.8 0.5 0.2 1", **_WORLD)
 
 
 def build_mjcf(robot: RobotConfig, course: Course | None = None) -> str:
@@ -180,24 +185,24 @@ def build_mjcf(robot: RobotConfig, course: Course | None = None) -> str:
     root = ET.Element("mujoco", model=f"hopper_{robot.name}")
     _sub(root, "compiler", angle="radian", autolimits="true")
     _sub(root, "option", timestep=_fmt(1.0 / (s.rate_hz * s.substeps)), gravity=_fmt(0, 0, -s.gravity_mps2),
-                  integrator="implicitfast")
+         integrator="implicitfast")
     _sub(_sub(root, "default"), "geom",
-                  solref=_fmt(-s.contact_stiffness_per_s2, -s.contact_damping_per_s),
-                  solimp=_fmt(*CONTACT_SOLIMP))
+         solref=_fmt(-s.contact_stiffness_per_s2, -s.contact_damping_per_s),
+         solimp=_fmt(*CONTACT_SOLIMP))
     world = _sub(root, "worldbody")
     reach = g.boom_to_hip_m + g.leg_plane_offset_m + g.thigh_length_m + g.shank_length_m
     _sub(world, "geom", name=FLOOR_GEOM, type="plane", size=_fmt(reach, reach, reach),  # infinite for contacts
-                  pos=_fmt(0.0, 0.0, -robot.masses.foot_radius_m), friction=_fmt(s.friction, 0.005, 0.0001),
-                  **_WORLD)
+         pos=_fmt(0.0, 0.0, -robot.masses.foot_radius_m), friction=_fmt(s.friction),
+         **_WORLD)
     _sub(world, "geom", name="mast", type="cylinder", size=_fmt(robot.masses.foot_radius_m),
-                  fromto=_fmt(0, 0, -robot.masses.foot_radius_m, 0, 0, g.pitch_axis_height_m), **_VISUAL)
+         fromto=_fmt(0, 0, -robot.masses.foot_radius_m, 0, 0, g.pitch_axis_height_m), **_VISUAL)
     _obstacles(world, robot, course)
     # one body, two hinges: MuJoCo applies them in order, so pitch turns about the yawed x axis
     pitch = _sub(world, "body", name="boom", pos=_fmt(0.0, 0.0, g.pitch_axis_height_m))
     _sub(pitch, "joint", name="yaw", type="hinge", axis="0 0 1", damping=_fmt(s.boom_damping_nms[0]))
     lo, hi = g.pitch_limits_rad
     _sub(pitch, "joint", name="pitch", type="hinge", axis="1 0 0", range=_fmt(lo, hi),
-                  damping=_fmt(s.boom_damping_nms[1]))
+         damping=_fmt(s.boom_damping_nms[1]))
     _boom(pitch, robot)
     _leg(pitch, robot)
     return ET.tostring(root, encoding="unicode")
