@@ -20,7 +20,7 @@ from services.sim.servos import (
     register_values,
 )
 
-PARAMS = ServoParams(servo_id=9, kp_nm_per_rev=50.0, kd_nms_per_rev=1.0, max_torque_nm=5.0, default_timeout_s=0.1,
+PARAMS = ServoParams(kp_nm_per_rev=50.0, kd_nms_per_rev=1.0, max_torque_nm=5.0, default_timeout_s=0.1,
                      stall_torque_nm=7.6, no_load_speed_rps=6.86)
 IDS = frozenset({1, 9})
 

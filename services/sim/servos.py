@@ -109,7 +109,6 @@ def encoder_rev(angle_rad: float, sign: int, zero_offset_rad: float) -> float:
 class ServoParams:
     """What the (simulated) servo's flash config holds, servo side."""
 
-    servo_id: int
     kp_nm_per_rev: float
     kd_nms_per_rev: float
     max_torque_nm: float
@@ -120,7 +119,7 @@ class ServoParams:
     @classmethod
     def from_config(cls, robot: RobotConfig, servo: Servo) -> ServoParams:
         s = robot.sim
-        return cls(servo.id, s.servo_kp_nm_per_rev, s.servo_kd_nms_per_rev,
+        return cls(s.servo_kp_nm_per_rev, s.servo_kd_nms_per_rev,
                    robot.servos.torque_limit_nm / servo.gear_ratio, s.servo_watchdog_s,
                    s.servo_stall_torque_nm, s.servo_no_load_speed_rps)
 
