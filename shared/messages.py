@@ -192,6 +192,10 @@ class FootState(Message):
 # ----------------------------------------------------------------------------------- planner
 @dataclass(frozen=True, slots=True)
 class PlanJump(Part):
+    """One planned jump: flight time, launch speed and angle (above horizontal); ``x/z_takeoff_m`` is the
+    contact point the jump leaves from (the previous landing), ``x/z_land_m`` the next contact;
+    ``surface`` the planner's landing segment index; ``staging_theta_deg`` = 180 - theta."""
+
     t_s: float
     v_mps: float
     theta_deg: float
