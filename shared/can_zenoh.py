@@ -109,10 +109,14 @@ class ZenohCanBus(can.BusABC):
             self._close_fds()
             raise can.CanInitializationError(f"hopper_zenoh: cannot join the bus: {exc}") from None
         key = t.CAN_FRAMES.key(namespace, channel=channel)
+        # Own frames stay out of this session's subscriber unless asked for (saves a decode per frame sent).
+        where = zenoh.Locality.ANY if receive_own_messages else zenoh.Locality.REMOTE
         self._pub = self._session.declare_publisher(
             key, encoding="application/msgpack", congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=getattr(zenoh.Priority, t.CAN_FRAMES.priority), express=t.CAN_FRAMES.express)
-        self._sub = self._session.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample, indirect=False))
+            priority=getattr(zenoh.Priority, t.CAN_FRAMES.priority), express=t.CAN_FRAMES.express,
+            allowed_destination=where)
+        self._sub = self._session.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample, indirect=False),
+                                                     allowed_origin=where)
         super().__init__(channel, can_filters=can_filters, **kwargs)  # last: marks the bus as open
 
     # ------------------------------------------------------------------------------------ rx
