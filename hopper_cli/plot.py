@@ -47,13 +47,16 @@ from shared.mcap_io import read_log
 FIGURES = ("trajectory.png", "torques.png", "foot_xz.png")
 WANTED = (t.JOINT_STATE, t.FOOT_STATE, t.JOINT_COMMAND, t.SIM_TRUTH, t.PLAN, t.COURSE, t.CONTROLLER_EVENTS)
 TOUCHDOWN = "TOUCHDOWN"
+FLIGHT = "FLIGHT"
+CYCLE = ("STAGING", "EXERTION", FLIGHT, TOUCHDOWN, "REPOSITION")
 TRANSITION_EVENT = "transition"
 STATE_COLOURS = {"STAGING": "tab:blue", "EXERTION": "tab:red", "FLIGHT": "tab:green", "TOUCHDOWN": "tab:orange",
-                 "REPOSITION": "tab:purple"}
+                 "REPOSITION": "tab:purple", "HOLD": "tab:gray"}
 SPARE_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 ARC_POINTS = 60
 ARC_MISMATCH_WARN_M = 0.02
 CLOCK_SLACK_S = 1.0
+MIN_AIRBORNE_S = 0.1  # contact lost for less than this is stance flicker, not a flight
 SAME_CLOCK_FRACTION = 0.9
 
 
@@ -293,25 +296,48 @@ def _measured_tau(data: dict[type, _Stamped], base: _TimeBase) -> tuple[np.ndarr
 
 
 def _is_landing(e: m.ControllerEvent) -> bool:
-    return e.event == TRANSITION_EVENT and e.to_state.upper() == TOUCHDOWN and e.from_state.upper() != TOUCHDOWN
+    return e.event == TRANSITION_EVENT and e.from_state.upper() == FLIGHT and e.to_state.upper() == TOUCHDOWN
+
+
+def _landing_indices(states: Sequence[str]) -> list[int]:
+    """Indices of the labels where FLIGHT turns into TOUCHDOWN; labels outside the jump cycle (HOLD) are skipped."""
+    out, last = [], ""
+    for i, s in enumerate(states):
+        if s not in CYCLE:
+            continue
+        if s == TOUCHDOWN and last == FLIGHT:
+            out.append(i)
+        last = s
+    return out
 
 
 def _touchdown_times(data: dict[type, _Stamped], commands: Commands | None,
                      base: _TimeBase) -> list[tuple[float, int]]:
-    """(time [s], log time [ns]) of each measured landing: the commands' state labels entering TOUCHDOWN (timed by
-    the state they answer), else the controller's transition events, else the estimator's contact edges."""
+    """(time [s], log time [ns]) of each measured landing (FLIGHT -> TOUCHDOWN): the commands' state labels (timed
+    by the state they answer), else the controller's transition events, else the estimator's contact edges."""
     if commands is not None:
-        return [(float(commands.t_s[i]), int(commands.log_ns[i])) for i, s in enumerate(commands.states)
-                if s == TOUCHDOWN and (i == 0 or commands.states[i - 1] != TOUCHDOWN)]
+        return [(float(commands.t_s[i]), int(commands.log_ns[i])) for i in _landing_indices(commands.states)]
     events = data.get(m.ControllerEvent, _Stamped())
     landings = [(e, ln) for e, ln in zip(events.msgs, events.log_ns) if _is_landing(e)]
     if landings:
         ts = base.times([e.stamp_ns for e, _ in landings], [ln for _, ln in landings])
         return sorted((float(tt), ln) for tt, (_, ln) in zip(ts, landings))
     feet = data.get(m.FootState, _Stamped())
-    pairs = sorted(zip(feet.msgs, feet.log_ns), key=lambda p: p[0].stamp_ns)
-    return [((f.stamp_ns - base.t0_ns) * 1e-9, ln) for i, (f, ln) in enumerate(pairs)
-            if f.contact and i > 0 and not pairs[i - 1][0].contact]
+    return _contact_landings(sorted(zip(feet.msgs, feet.log_ns), key=lambda p: p[0].stamp_ns), base.t0_ns)
+
+
+def _contact_landings(pairs: Sequence[tuple[m.FootState, int]], t0_ns: int) -> list[tuple[float, int]]:
+    """Contact rising edges after at least MIN_AIRBORNE_S without contact (stance flicker is no landing)."""
+    out: list[tuple[float, int]] = []
+    lift_ns: int | None = None
+    for f, ln in pairs:
+        if not f.contact:
+            lift_ns = f.stamp_ns if lift_ns is None else lift_ns
+            continue
+        if lift_ns is not None and f.stamp_ns - lift_ns >= MIN_AIRBORNE_S * 1e9:
+            out.append(((f.stamp_ns - t0_ns) * 1e-9, ln))
+        lift_ns = None
+    return out
 
 
 def _touchdowns(times: list[tuple[float, int]], foot: Track) -> list[Touchdown]:
@@ -492,10 +518,10 @@ def _torque_figure(run: RunData, torque_limit_nm: float) -> Figure:
             ts, tau = run.measured_tau[0], run.measured_tau[1 + i]
             ok = np.isfinite(tau)
             if ok.any():
-                ax.plot(ts[ok], tau[ok], color="tab:cyan", lw=0.8, zorder=3, label="measured")
+                ax.plot(ts[ok], tau[ok], color="tab:cyan", lw=1.6, zorder=2, label="measured")
         if run.commands is not None:
             ax.plot(run.commands.t_s, run.commands.hip_nm if i == 0 else run.commands.knee_nm, color="black",
-                    lw=1.3, zorder=2, label="commanded")
+                    lw=0.9, zorder=3, label="commanded")
         for sign in (1, -1):
             ax.axhline(sign * torque_limit_nm, color="tab:red", ls="--", lw=0.9,
                        label=f"driver limit ±{torque_limit_nm:g} Nm" if sign == 1 else None)

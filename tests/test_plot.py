@@ -342,3 +342,23 @@ def test_a_robot_config_that_does_not_match_the_plan_is_flagged(full_log: Path, 
 def test_make_plots_takes_a_course_by_name(full_log: Path, tmp_path: Path) -> None:
     files = plot.make_plots(full_log, tmp_path / "run", course_path="seed_parkour")
     assert [f.name for f in files] == list(plot.FIGURES) and all(f.is_file() for f in files)
+
+
+def test_a_hold_inside_touchdown_is_not_a_second_landing() -> None:
+    labels = ["STAGING", "EXERTION", "FLIGHT", "TOUCHDOWN", "HOLD", "TOUCHDOWN", "REPOSITION", "HOLD", "STAGING",
+              "EXERTION", "FLIGHT", "HOLD", "TOUCHDOWN", "TOUCHDOWN"]
+    assert plot._landing_indices(labels) == [3, 12]
+
+
+def test_contact_flicker_in_stance_is_not_a_landing() -> None:
+    def foot(ms: int, contact: bool) -> tuple[m.FootState, int]:
+        return m.FootState(stamp_ns=ms * 10**6, seq=ms, valid=True, foot_x_m=0.0, foot_z_m=0.0, hip_x_m=0.0,
+                           hip_z_m=0.2, knee_x_m=0.0, knee_z_m=0.1, vx_mps=0.0, vz_mps=0.0, foot_speed_mps=0.0,
+                           r_m=0.14, theta_rad=2.0, contact=contact, contact_source="torque", hip_pos_rad=0.0,
+                           knee_pos_rad=0.0, hip_vel_radps=0.0, knee_vel_radps=0.0, hip_tau_nm=0.0, knee_tau_nm=0.0,
+                           yaw_pos_rad=0.0), ms
+    # stance with two 20 ms dropouts, a 400 ms flight, stance again
+    contact = [True] * 100 + [False] * 4 + [True] * 50 + [False] * 4 + [True] * 50 + [False] * 80 + [True] * 50
+    pairs = [foot(5 * i, c) for i, c in enumerate(contact)]
+    landings = plot._contact_landings(pairs, 0)
+    assert [round(ts, 3) for ts, _ in landings] == [5 * (100 + 4 + 50 + 4 + 50 + 80) * 1e-3]
