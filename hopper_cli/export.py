@@ -67,8 +67,12 @@ class _JsonMcap:
         return ch
 
     def json_channel(self, key: str, cls: type[m.Message]) -> int:
-        return self.channel(key, schema_name(cls), SchemaEncoding.JSONSchema,
-                            json.dumps(json_schema(cls)).encode(), MessageEncoding.JSON)
+        name = schema_name(cls)
+        ch = self._channels.get((key, name))
+        if ch is None:
+            ch = self.channel(key, name, SchemaEncoding.JSONSchema, json.dumps(json_schema(cls)).encode(),
+                              MessageEncoding.JSON)
+        return ch
 
 
 def _json_bytes(msg: m.Message) -> bytes:
