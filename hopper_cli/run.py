@@ -122,7 +122,7 @@ def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, ov
     if name in ("sim", "planner"):
         args += ["--course", str(course_path)]
     if name in ("sim", "motor_bridge"):
-        args += ["--realtime"] if realtime else ["--lockstep"]
+        args += ["--time-mode", "realtime" if realtime else "lockstep"]
     return args
 
 

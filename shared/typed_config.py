@@ -126,19 +126,48 @@ def build(cls: type[T], data: typing.Mapping[str, Any], path: str = "") -> T:
     return obj
 
 
-def load_toml(cls: type[T], file: str | Path) -> T:
-    """Load and validate a TOML file into ``cls``; every error names the file."""
-    p = Path(file)
+def _read_toml(p: Path) -> dict[str, Any]:
     try:
         raw = p.read_bytes()
     except OSError as exc:
         raise ConfigError("<file>", f"cannot read: {exc.strerror}", str(p), source=str(p)) from None
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
+        return tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise ConfigError("<file>", "is not UTF-8 text", source=str(p)) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("<toml>", f"syntax error: {exc}", source=str(p)) from None
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_layered(file: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The TOML table of ``file``; a top-level ``extends = "base.toml"`` (relative to the file) is loaded
+    first and this file's tables are merged over it, key by key."""
+    p = Path(file)
+    data = _read_toml(p)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError("extends", "must be a file name", base, source=str(p))
+    bp = (p.parent / base).resolve()
+    if bp in _seen or bp == p.resolve():
+        raise ConfigError("extends", "files extend each other in a cycle", base, source=str(p))
+    if not bp.exists():
+        raise ConfigError("extends", "no such file", str(bp), source=str(p))
+    return _merge(read_layered(bp, (*_seen, p.resolve())), data)
+
+
+def load_toml(cls: type[T], file: str | Path) -> T:
+    """Load and validate a TOML file (with its ``extends`` chain) into ``cls``; every error names the file."""
+    p = Path(file)
+    data = read_layered(p)
     try:
         return build(cls, data)
     except ConfigError as exc:

@@ -149,3 +149,25 @@ def test_console_script_exit_codes(tmp_path: Path) -> None:
                          check=False)
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and "control.rate_hz" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_extends_layers_a_file_over_its_base(tmp_path: Path) -> None:
+    base = CONFIG_DIR / "robots" / "thesis_leg_v2.toml"
+    f = tmp_path / "tuned.toml"
+    f.write_text(f'extends = "{base}"\nname = "tuned"\n[control]\nfeedback = "replan"\n')
+    robot, thesis = load_robot(f), load_robot(base)
+    assert robot.name == "tuned" and robot.control.feedback == "replan"
+    assert robot.control.rate_hz == thesis.control.rate_hz and robot.geometry == thesis.geometry
+
+
+@pytest.mark.parametrize(("text", "field"), [
+    ('extends = "nowhere.toml"\n', "extends"),
+    ("extends = 3\n", "extends"),
+    ('extends = "self.toml"\n', "extends"),
+])
+def test_bad_extends_names_the_field(tmp_path: Path, text: str, field: str) -> None:
+    f = tmp_path / "self.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_robot(f)
+    assert info.value.field == field and str(f) in str(info.value)
