@@ -21,6 +21,7 @@ from services.planner.primal import Candidate, max_reach, min_angle
 
 FD_STEP_M = 1e-6
 MIN_CELL_M = 1e-7
+ROUND_GROWTH = 2.0
 
 
 @dataclass(frozen=True)
@@ -80,11 +81,14 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
     rounds = 0
     while True:
         rounds += 1
+        t_round = time.perf_counter()
         arcs = cells.build_arcs(cm, jm, layers, reach, cache)
         costs = cells.shifted_costs(jm, layers, arcs, mu)
         lb, through, _ = cells.dp_bound(layers, arcs, costs)
         best = max(best, lb)
-        if best >= target or time.perf_counter() > t_end:
+        now = time.perf_counter()
+        last = now - t_round
+        if best >= target or now + ROUND_GROWTH * last > t_end:
             return BoundResult(best, layers, arcs, rounds)
         layers, arcs = cells.prune(layers, arcs, through, ub + 1e-9)
         costs = cells.shifted_costs(jm, layers, arcs, mu)

@@ -53,7 +53,7 @@ class PlanOptions:
     cell_m: float = 0.04
     gap_tol: float = 1e-4
     bound_budget_s: float = 10.0
-    milp_max_arcs: int = 4000
+    milp_max_arcs: int = 600
 
 
 @dataclass(frozen=True)
@@ -123,8 +123,10 @@ def plan(course: Course, robot: RobotConfig, start: tuple[float, float] | None =
     budget = max(opts.bound_budget_s - (time.perf_counter() - t0), 0.0)
     res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, budget_s=budget)
     lb = res.lower_s
-    if (cand.total_s - lb) > opts.gap_tol * cand.total_s and sum(a.src.size for a in res.arcs) <= opts.milp_max_arcs:
-        lb = max(lb, milp_bound(cm, jm, res.layers, res.arcs))
+    left = opts.bound_budget_s - (time.perf_counter() - t0)
+    n_arcs = sum(a.src.size for a in res.arcs)
+    if (cand.total_s - lb) > opts.gap_tol * cand.total_s and n_arcs <= opts.milp_max_arcs and left > 0:
+        lb = max(lb, milp_bound(cm, jm, res.layers, res.arcs, time_limit_s=left))
     lb = min(lb, cand.total_s)
     return _report(cm, jm, cand, lb, opts=opts, t0=t0)
 
@@ -133,14 +135,19 @@ def replan(course: Course, robot: RobotConfig, landing: tuple[float, float], jum
            options: PlanOptions | None = None) -> Plan:
     """Plan the rest of the course from a measured landing ``(x, z)`` (m) after ``jumps_done`` jumps.
 
-    With a course ``n_jumps`` the rest gets exactly the remaining count, else N is chosen as in :func:`plan`.
+    With a course ``n_jumps`` the rest first gets exactly the remaining count; if that cannot reach the goal (or
+    the course has no count) N is chosen as in :func:`plan` (fewest jumps by default).
     """
     opts = options or PlanOptions()
-    if course.n_jumps is not None and opts.n_jumps is None:
+    if opts.n_jumps is not None:
+        return plan(course, robot, start=landing, options=opts)
+    if course.n_jumps is not None:
         remaining = course.n_jumps - jumps_done
         if remaining < 1:
             raise PlanningError(f"{jumps_done} jumps done; the course has only {course.n_jumps}")
-        opts = replace(opts, n_jumps=remaining)
+        fixed = plan(course, robot, start=landing, options=replace(opts, n_jumps=remaining))
+        if fixed.status != "infeasible":
+            return fixed
     return plan(course, robot, start=landing, options=opts)
 
 

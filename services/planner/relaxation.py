@@ -11,6 +11,11 @@ bound on Σt, at least as tight as the cell DP it refines.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+from collections.abc import Iterator
+
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
@@ -54,16 +59,34 @@ def build_problem(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: lis
     return cp.Problem(cp.Minimize(cp.sum(t)), cons)
 
 
-def milp_bound(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs]) -> float:
-    """Solve the relaxation with HiGHS; returns its proven dual bound (s), ``-inf`` if it did not solve."""
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Keep HiGHS's C-level banner off file descriptor 1 (it would corrupt ``hopper plan --json``)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def milp_bound(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs], *,
+               time_limit_s: float) -> float:
+    """Solve the relaxation with HiGHS; returns its proven dual bound (s), ``-inf`` if none was proven."""
     prob = build_problem(cm, jm, layers, arcs)
     try:
-        prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9)
+        with _quiet_stdout():
+            prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9, time_limit=max(time_limit_s, 0.01))
     except cp.SolverError:
         return -np.inf
-    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or prob.value is None:
-        return -np.inf
     extra = prob.solver_stats.extra_stats if prob.solver_stats is not None else None
-    dual = getattr(extra, "mip_dual_bound", None) if extra is not None else None
-    value = float(prob.value)
-    return float(dual) if dual is not None and np.isfinite(dual) else value - 1e-9 * abs(value)
+    dual = getattr(extra, "mip_dual_bound", None)
+    if dual is not None and np.isfinite(dual):
+        return float(dual)
+    if prob.status == cp.OPTIMAL and prob.value is not None:
+        return float(prob.value) * (1.0 - 1e-9)
+    return -np.inf
