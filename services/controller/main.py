@@ -89,6 +89,7 @@ class ControllerService:
         self._stop_requested = threading.Event()
         self._recent: collections.deque[m.ControllerEvent] = collections.deque(maxlen=RECENT_EVENTS)
         self._commands = 0
+        self._last_seq = -1
         self._last_label = HOLD_LABEL
         self._fetcher: threading.Thread | None = None
 
@@ -185,12 +186,15 @@ class ControllerService:
 
     def _tick(self, fs: m.FootState, age_s: float) -> Command:
         self._last_tick_ns = time.monotonic_ns()
+        # outputs live on the estimate's clock (sim time in lockstep): the stamp of the state answered,
+        # advanced by its age only for a stale re-tick; so a replay of the same inputs gives the same outputs
+        now = fs.stamp_ns + (round(age_s * 1e9) if fs.seq == self._last_seq else 0)
+        self._last_seq = fs.seq
         plan = self._plans.popleft() if self._plans else None
-        inp = Inputs(time.monotonic(), fs.hip_pos_rad, fs.knee_pos_rad, fs.hip_vel_radps, fs.knee_vel_radps,
+        inp = Inputs(now * 1e-9, fs.hip_pos_rad, fs.knee_pos_rad, fs.hip_vel_radps, fs.knee_vel_radps,
                      fs.hip_tau_nm, fs.knee_tau_nm, fs.yaw_pos_rad, foot_x_m=fs.foot_x_m, foot_z_m=fs.foot_z_m,
                      valid=fs.valid, age_s=age_s, stop=self._stop_requested.is_set(), plan=plan)
         cmd, events = self.core.step(inp)
-        now = time.monotonic_ns()
         self._cmd_pub.put(m.JointCommand(stamp_ns=now, seq=self._cmd_pub.next_seq(), hip=cmd.hip, knee=cmd.knee,
                                          state=cmd.state, jump=cmd.jump, source_seq=fs.seq))
         self._commands += 1
