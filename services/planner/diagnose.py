@@ -11,11 +11,15 @@ from services.planner.jump import FloatArray, JumpModel
 from services.planner.primal import Grid
 
 
-def max_apex(jm: JumpModel, z_from: float) -> float:
-    """Highest foot apex (m) from a landing at ``z_from`` (m): full speed at the steepest angle."""
-    th = jm.th_max
-    vz = jm.v_max * math.sin(th)
-    return z_from + jm.r * math.sin(th) - jm.dz_foot + vz * vz / (2.0 * jm.g)
+def max_height_over(jm: JumpModel, xp: FloatArray, zp: FloatArray, x_edge: float) -> float:
+    """Highest foot height (m) over ``x_edge`` from any of the landings ``(xp, zp)``, at full speed, any θ."""
+    th = np.linspace(jm.th_min, jm.th_max, 201)[None, :]
+    x0 = xp[:, None] + jm.r * np.cos(th) - jm.dx_foot
+    z0 = zp[:, None] + jm.r * np.sin(th) - jm.dz_foot
+    vx, vz = jm.v_max * np.cos(th), jm.v_max * np.sin(th)
+    tau = np.maximum((x_edge - x0) / vx, 0.0)
+    tau_cap = np.minimum(tau, jm.t_max)
+    return float(np.max(z0 + vz * tau_cap - 0.5 * jm.g * tau_cap**2)) if xp.size else -math.inf
 
 
 def reachable(cost: FloatArray) -> np.ndarray:
@@ -38,13 +42,12 @@ def diagnose(cm: CourseModel, jm: JumpModel, grid: Grid, cost: FloatArray, n_jum
         return (f"the goal {cm.goal_x_m} m needs at least {hops} jumps; {n_jumps} requested"
                 if hops > n_jumps else f"no {n_jumps}-jump chain reaches the goal {cm.goal_x_m} m")
     x_far = float(grid.x[seen].max())
-    z_far = float(grid.z[seen][np.argmax(grid.x[seen])])
     course = cm.course
     for i, o in sorted(enumerate(course.obstacles), key=lambda io: io[1].x_m):
         if o.back_m <= x_far:
             continue
-        best_z = max([z_far, *(float(z) for x, z in zip(grid.x[seen], grid.z[seen]) if x < o.front_m)])
-        apex = max_apex(jm, best_z)
+        before = seen & (grid.x < o.front_m)
+        apex = max_height_over(jm, grid.x[before], grid.z[before], o.front_m)
         need = o.height_m + course.clearance_margin_m
         if apex < need:
             return (f"obstacle {i} (H={o.height_m:.2f} m) needs apex {need:.2f} m; "

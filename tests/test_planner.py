@@ -1,0 +1,239 @@
+"""Planner core, checker, infeasibility reports, replanning and CLI (services/planner)."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from services.planner import checker
+from services.planner.cli import run_cli
+from services.planner.core import Plan, PlanOptions, plan, replan
+from services.planner.course_model import build_course_model
+from shared.config import Course, Obstacle, RestrictedArea, load_course, load_robot, resolve_course_path
+from shared.errors import ConfigError
+
+KNOWN = {"course0": 1.1718852, "course1": 1.1724241, "seed_parkour": 5.6516627}
+FAST = PlanOptions(bound_budget_s=2.0)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot()
+
+
+@pytest.fixture(scope="module")
+def plans(robot) -> dict[str, Plan]:
+    return {name: plan(load_course(resolve_course_path(name)), robot, options=FAST) for name in KNOWN}
+
+
+def _jumps(p: Plan) -> list[tuple[float, float, float]]:
+    return [(j.t_s, j.v_mps, j.theta_deg) for j in p.jumps]
+
+
+def _check(course: Course, robot, p: Plan, jumps=None) -> list[str]:
+    return checker.check(course, robot.planner, jumps if jumps is not None else _jumps(p),
+                         start=(p.start_x_m, p.start_z_m))
+
+
+@pytest.mark.parametrize("name", list(KNOWN))
+def test_known_optimum_and_valid_bound(plans, robot, name):
+    p = plans[name]
+    course = load_course(resolve_course_path(name))
+    assert p.objective_s == pytest.approx(KNOWN[name], abs=1e-6)
+    assert p.bound_s <= p.objective_s + 1e-12
+    assert p.bound_s <= KNOWN[name] + 1e-6
+    assert p.gap == pytest.approx((p.objective_s - p.bound_s) / p.objective_s)
+    assert p.n_jumps == course.n_jumps
+    assert _check(course, robot, p) == []
+
+
+@pytest.mark.parametrize("name", ["course0", "course1"])
+def test_short_courses_certified(plans, name):
+    assert plans[name].status == "optimal"
+    assert plans[name].gap <= 1e-4
+
+
+def test_seed_course_status_is_honest(plans):
+    p = plans["seed_parkour"]
+    assert p.status == ("optimal" if p.gap <= 1e-4 else "feasible")
+    assert [j.surface for j in p.jumps] == [0, 1, 2, 3, 4, 4, 5, 6, 7, 8, 9, 9]
+    assert p.jumps[9].theta_deg == pytest.approx(75.85068, abs=1e-4)
+
+
+def test_plan_fields_and_dict(plans):
+    p = plans["course0"]
+    j = p.jumps[1]
+    assert j.staging_theta_deg == pytest.approx(180.0 - j.theta_deg)
+    assert j.surface_height_m == pytest.approx(0.2)
+    assert j.z_land_m == pytest.approx(0.2)
+    d = p.to_dict()
+    assert d["status"] == "optimal" and len(d["jumps"]) == 3
+    json.dumps(d)
+
+
+# ----------------------------------------------------------------------------------------------- checker
+def test_checker_rejects_shifted_landing(plans, robot):
+    p = plans["seed_parkour"]
+    course = load_course(resolve_course_path("seed_parkour"))
+    jumps = _jumps(p)
+    t, v, th = jumps[3]
+    jumps[3] = (t, v + 0.01, th)
+    assert any("jump" in m for m in _check(course, robot, p, jumps))
+    reported = [(j.x_land_m, j.z_land_m) for j in p.jumps]
+    reported[5] = (reported[5][0] + 0.01, reported[5][1])
+    bad = checker.check(course, robot.planner, _jumps(p), reported=reported)
+    assert any("reported landing" in m for m in bad)
+
+
+def test_checker_rejects_clearance_cut_by_1mm(plans, robot):
+    p = plans["seed_parkour"]
+    base = load_course(resolve_course_path("seed_parkour"))
+    assert _check(base, robot, p) == []
+    # Jump 10's foot clearance over obstacle 5's front edge is active: raise the box by 1 mm.
+    obst = list(base.obstacles)
+    o = obst[5]
+    obst[5] = Obstacle(o.x_m, o.height_m + 0.001, o.width_m)
+    bad = _check(replace(base, obstacles=obst), robot, p)
+    assert any("foot over front edge of obstacle 5 short by" in m for m in bad)
+    assert any("surface" in m for m in bad)
+
+
+def test_checker_rejects_landing_in_restricted_area(plans, robot):
+    p = plans["course0"]
+    base = load_course(resolve_course_path("course0"))
+    x1 = p.jumps[0].x_land_m
+    bad = _check(replace(base, restricted=[RestrictedArea(x1, 0.05)]), robot, p)
+    assert any("restricted area 0" in m for m in bad)
+
+
+def test_checker_rejects_speed_over_limit(plans, robot):
+    p = plans["seed_parkour"]
+    course = load_course(resolve_course_path("seed_parkour"))
+    jumps = _jumps(p)
+    t, v, th = jumps[2]
+    assert v == pytest.approx(2.8, abs=1e-6)
+    jumps[2] = (t, v + 1e-4, th)
+    assert any("v = " in m for m in _check(course, robot, p, jumps))
+
+
+def test_checker_knee_may_cross_before_foot_take_off(robot):
+    # The knee arc starts 0.145 m behind the foot: the chain over a back edge must use the knee's own arc.
+    course = load_course(resolve_course_path("course0"))
+    jumps = [(0.2, 2.0, 80.0)]
+    landings = checker.chain(course, robot.planner, jumps, (0.0, 0.0))
+    assert len(landings) == 1 and landings[0].clearances == ()
+
+
+# ----------------------------------------------------------------------------------------------- infeasible
+def _course(obstacles, restricted=(), goal=2.0, n=None) -> Course:
+    c = Course(name="t", start_x_m=0.0, goal_x_m=goal, edge_margin_m=0.03, clearance_margin_m=0.05, n_jumps=n,
+               obstacles=list(obstacles), restricted=list(restricted))
+    c.validate()
+    return c
+
+
+@pytest.mark.parametrize(("course", "needle"), [
+    (_course([Obstacle(0.6, 0.1, 0.1), Obstacle(1.2, 0.40, 0.1)]), "obstacle 1 (H=0.40 m) needs apex 0.45 m"),
+    (_course([Obstacle(0.8, 0.6, 0.2)]), "obstacle 0 (H=0.60 m) needs apex 0.65 m"),
+    (_course([Obstacle(0.5, 0.1, 0.1), Obstacle(1.0, 0.1, 0.1), Obstacle(1.5, 0.5, 0.1)], goal=2.5),
+     "obstacle 2 (H=0.50 m)"),
+    (_course([], [RestrictedArea(1.0, 0.6)]), "restricted area 0"),
+])
+def test_infeasibility_report_names_the_blocker(robot, course, needle):
+    p = plan(course, robot, options=FAST)
+    assert p.status == "infeasible"
+    assert needle in p.message
+    assert "max reachable" in p.message or "restricted" in p.message
+
+
+def test_too_few_jumps_is_reported(robot):
+    p = plan(load_course(resolve_course_path("seed_parkour")), robot, options=PlanOptions(n_jumps=5))
+    assert p.status == "infeasible" and "at least" in p.message
+
+
+# ----------------------------------------------------------------------------------------------- choose N
+def test_choose_fewest_jumps(robot):
+    course = replace(load_course(resolve_course_path("course0")), n_jumps=None)
+    p = plan(course, robot, options=FAST)
+    assert p.n_jumps == 3  # 1.4 m with a 0.2 m box: two jumps cannot reach the goal
+    assert _check(course, robot, p) == []
+    assert plan(course, robot, options=replace(FAST, n_jumps=2)).status == "infeasible"
+    fastest = plan(course, robot, options=replace(FAST, choose_n="fastest", n_max=6))
+    assert fastest.objective_s <= p.objective_s + 1e-9
+    assert _check(course, robot, fastest) == []
+
+
+# ----------------------------------------------------------------------------------------------- replanning
+def test_replan_from_perturbed_landings(plans, robot):
+    course = load_course(resolve_course_path("seed_parkour"))
+    seed = plans["seed_parkour"]
+    opts = PlanOptions(bound_budget_s=0.3)
+    for k, j in enumerate(seed.jumps[:-1], 1):
+        for dx in (-0.05, 0.05):
+            r = replan(course, robot, (j.x_land_m + dx, j.z_land_m), k, opts)
+            assert r.status in ("optimal", "feasible"), r.message
+            assert r.bound_s <= r.objective_s + 1e-12
+            assert r.start_x_m == pytest.approx(j.x_land_m + dx)
+            assert _check(course, robot, r) == []
+            assert r.jumps[-1].x_land_m == pytest.approx(course.goal_x_m, abs=1e-9)
+
+
+def test_replan_late_landings_certified(plans, robot):
+    course = load_course(resolve_course_path("seed_parkour"))
+    seed = plans["seed_parkour"]
+    for k in (10, 11):
+        j = seed.jumps[k - 1]
+        for dx in (-0.05, 0.05):
+            r = replan(course, robot, (j.x_land_m + dx, j.z_land_m), k, FAST)
+            assert r.status == "optimal" and r.gap <= 1e-4
+
+
+# ----------------------------------------------------------------------------------------------- model / CLI
+def test_course_model_segments():
+    cm = build_course_model(load_course(resolve_course_path("seed_parkour")))
+    assert len(cm.segments) == 10
+    assert cm.segments[8].lo_m == pytest.approx(5.88) and cm.segments[8].hi_m == pytest.approx(5.92)
+    assert [s.obstacle for s in cm.segments] == [-1, 0, -1, 2, -1, 3, 4, -1, 5, -1]
+
+
+def test_course_model_rejects_bad_start():
+    with pytest.raises(ConfigError):
+        build_course_model(load_course(resolve_course_path("course0")), start=(2.0, 0.0))
+    with pytest.raises(ConfigError):
+        build_course_model(load_course(resolve_course_path("course0")), start=(math.nan, 0.0))
+
+
+def test_cli_json(capsys):
+    assert run_cli(["course0", "--json", "--budget", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "optimal"
+    assert out["objective"] == pytest.approx(KNOWN["course0"], abs=1e-6)
+    assert set(out["jumps"][0]) >= {"t", "v", "theta_deg", "x_land", "z_land"}
+
+
+def test_cli_table_and_plot(capsys, tmp_path):
+    png = tmp_path / "c1.png"
+    assert run_cli(["course1", "--plot", str(png), "--budget", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "objective 1.1724241" in out and "gap" in out
+    assert png.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("argv", [["missing_course.toml"], ["course0", "--jumps", "zero"], ["course0", "--jumps", "0"],
+                                  ["course0", "--robot", "/nonexistent/robot.toml"], []])
+def test_cli_bad_args(capsys, argv):
+    assert run_cli(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_jump_model_knee_offsets(robot):
+    from services.planner.jump import JumpModel
+    jm = JumpModel.from_config(robot.planner)
+    assert jm.dx_knee == pytest.approx(0.1360265, abs=1e-7)
+    assert jm.dz_knee == pytest.approx(0.1019647, abs=1e-7)
+    assert np.hypot(jm.knee_dx, jm.knee_dz) == pytest.approx(np.hypot(0.145, 0.068), abs=2e-3)
