@@ -156,8 +156,7 @@ class SimCore:
 
     def foot_contact(self) -> bool:
         """The foot touches the floor or an obstacle."""
-        foot = self._foot_geom
-        return any(foot in (c.geom1, c.geom2) for c in self.data.contact[:self.data.ncon])
+        return bool((self.data.contact.geom == self._foot_geom).any())
 
     # ---------------------------------------------------------------------------------- frames
     def handle_frame(self, arbitration_id: int, data: bytes) -> Reply | None:
