@@ -16,7 +16,7 @@ loop (:mod:`services.sim.replay`, from each EXERTION start to the logged touchdo
 hip height best (RMS).  The statics of quiet STAGING samples give a third, independent estimate of the
 counterbalance, reported for comparison (joint friction makes it only good to ~10 %).
 
-Run ``python -m services.sim.calibrate`` for the report (about 30 s), ``--write`` to put the values into
+Run ``python -m services.sim.calibrate`` for the report (about 10 s), ``--write`` to put the values into
 the robot TOML.
 """
 
