@@ -203,5 +203,6 @@ class SimCore:
                 tau = servo.torque_nm(units.rev(qpos[dof]), units.rps(qvel[dof]), now)
                 qfrc[dof] = units.joint_torque(tau)
             mujoco.mj_step(m, d)
+        mujoco.mj_fwdPosition(m, d)  # positions and contacts of the new state (mj_step leaves those of its start)
         self.tick += 1
         self._pending.clear()
