@@ -128,8 +128,9 @@ def theta_lower_bound(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...]) -> 
                                                                                           FloatArray]:
     """Per arc: possibly feasible, the lowest possibly-feasible θ (rad) and the largest possible ``a`` (m).
 
-    A scan keeps ``lo`` (no feasible θ below it) and a step ``w``: a failing interval ``[lo, lo + w]`` moves ``lo``
-    past it, a passing one halves ``w``, until ``w`` is below ``THETA_TOL``.
+    Arcs that may launch at θ_min itself are done at once. For the rest a scan keeps ``lo`` (no feasible θ below
+    it) and a step ``w``: a failing interval ``[lo, lo + w]`` moves ``lo`` past it, a passing one halves ``w``,
+    until ``w`` is below ``THETA_TOL``.
     """
     grid = np.linspace(jm.th_min, jm.th_max, COARSE + 1)
     col = ArcBoxes(*(f[:, None] for f in (box.p0, box.p1, box.zp, box.x0, box.x1, box.z)), box.cross)
@@ -138,7 +139,8 @@ def theta_lower_bound(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...]) -> 
     a_hi = np.where(ok, _vmax_reach(jm, col, grid[:-1][None, :], grid[1:][None, :]), -np.inf).max(axis=1)
     lo = grid[np.argmax(ok, axis=1)]
     w = np.full(lo.shape, grid[1] - grid[0])
-    active = feasible.copy()
+    at_min = _possible(jm, box, edges, np.full(lo.shape, jm.th_min), np.full(lo.shape, jm.th_min))
+    active = feasible & ~(at_min & (lo == jm.th_min))
     for _ in range(MAX_SCAN):
         if not active.any():
             break

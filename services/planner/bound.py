@@ -21,7 +21,7 @@ from services.planner.primal import Candidate, max_reach, min_angle
 
 FD_STEP_M = 1e-6
 MIN_CELL_M = 1e-7
-ROUND_GROWTH = 2.0
+ROUND_GROWTH = 3.0
 
 
 @dataclass(frozen=True)

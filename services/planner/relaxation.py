@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import warnings
 from collections.abc import Iterator
 
 import cvxpy as cp
@@ -79,7 +80,8 @@ def milp_bound(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[A
     """Solve the relaxation with HiGHS; returns its proven dual bound (s), ``-inf`` if none was proven."""
     prob = build_problem(cm, jm, layers, arcs)
     try:
-        with _quiet_stdout():
+        with _quiet_stdout(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
             prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9, time_limit=max(time_limit_s, 0.01))
     except cp.SolverError:
         return -np.inf
