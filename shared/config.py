@@ -114,6 +114,9 @@ class Servos:
     knee: Servo
     pitch_encoder: EncoderSource
     yaw_encoder: EncoderSource
+    # added by the motor bridge (issue 6): lockstep wall-time wait for SIM_TICK and for the command answering
+    # the last joint state, before ticking anyway
+    lockstep_wait_s: float = field(default=0.25, metadata=_pos("s"))
 
     def validate(self) -> None:
         if self.hip.id == self.knee.id:
