@@ -268,10 +268,37 @@ def test_torque_clamp_and_injected_fault(stack: Stack, probe: Probe, wait_until:
     assert probe.status("motor_bridge")["state_faulted"] == 1.0
 
 
+def test_lockstep_runs_are_identical(spawn: Any, router: ZenohSettings, wait_until: Callable[..., Any]) -> None:
+    """Same inputs, same joint states: two lockstep runs (fresh sim, bridge and controller each)."""
+    runs = []
+    for _ in range(2):
+        probe = Probe(router)
+        try:
+            stack = Stack(spawn, router.connect[0], probe, wait_until)
+            procs = stack.start("lockstep", hold=start_pose_hold(hip_ff=1.0))
+            wait_until(lambda p=probe: len(p.states) >= 200, WAIT_S, what="200 joint states")
+            runs.append(probe.states[:200])
+            status = probe.status("motor_bridge")
+            # a wait that timed out (an overloaded box) would let a tick go without its input
+            assert status["command_wait_timeouts"] == 0 and status["tick_wait_timeouts"] == 0, status
+            for proc in reversed(procs):
+                proc.stop()
+        finally:
+            probe.close()
+    assert runs[0] == runs[1]
+    assert len({(s.hip_pos_rad, s.knee_pos_rad) for s in runs[0]}) > 100  # the leg moved: not trivially equal
+
+
+def test_hold_tool_rejects_negative_gains(spawn: Any, router_endpoint: str) -> None:
+    proc = spawn.module("services.motor_bridge.hold", "--connect", router_endpoint, "--hip", "0", "0", "-1", "0", "0")
+    assert proc.wait(WAIT_S) == 2 and "gains must be >= 0" in proc.stderr() and "Traceback" not in proc.stderr()
+
+
 @pytest.mark.parametrize("args, message", [
     (["--set", "servos.safe_mode=bogus"], "safe_mode"),
     (["--encoders", "nope"], "--encoders"),
-    (["--startup-timeout", "0.3"], "not ready"),
+    (["--startup-timeout", "0.3"], "no simulator"),
+    (["--startup-timeout", "0.3", "--time-mode", "realtime"], "not ready"),
 ])
 def test_cli_errors_exit_2_with_one_line(spawn: Any, router_endpoint: str, args: list[str], message: str) -> None:
     proc = spawn("hopper-motor-bridge", "--connect", router_endpoint, *args)

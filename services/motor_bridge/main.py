@@ -11,7 +11,7 @@ Time modes (``--time-mode``):
 
 - ``lockstep`` (default, deterministic with the simulator): the sim advances one period per cycle and
   publishes ``SIM_TICK``; joint states are stamped with sim time, the bridge waits (at most
-  ``servos.call_timeout_s`` wall time each) for that tick and for the command answering the state it
+  ``servos.lockstep_wait_s`` wall time each) for that tick and for the command answering the state it
   just published, and command age is measured in sim time.
 - ``realtime``: the bridge ticks at ``control.rate_hz`` on the monotonic clock; ages are wall time.
 
@@ -58,6 +58,7 @@ from shared.zenoh_config import ZenohSettings
 SERVICE = "motor_bridge"
 TIME_MODES = ("lockstep", "realtime")
 STOP_ALL = dict.fromkeys(SERVO_NAMES, STOP)
+ALIVE_QUERY_TIMEOUT_S = 1.0  # bound of the start-up liveliness query (it returns as soon as the router answered)
 CYCLE_WINDOW = 4096  # cycle durations kept for the status percentiles
 FINE_SLEEP_NS = 1_500_000  # asyncio timers fire up to ~1 ms late; the last 1.5 ms of a wait is a blocking sleep
 log = logging.getLogger(f"hopper.{SERVICE}")
@@ -105,7 +106,8 @@ class BridgeService:
     """The bridge process: zenoh service, moteus transport and the tick loop around a :class:`BridgeCore`."""
 
     def __init__(self, robot: RobotConfig, zenoh: ZenohSettings, encoders: EncoderSource, *,
-                 time_mode: str = "lockstep", controller: str = "controller", startup_timeout_s: float = 10.0) -> None:
+                 time_mode: str = "lockstep", controller: str = "controller", sim: str = "sim",
+                 startup_timeout_s: float = 10.0) -> None:
         if time_mode not in TIME_MODES:
             raise ConfigError("--time-mode", f"must be one of {list(TIME_MODES)}", time_mode, source="cli")
         self.robot = robot
@@ -114,6 +116,7 @@ class BridgeService:
         self.encoders = encoders
         self.lockstep = time_mode == "lockstep"
         self.controller_name = controller
+        self.sim_name = sim
         self.startup_timeout_s = startup_timeout_s
         rate_hz = robot.sim.rate_hz if self.lockstep else robot.control.rate_hz
         self.period_ns = round(1e9 / rate_hz)
@@ -121,7 +124,9 @@ class BridgeService:
         self.svc = Service(SERVICE, zenoh, info=self._info)
         self.ids = {name: getattr(self.servos, name).id for name in SERVO_NAMES}
         self.missed_ticks = 0
-        self.wait_timeouts = 0
+        self.tick_wait_timeouts = 0
+        self.command_wait_timeouts = 0
+        self._alive: set[str] = set()
         self.cycles = 0
         self._cycle_ns: collections.deque[int] = collections.deque(maxlen=CYCLE_WINDOW)
         self._sim_tick = -1
@@ -144,7 +149,8 @@ class BridgeService:
 
     def _info(self) -> dict[str, float]:
         out = self.core.info()
-        out.update(missed_ticks=float(self.missed_ticks), wait_timeouts=float(self.wait_timeouts),
+        out.update(missed_ticks=float(self.missed_ticks), tick_wait_timeouts=float(self.tick_wait_timeouts),
+                   command_wait_timeouts=float(self.command_wait_timeouts),
                    cycles=float(self.cycles), lockstep=float(self.lockstep), rate_hz=1e9 / self.period_ns)
         window = sorted(self._cycle_ns)
         if window:
@@ -169,24 +175,26 @@ class BridgeService:
             self._notify()
 
     def _on_alive(self, name: str, alive: bool) -> None:
-        if name != self.controller_name or alive == self.core.controller_alive:
-            return
-        log.info("controller %r %s", name, "is alive" if alive else "liveliness token gone")
-        self.core.on_controller_alive(alive)
+        if alive:
+            self._alive.add(name)
+        else:
+            self._alive.discard(name)
+        if name == self.controller_name and alive != self.core.controller_alive:
+            log.info("controller %r %s", name, "is alive" if alive else "liveliness token gone")
+            self.core.on_controller_alive(alive)
         self._notify()
 
     def _notify(self) -> None:
         if self._wake is not None:
             self._wake.set()
 
-    async def _wait_for(self, cond: Callable[[], bool]) -> bool:
-        """Wait until ``cond()`` (re-checked on every bus input) for at most ``servos.call_timeout_s`` wall time."""
+    async def _wait_for(self, cond: Callable[[], bool], timeout_s: float) -> bool:
+        """Wait until ``cond()`` (re-checked on every bus input); False after ``timeout_s`` wall time."""
         assert self._wake is not None
-        deadline = time.monotonic() + self.servos.call_timeout_s
+        deadline = time.monotonic() + timeout_s
         while not cond():
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                self.wait_timeouts += 1
                 return False
             self._wake.clear()
             try:
@@ -231,19 +239,29 @@ class BridgeService:
     def _now_ns(self) -> int:
         return self._sim_time_ns if self.lockstep else time.monotonic_ns()
 
-    async def _await_sim(self, tick: int) -> None:
-        if self.lockstep:
-            await self._wait_for(lambda: self._sim_tick > tick)
+    async def _await_sim(self, tick: int) -> bool:
+        """Lockstep: wait for the sim to publish a tick after ``tick``; False (counted) on timeout."""
+        if not self.lockstep or await self._wait_for(lambda: self._sim_tick > tick, self.servos.lockstep_wait_s):
+            return True
+        self.tick_wait_timeouts += 1
+        return False
 
     async def _startup(self) -> bool:
-        """Stop both servos until they report STOPPED without fault; False if asked to stop meanwhile."""
+        """Stop both servos until they report STOPPED without fault; False if asked to stop meanwhile.
+
+        In lockstep the sim must be on the bus first (its liveliness token), so that no early frame
+        advances it unseen, and a stop cycle counts only once its ``SIM_TICK`` arrived too.
+        """
         deadline = time.monotonic() + self.startup_timeout_s
+        self._alive.update(self.svc.alive(ALIVE_QUERY_TIMEOUT_S))
+        if self.lockstep and not await self._wait_for(lambda: self.sim_name in self._alive, self.startup_timeout_s):
+            raise HopperError(f"no simulator {self.sim_name!r} on the bus after {self.startup_timeout_s:.1f} s "
+                              "(lockstep needs one; use --time-mode realtime for hardware)")
         problem = "no reply"
         while not self.svc.stop_event.is_set():
             tick = self._sim_tick
             replies = await self._cycle(STOP_ALL)
-            if replies is not None:
-                await self._await_sim(tick)
+            if replies is not None and await self._await_sim(tick):
                 self._modes = {name: r.mode for name, r in replies.items()}
                 bad = [f"{name} mode {r.mode} fault {r.fault}" for name, r in replies.items()
                        if r.mode != Mode.STOPPED or r.fault != 0]
@@ -271,8 +289,9 @@ class BridgeService:
             tick = self._sim_tick
             state = await self._tick(self._sim_time_ns)
             await self._await_sim(tick)
-            if state is not None and self.core.controller_alive and self.core.state is not BridgeState.FAULTED:
-                await self._wait_for(self._answered(state.seq))
+            if (state is not None and self.core.controller_alive and self.core.state is not BridgeState.FAULTED
+                    and not await self._wait_for(self._answered(state.seq), self.servos.lockstep_wait_s)):
+                self.command_wait_timeouts += 1
 
     def _answered(self, seq: int) -> Callable[[], bool]:
         """Condition: the command in use answers joint state ``seq`` (or a later one)."""
@@ -304,6 +323,9 @@ class BridgeService:
             self.controllers = make_controllers(self.servos, self.encoders, self.transport)
             if not await self._startup():
                 return
+            # a controller that is up before we are ready is seen at the first tick (lockstep determinism)
+            if self.controller_name in self.svc.alive(ALIVE_QUERY_TIMEOUT_S):
+                self._on_alive(self.controller_name, True)
             self._publish(Event("ready", f"servos {self.ids} stopped without fault; "
                                          f"{'lockstep' if self.lockstep else 'realtime'} at "
                                          f"{1e9 / self.period_ns:.1f} Hz"), self._now_ns())
@@ -324,6 +346,8 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                              "or package.module:factory")
     parser.add_argument("--controller", default="controller", metavar="NAME",
                         help="service whose liveliness token must be present (default %(default)s)")
+    parser.add_argument("--sim", default="sim", metavar="NAME",
+                        help="lockstep: the simulator service that must be on the bus first (default %(default)s)")
     parser.add_argument("--startup-timeout", type=float, default=10.0, metavar="S",
                         help="give up if the servos do not answer and clear faults within S seconds (default 10)")
 
@@ -335,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.startup_timeout > 0:
         raise ConfigError("--startup-timeout", "must be > 0", args.startup_timeout, source="cli")
     with BridgeService(common.robot, common.zenoh, encoders, time_mode=args.time_mode, controller=args.controller,
-                       startup_timeout_s=args.startup_timeout) as bridge:
+                       sim=args.sim, startup_timeout_s=args.startup_timeout) as bridge:
         bridge.svc.install_signal_handlers()
         asyncio.run(bridge.run())
     return 0

@@ -1,0 +1,268 @@
+"""Motor-bridge benchmark (prints figures; not a test).  Run: ``.venv/bin/python bench/bridge.py``.
+
+1. Where a tick's CPU time goes, measured in this process: the moteus builders (``make_position``,
+   ``make_stop``), the moteus reply parser (``parse_registers`` and the Controller's result parser), the
+   ``hopper_zenoh`` frame codec, the bridge core (``step`` + ``on_replies``) and the JointState encoding.
+2. The bridge cycle (one ``transport.cycle`` with command + query for both servos, over the sim link:
+   bridge -> router -> ``hopper-sim`` -> router -> bridge), p50/p99, from the bridge's status queryable.
+3. The highest real-time control rate with zero missed ticks: ``hopper-sim --time-mode realtime`` and
+   the bridge at each rate of ``--rates`` for ``--seconds`` each, a stand-in controller answering every state.
+4. The wall time of ``--robot-seconds`` (22) of robot time in lockstep (bridge + sim + stand-in controller).
+
+Every process is a subprocess on 127.0.0.1 (a ``hopper-router`` on a free port); every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from moteus.protocol import Register, parse_registers
+from moteus.transport_device import Frame
+
+from services.motor_bridge.core import SERVO_NAMES, AuxEncoderSource, BridgeCore, ServoReply
+from services.motor_bridge.main import make_controllers
+from services.sim.model import default_start_pose
+from services.sim.servos import encode_reply
+from shared import messages as m
+from shared import topics
+from shared.config import RobotConfig, load_robot
+from shared.runtime import Service, query_status
+from shared.zenoh_config import ZenohSettings
+
+BIN = Path(sys.executable).parent
+START_TIMEOUT_S = 60.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def per_call_us(fn: Callable[[], object], n: int = 2000, repeats: int = 5) -> float:
+    """Median over ``repeats`` of the mean time of ``n`` calls, µs."""
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            fn()
+        runs.append((time.perf_counter_ns() - t0) / n / 1e3)
+    return statistics.median(runs)
+
+
+# ------------------------------------------------------------------------------------------ 1. CPU cost
+def cpu_costs(robot: RobotConfig) -> dict[str, float]:
+    servos = robot.servos
+    encoders = AuxEncoderSource(servos.pitch_encoder, servos.yaw_encoder)
+    ctl = make_controllers(servos, encoders, None)  # the builders and parsers need no transport
+    hip = ctl["hip"]
+    cmd = hip.make_position(position=math.nan, velocity=0.0, feedforward_torque=0.5, kp_scale=0.0, kd_scale=0.0,
+                            maximum_torque=10.0, watchdog_timeout=0.1, query=True)
+    values = {int(r): 0.1 for r in (Register.POSITION, Register.VELOCITY, Register.TORQUE, Register.ENCODER_1_POSITION,
+                                    Register.ENCODER_1_VELOCITY, Register.ENCODER_2_POSITION,
+                                    Register.ENCODER_2_VELOCITY)}
+    values.update({int(Register.MODE): 10, int(Register.FAULT): 0, int(Register.VOLTAGE): 24,
+                   int(Register.TEMPERATURE): 30})
+    query = [(int(r), int(res)) for r, res in parse_registers(cmd.data).query]
+    reply = encode_reply(query, values)
+    reply_frame = Frame(arbitration_id=(servos.hip.id << 8), data=reply, dlc=len(reply), is_extended_id=True,
+                        is_fd=True, bitrate_switch=True)
+    can_frame = m.CanFrame(stamp_ns=0, seq=0, sender="bench", arbitration_id=0x8009, data=cmd.data,
+                           is_extended_id=True, is_fd=True, bitrate_switch=True)
+    wire = m.encode(can_frame)
+    period_ns = round(1e9 / robot.sim.rate_hz)
+    core = BridgeCore(servos, encoders, period_ns)
+    core.on_controller_alive(True)
+    parsed = ServoReply.from_values(parse_registers(reply).response)
+    replies = dict.fromkeys(SERVO_NAMES, parsed)
+    target = m.JointTarget(0.1, 0.0, 11.0, 0.3, 0.5)
+    tick = [0]
+
+    def core_tick() -> None:
+        now = tick[0] * period_ns
+        core.step(now)
+        state, _ = core.on_replies(replies, now)
+        assert state is not None
+        core.on_command(m.JointCommand(stamp_ns=now, seq=state.seq, hip=target, knee=target, state="s", jump=0,
+                                       source_seq=state.seq))
+        tick[0] += 1
+
+    state, _ = core.on_replies(replies, 0)
+    assert state is not None
+    return {
+        "make_position (1 servo)": per_call_us(lambda: hip.make_position(
+            position=math.nan, velocity=0.0, feedforward_torque=0.5, kp_scale=0.0, kd_scale=0.0, maximum_torque=10.0,
+            watchdog_timeout=0.1, query=True)),
+        "make_stop (1 servo)": per_call_us(lambda: hip.make_stop(query=True)),
+        "parse_registers (1 reply)": per_call_us(lambda: parse_registers(reply)),
+        "Controller result parser (1 reply)": per_call_us(lambda: cmd.parse(reply_frame)),
+        "hopper_zenoh encode (1 frame)": per_call_us(lambda: m.encode(can_frame)),
+        "hopper_zenoh decode (1 frame)": per_call_us(lambda: m.decode(wire, m.CanFrame)),
+        "core step + on_replies + on_command": per_call_us(core_tick),
+        "JointState encode": per_call_us(lambda: m.encode(state)),
+    }
+
+
+# ------------------------------------------------------------------------------------------ processes
+class Bench:
+    """A router, the sim, a stand-in controller and the bridge as subprocesses, plus a probe session."""
+
+    def __init__(self, robot: RobotConfig) -> None:
+        self.robot = robot
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.start("router", [str(BIN / "hopper-router"), "--listen", self.endpoint])
+        self.probe = self._connect()
+        self.events: list[m.SafetyEvent] = []
+        self.last_stamp_ns = 0
+        self.probe.subscribe(topics.BRIDGE_EVENTS, self.events.append)
+        self.probe.subscribe(topics.JOINT_STATE, self._on_state)
+
+    def _connect(self) -> Service:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            try:
+                return Service("bench", ZenohSettings.client(self.port)).__enter__()
+            except Exception:  # the router is still starting
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
+
+    def _on_state(self, s: m.JointState) -> None:
+        self.last_stamp_ns = s.stamp_ns
+
+    def start(self, name: str, argv: list[str]) -> None:
+        self.procs[name] = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                            stderr=subprocess.DEVNULL)
+
+    def stop(self, name: str) -> None:
+        proc = self.procs.pop(name, None)
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+
+    def close(self) -> None:
+        for name in reversed(list(self.procs)):
+            if name != "router":
+                self.stop(name)
+        self.probe.close()
+        self.stop("router")
+
+    def sim(self, mode: str) -> None:
+        self.start("sim", [str(BIN / "hopper-sim"), "--connect", self.endpoint, "--time-mode", mode, "--flat"])
+
+    def hold(self) -> None:
+        pose = default_start_pose(self.robot)
+        kp, kd = self.robot.states.staging.kp, self.robot.states.staging.kd
+        self.start("hold", [sys.executable, "-m", "services.motor_bridge.hold", "--connect", self.endpoint,
+                            "--log-level", "WARNING", "--hip", str(pose.hip_rad), "0", str(kp[0]), str(kd[0]), "0",
+                            "--knee", str(pose.knee_rad), "0", str(kp[1]), str(kd[1]), "0"])
+
+    def bridge(self, mode: str, *extra: str) -> float:
+        """Start the bridge; the monotonic time it reported ready."""
+        n = len(self.events)
+        self.start("bridge", [str(BIN / "hopper-motor-bridge"), "--connect", self.endpoint, "--time-mode", mode,
+                              "--log-level", "WARNING", *extra])
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not any(e.kind == "ready" for e in self.events[n:]):
+            if time.monotonic() > deadline or self.procs["bridge"].poll() is not None:
+                raise RuntimeError("the bridge did not become ready")
+            time.sleep(0.01)
+        return time.monotonic()
+
+    def status(self, service: str) -> dict[str, float]:
+        for st in query_status(self.probe.session, timeout=2.0):
+            if st.service == service:
+                return st.info
+        return {}
+
+
+def realtime_sweep(bench: Bench, rates: list[float], seconds: float) -> list[dict[str, Any]]:
+    bench.sim("realtime")
+    bench.hold()
+    rows = []
+    for rate in rates:
+        bench.bridge("realtime", "--set", f"control.rate_hz={rate}")
+        time.sleep(seconds)  # the measurement window itself, not a synchronisation
+        st = bench.status("motor_bridge")
+        bench.stop("bridge")
+        rows.append({"rate_hz": rate, "ticks": st.get("cycles", 0.0), "missed": st.get("missed_ticks", math.nan),
+                     "p50_us": st.get("cycle_p50_us", math.nan), "p99_us": st.get("cycle_p99_us", math.nan),
+                     "safe": st.get("safe_entries", math.nan)})
+        print(f"  {rate:7.0f} Hz: {rows[-1]['ticks']:7.0f} ticks, {rows[-1]['missed']:5.0f} missed, "
+              f"cycle p50 {rows[-1]['p50_us']:6.0f} us p99 {rows[-1]['p99_us']:6.0f} us, "
+              f"safe-state entries {rows[-1]['safe']:.0f}", flush=True)
+    bench.stop("hold")
+    bench.stop("sim")
+    return rows
+
+
+def lockstep_run(bench: Bench, robot_seconds: float) -> tuple[float, dict[str, float]]:
+    bench.sim("lockstep")
+    bench.hold()
+    t_ready = bench.bridge("lockstep")
+    target_ns = round(robot_seconds * 1e9)
+    deadline = t_ready + 20 * robot_seconds
+    while bench.last_stamp_ns < target_ns:
+        if time.monotonic() > deadline:
+            raise RuntimeError("lockstep run too slow")
+        time.sleep(0.005)
+    wall = time.monotonic() - t_ready
+    st = bench.status("motor_bridge")
+    for name in ("bridge", "hold", "sim"):
+        bench.stop(name)
+    return wall, st
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rates", type=float, nargs="+", default=[250, 500, 750, 1000, 1250, 1500, 2000])
+    p.add_argument("--seconds", type=float, default=5.0, help="measurement window per rate (default 5)")
+    p.add_argument("--robot-seconds", type=float, default=22.0, help="lockstep run length in sim time (default 22)")
+    args = p.parse_args(argv)
+    robot = load_robot()
+
+    print("1. CPU cost per call, in this process (µs)")
+    costs = cpu_costs(robot)
+    for name, us in costs.items():
+        print(f"  {name:40s} {us:7.1f}")
+    per_tick = (2 * costs["make_position (1 servo)"] + 2 * costs["Controller result parser (1 reply)"]
+                + 2 * costs["hopper_zenoh encode (1 frame)"] + 2 * costs["hopper_zenoh decode (1 frame)"]
+                + costs["core step + on_replies + on_command"] + costs["JointState encode"])
+    print(f"  => bridge-side CPU per 2-servo tick (builders, parsers, frame codec, core, state encode): "
+          f"{per_tick:.0f} µs", flush=True)
+
+    bench = Bench(robot)
+    try:
+        print("2./3. real time: bridge cycle and missed ticks per control rate "
+              f"({args.seconds:.0f} s each; sim realtime at {robot.sim.rate_hz:.0f} Hz)", flush=True)
+        rows = realtime_sweep(bench, args.rates, args.seconds)
+        ok = [r["rate_hz"] for r in rows if r["missed"] == 0 and r["ticks"] > 0]
+        print(f"  => highest rate with zero missed ticks: {max(ok):.0f} Hz" if ok else "  => none without misses")
+        print(f"4. lockstep: {args.robot_seconds:.0f} s of robot time at {robot.sim.rate_hz:.0f} Hz", flush=True)
+        wall, st = lockstep_run(bench, args.robot_seconds)
+        print(f"  wall time {wall:.1f} s ({args.robot_seconds / wall:.2f}x real time), "
+              f"cycle p50 {st.get('cycle_p50_us', math.nan):.0f} us p99 {st.get('cycle_p99_us', math.nan):.0f} us, "
+              f"{st.get('command_wait_timeouts', math.nan):.0f} command wait timeouts")
+    finally:
+        bench.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
