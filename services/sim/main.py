@@ -196,6 +196,8 @@ def run(args: argparse.Namespace) -> int:
     def info() -> dict[str, float]:
         return shell.info() if shell is not None else {}
 
+    if not common.zenoh.connect:
+        raise ConfigError("--connect", "the sim's CAN link needs a router endpoint to connect to", [], source="cli")
     bus = _open_bus(channel, common.zenoh.connect[0], common.zenoh.namespace)
     try:
         with Service("sim", common.zenoh, info=info) as svc:
