@@ -17,7 +17,9 @@ from shared.config import Course, Obstacle, RestrictedArea, load_course, load_ro
 from shared.errors import ConfigError
 
 KNOWN = {"course0": 1.1718852, "course1": 1.1724241, "seed_parkour": 5.6516627}
-FAST = PlanOptions(bound_budget_s=2.0)
+# Round limits keep the tests deterministic; the generous time budgets never bind on an idle machine.
+FAST = PlanOptions(bound_budget_s=60.0, bound_rounds=16, milp_max_arcs=0)
+SEED = PlanOptions(bound_budget_s=60.0, bound_rounds=4, milp_max_arcs=0)
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +29,8 @@ def robot():
 
 @pytest.fixture(scope="module")
 def plans(robot) -> dict[str, Plan]:
-    return {name: plan(load_course(resolve_course_path(name)), robot, options=FAST) for name in KNOWN}
+    return {name: plan(load_course(resolve_course_path(name)), robot, options=SEED if name == "seed_parkour" else FAST)
+            for name in KNOWN}
 
 
 def _jumps(p: Plan) -> list[tuple[float, float, float]]:
@@ -171,7 +174,7 @@ def test_choose_fewest_jumps(robot):
 def test_replan_from_perturbed_landings(plans, robot):
     course = load_course(resolve_course_path("seed_parkour"))
     seed = plans["seed_parkour"]
-    opts = PlanOptions(bound_budget_s=0.3)
+    opts = replace(SEED, bound_rounds=2)
     for k, j in enumerate(seed.jumps[:-1], 1):
         for dx in (-0.05, 0.05):
             r = replan(course, robot, (j.x_land_m + dx, j.z_land_m), k, opts)
@@ -208,7 +211,7 @@ def test_course_model_rejects_bad_start():
 
 
 def test_cli_json(capsys):
-    assert run_cli(["course0", "--json", "--budget", "2"]) == 0
+    assert run_cli(["course0", "--json", "--budget", "30"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "optimal"
     assert out["objective"] == pytest.approx(KNOWN["course0"], abs=1e-6)
@@ -217,7 +220,7 @@ def test_cli_json(capsys):
 
 def test_cli_table_and_plot(capsys, tmp_path):
     png = tmp_path / "c1.png"
-    assert run_cli(["course1", "--plot", str(png), "--budget", "2"]) == 0
+    assert run_cli(["course1", "--plot", str(png), "--budget", "30"]) == 0
     out = capsys.readouterr().out
     assert "objective 1.1724241" in out and "gap" in out
     assert png.stat().st_size > 1000

@@ -68,8 +68,9 @@ def marginal_costs(cm: CourseModel, jm: JumpModel, cand: Candidate) -> FloatArra
 
 
 def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, tol: float, cell_m: float,
-                budget_s: float) -> BoundResult:
-    """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub`` or time runs out."""
+                budget_s: float, max_rounds: int | None = None) -> BoundResult:
+    """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub``, the time budget
+    (s) would be overrun by the next round, or ``max_rounds`` rounds ran."""
     t_end = time.perf_counter() + budget_s
     n = len(cand.segs)
     mu = marginal_costs(cm, jm, cand)
@@ -88,7 +89,8 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
         best = max(best, lb)
         now = time.perf_counter()
         last = now - t_round
-        if best >= target or now + ROUND_GROWTH * last > t_end:
+        out_of_rounds = max_rounds is not None and rounds >= max_rounds
+        if best >= target or out_of_rounds or now + ROUND_GROWTH * last > t_end:
             return BoundResult(best, layers, arcs, rounds)
         layers, arcs = cells.prune(layers, arcs, through, ub + 1e-9)
         costs = cells.shifted_costs(jm, layers, arcs, mu)

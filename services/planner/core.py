@@ -43,6 +43,7 @@ class PlanOptions:
     :param cell_m: initial cell width of the bound (m).
     :param gap_tol: relative gap at which the plan is reported optimal.
     :param bound_budget_s: wall-clock budget of the bound (s); the gap reached is reported either way.
+    :param bound_rounds: also stop the bound after this many refinement rounds (deterministic runs).
     :param milp_max_arcs: solve the cvxpy relaxation only when at most this many arcs survive.
     """
 
@@ -53,6 +54,7 @@ class PlanOptions:
     cell_m: float = 0.04
     gap_tol: float = 1e-4
     bound_budget_s: float = 10.0
+    bound_rounds: int | None = None
     milp_max_arcs: int = 600
 
 
@@ -121,7 +123,8 @@ def plan(course: Course, robot: RobotConfig, start: tuple[float, float] | None =
         return _infeasible(cm, jm, n, diagnose(cm, jm, grid, cost, n), t0)
     cand = _best_primal(cm, jm, robot, primal.dp_chain(grid, theta, values, args, n=n, goal=goal))
     budget = max(opts.bound_budget_s - (time.perf_counter() - t0), 0.0)
-    res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, budget_s=budget)
+    res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, budget_s=budget,
+                      max_rounds=opts.bound_rounds)
     lb = res.lower_s
     left = opts.bound_budget_s - (time.perf_counter() - t0)
     n_arcs = sum(a.src.size for a in res.arcs)
