@@ -45,7 +45,7 @@ class SimShell:
         self.bus = bus
         self.lock = threading.Lock()
         self.paused = False
-        self.counts = {"frames": 0, "replies": 0, "ignored": 0, "bad_frames": 0, "stalls": 0, "overruns": 0,
+        self.counts = {"frames": 0, "replies": 0, "bad_frames": 0, "stalls": 0, "overruns": 0,
                        "controls": 0, "bad_controls": 0}
         self._bad_log_next = 0.0
         self._tick_pub: Publisher[m.SimTick] = svc.publisher(t.SIM_TICK)
