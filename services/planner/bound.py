@@ -21,7 +21,7 @@ from services.planner.primal import Candidate, max_reach, min_angle
 
 FD_STEP_M = 1e-6
 MIN_CELL_M = 1e-7
-ROUND_GROWTH = 3.0
+ROUND_GROWTH = 4.0
 
 
 @dataclass(frozen=True)
@@ -43,9 +43,12 @@ def _jump_time(cm: CourseModel, jm: JumpModel, start: tuple[float, float], end: 
     return float(flight(jm, xp, zp, x, z, theta=th)[0][0])
 
 
-def _derivative(f: Callable[[float], float], x: float, lo: float, hi: float) -> float:
-    """Central (else one-sided) finite difference of ``f`` at ``x`` inside ``[lo, hi]``; NaN if undefined."""
-    a, b = max(x - FD_STEP_M, lo), min(x + FD_STEP_M, hi)
+def _derivative(f: Callable[[float], float], x: float) -> float:
+    """Central (else one-sided) finite difference of ``f`` at ``x``; NaN if undefined on both sides.
+
+    The jump time is a smooth function of the landing beyond the segment too, so no clipping is needed.
+    """
+    a, b = x - FD_STEP_M, x + FD_STEP_M
     fa, fx, fb = f(a), f(x), f(b)
     for (p, fp), (q, fq) in (((a, fa), (b, fb)), ((x, fx), (b, fb)), ((a, fa), (x, fx))):
         if q > p and np.isfinite(fp) and np.isfinite(fq):
@@ -59,10 +62,8 @@ def marginal_costs(cm: CourseModel, jm: JumpModel, cand: Candidate) -> FloatArra
     mu = np.zeros(n + 1)
     x, z = cand.x, cand.z
     for k in range(1, n):
-        seg = cm.segments[cand.segs[k - 1]]
-        d_in = _derivative(lambda v, k=k: _jump_time(cm, jm, (x[k - 1], z[k - 1]), (v, z[k])), x[k], seg.lo_m, seg.hi_m)
-        d_out = _derivative(lambda v, k=k: _jump_time(cm, jm, (v, z[k]), (x[k + 1], z[k + 1])), x[k], seg.lo_m,
-                            seg.hi_m)
+        d_in = _derivative(lambda v, k=k: _jump_time(cm, jm, (x[k - 1], z[k - 1]), (v, z[k])), x[k])
+        d_out = _derivative(lambda v, k=k: _jump_time(cm, jm, (v, z[k]), (x[k + 1], z[k + 1])), x[k])
         mu[k] = -d_in if np.isfinite(d_in) else (d_out if np.isfinite(d_out) else 0.0)
     return mu
 
