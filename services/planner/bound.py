@@ -100,3 +100,11 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
         for layer, value in zip(layers[1:-1], cell_value[1:-1]):
             grown.append(cells.split(layer, (value < target) & (layer.hi - layer.lo > MIN_CELL_M)))
         layers = [*grown, layers[-1]]
+
+
+def proves_infeasible(cm: CourseModel, jm: JumpModel, n_jumps: int, *, cell_m: float) -> bool:
+    """True if no chain of ``n_jumps`` arcs survives the rigorous arc tests: no plan of that length exists."""
+    layers = cells.initial_layers(cm, n_jumps, cell_m)
+    arcs = cells.build_arcs(cm, jm, layers, max_reach(jm, cm), cells.BoundCache())
+    lb, _, _ = cells.dp_bound(layers, arcs, [a.bounds.t_lb for a in arcs])
+    return not np.isfinite(lb)

@@ -20,7 +20,7 @@ from typing import Any, Literal
 import numpy as np
 
 from services.planner import checker, primal
-from services.planner.bound import lower_bound
+from services.planner.bound import lower_bound, proves_infeasible
 from services.planner.course_model import CourseModel, build_course_model
 from services.planner.diagnose import diagnose
 from services.planner.jump import JumpModel, flight
@@ -120,7 +120,9 @@ def plan(course: Course, robot: RobotConfig, start: tuple[float, float] | None =
     n, values, args = _choose_n(cm, course, start, opts, cost)
     goal = grid.x.size - 1
     if not math.isfinite(values[n, goal]):
-        return _infeasible(cm, jm, n, diagnose(cm, jm, grid, cost, n), t0)
+        proven = proves_infeasible(cm, jm, n, cell_m=opts.cell_m)
+        note = "proven by the cell bound" if proven else "the landing grid found no plan; not proven infeasible"
+        return _infeasible(cm, n, f"{diagnose(cm, jm, grid, cost, n)} ({note})", t0)
     cand = _best_primal(cm, jm, robot, primal.dp_chain(grid, theta, values, args, n=n, goal=goal))
     budget = max(opts.bound_budget_s - (time.perf_counter() - t0), 0.0)
     res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, budget_s=budget,
@@ -202,6 +204,6 @@ def _report(cm: CourseModel, jm: JumpModel, c: primal.Candidate, lb: float, *, o
                 cm.name, msg)
 
 
-def _infeasible(cm: CourseModel, jm: JumpModel, n: int, message: str, t0: float) -> Plan:
+def _infeasible(cm: CourseModel, n: int, message: str, t0: float) -> Plan:
     return Plan([], "infeasible", math.inf, math.inf, math.inf, time.perf_counter() - t0, n, cm.start_x_m,
                 cm.start_z_m, cm.name, message)
