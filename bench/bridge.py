@@ -3,8 +3,11 @@
 1. Where a tick's CPU time goes, measured in this process: the moteus builders (``make_position``,
    ``make_stop``), the moteus reply parser (``parse_registers`` and the Controller's result parser), the
    ``hopper_zenoh`` frame codec, the bridge core (``step`` + ``on_replies``) and the JointState encoding.
-2. The bridge cycle (one ``transport.cycle`` with command + query for both servos, over the sim link:
-   bridge -> router -> ``hopper-sim`` -> router -> bridge), p50/p99, from the bridge's status queryable.
+2. Where a cycle's wall time goes: a single ``hopper_zenoh`` frame ping-pong (blocking ``recv``) with an
+   echo process, then a moteus 2-servo ``transport.cycle`` (asyncio, ``moteus.PythonCan``) against a
+   physics-free responder (the sim's frame codec only) and against ``hopper-sim`` in lockstep; then the
+   bridge's own cycle (command + query for both servos: bridge -> router -> sim -> router -> bridge),
+   p50/p99, from its status queryable.
 3. The highest real-time control rate with zero missed ticks: ``hopper-sim --time-mode realtime`` and
    the bridge at each rate of ``--rates`` for ``--seconds`` each, a stand-in controller answering every state.
 4. The wall time of ``--robot-seconds`` (22) of robot time in lockstep (bridge + sim + stand-in controller).
@@ -15,6 +18,7 @@ Every process is a subprocess on 127.0.0.1 (a ``hopper-router`` on a free port);
 from __future__ import annotations
 
 import argparse
+import asyncio
 import math
 import signal
 import socket
@@ -26,13 +30,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import can
+import moteus
 from moteus.protocol import Register, parse_registers
-from moteus.transport_device import Frame
+from moteus.transport_device import Frame, TransportDevice
 
 from services.motor_bridge.core import SERVO_NAMES, AuxEncoderSource, BridgeCore, ServoReply
 from services.motor_bridge.main import make_controllers
 from services.sim.model import default_start_pose
-from services.sim.servos import encode_reply
+from services.sim.servos import decode_request, encode_reply
 from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig, load_robot
@@ -47,6 +53,12 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def percentiles_us(samples_ns: list[int]) -> tuple[float, float]:
+    """(p50, p99) in µs."""
+    q = statistics.quantiles(samples_ns, n=100, method="inclusive")
+    return q[49] / 1e3, q[98] / 1e3
 
 
 def per_call_us(fn: Callable[[], object], n: int = 2000, repeats: int = 5) -> float:
@@ -99,6 +111,7 @@ def cpu_costs(robot: RobotConfig) -> dict[str, float]:
 
     state, _ = core.on_replies(replies, 0)
     assert state is not None
+    encode_cost = per_call_us(lambda: encode_reply(query, values))
     return {
         "make_position (1 servo)": per_call_us(lambda: hip.make_position(
             position=math.nan, velocity=0.0, feedforward_torque=0.5, kp_scale=0.0, kd_scale=0.0, maximum_torque=10.0,
@@ -110,7 +123,126 @@ def cpu_costs(robot: RobotConfig) -> dict[str, float]:
         "hopper_zenoh decode (1 frame)": per_call_us(lambda: m.decode(wire, m.CanFrame)),
         "core step + on_replies + on_command": per_call_us(core_tick),
         "JointState encode": per_call_us(lambda: m.encode(state)),
+        "responder: parse + encode_reply (1 frame)": per_call_us(lambda: parse_registers(cmd.data)) + encode_cost,
+        "moteus 2-servo cycle, instant in-process responder": instant_cycle_us(robot, values),
     }
+
+
+class InstantServos(TransportDevice):
+    """A moteus transport device that answers every query at once, in-process (no bus, no threads)."""
+
+    def __init__(self, values: dict[int, float]) -> None:
+        super().__init__()
+        self.values = values
+
+    def empty_bus_tx_safe(self) -> bool:
+        return True
+
+    async def transaction(self, requests: list[TransportDevice.Request], **kwargs: Any) -> None:
+        for req in requests:
+            arb = req.frame.arbitration_id
+            query = [(int(r), int(res)) for r, res in parse_registers(req.frame.data).query]
+            data = encode_reply(query, self.values)
+            req.responses.append(Frame(arbitration_id=((arb & 0x7F) << 8) | ((arb >> 8) & 0x7F), data=data,
+                                       dlc=len(data), is_extended_id=True, is_fd=True, bitrate_switch=True))
+
+
+def instant_cycle_us(robot: RobotConfig, values: dict[int, float], n: int = 1000) -> float:
+    """Median µs of a 2-servo ``transport.cycle`` through moteus' machinery with an instant responder
+    (includes the responder's own parse + encode of each frame)."""
+    servos = robot.servos
+    transport = moteus.Transport(InstantServos(values))
+    ctl = make_controllers(servos, AuxEncoderSource(servos.pitch_encoder, servos.yaw_encoder), transport)
+
+    async def run() -> list[int]:
+        samples = []
+        for _ in range(n):
+            frames = [c.make_position(position=math.nan, velocity=0.0, feedforward_torque=0.0, kp_scale=0.0,
+                                      kd_scale=0.0, maximum_torque=1.0, watchdog_timeout=0.1, query=True)
+                      for c in ctl.values()]
+            t0 = time.perf_counter_ns()
+            await transport.cycle(frames)
+            samples.append(time.perf_counter_ns() - t0)
+        return samples
+
+    return statistics.median(asyncio.run(run())) / 1e3
+
+
+# ------------------------------------------------------------------------------------------ 2. transport
+def echo_servos(endpoint: str, robot: RobotConfig) -> None:
+    """Child role: answer moteus queries for both servo ids with fixed values (no physics), and bounce
+    any other frame back (id | 0x100); exits after 5 s without frames."""
+    ids = frozenset((robot.servos.hip.id, robot.servos.knee.id))
+    values = {int(Register.MODE): 0, int(Register.POSITION): 0.1, int(Register.VELOCITY): 0.0,
+              int(Register.TORQUE): 0.0, int(Register.FAULT): 0}
+    with can.Bus(interface="hopper_zenoh", channel=robot.servos.channel, zenoh_connect=endpoint,
+                 sender="echo") as bus:
+        while (msg := bus.recv(5.0)) is not None:
+            req = decode_request(msg.arbitration_id, bytes(msg.data), ids)
+            if req is None:
+                bus.send(can.Message(arbitration_id=msg.arbitration_id | 0x100, data=msg.data, is_extended_id=True,
+                                     is_fd=True))
+            elif req.reply_wanted:
+                bus.send(can.Message(arbitration_id=req.reply_id(), data=encode_reply(req.query, values),
+                                     is_extended_id=True, is_fd=True, bitrate_switch=True))
+
+
+def frame_ping_pong(endpoint: str, channel: str, n: int) -> tuple[float, float]:
+    """One frame out, one back, blocking ``recv`` (no asyncio, no moteus)."""
+    with can.Bus(interface="hopper_zenoh", channel=channel, zenoh_connect=endpoint, sender="bench") as bus:
+        ping = can.Message(arbitration_id=0x7E, data=bytes(32), is_extended_id=True, is_fd=True)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:  # until the echo's subscription reached us
+            bus.send(ping)
+            if bus.recv(0.05) is not None:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError("no echo")
+        while bus.recv(0.05) is not None:
+            pass
+        samples = []
+        for _ in range(n):
+            t0 = time.perf_counter_ns()
+            bus.send(ping)
+            if bus.recv(1.0) is None:
+                raise RuntimeError("echo lost")
+            samples.append(time.perf_counter_ns() - t0)
+    return percentiles_us(samples)
+
+
+def moteus_cycles(endpoint: str, robot: RobotConfig, n: int) -> tuple[float, float]:
+    """2-servo ``transport.cycle`` (command + query each) as the bridge sends it, without the bridge shell."""
+    servos = robot.servos
+
+    async def run() -> list[int]:
+        transport = moteus.PythonCan(interface="hopper_zenoh", channel=servos.channel, zenoh_connect=endpoint,
+                                     sender="bench")
+        try:
+            ctl = make_controllers(servos, AuxEncoderSource(servos.pitch_encoder, servos.yaw_encoder), transport)
+
+            def frames() -> list[Any]:  # what the bridge sends: pure torque (here 0 Nm) + the query
+                return [c.make_position(position=math.nan, velocity=0.0, feedforward_torque=0.0, kp_scale=0.0,
+                                        kd_scale=0.0, maximum_torque=1.0, watchdog_timeout=servos.watchdog_timeout_s,
+                                        query=True) for c in ctl.values()]
+
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while True:
+                try:
+                    await asyncio.wait_for(transport.cycle(frames()), 0.2)
+                    break
+                except TimeoutError:
+                    if time.monotonic() > deadline:
+                        raise
+            samples = []
+            for _ in range(n):
+                t0 = time.perf_counter_ns()
+                await asyncio.wait_for(transport.cycle(frames()), 1.0)
+                samples.append(time.perf_counter_ns() - t0)
+            return samples
+        finally:
+            transport.close()
+
+    return percentiles_us(asyncio.run(run()))
 
 
 # ------------------------------------------------------------------------------------------ processes
@@ -212,10 +344,24 @@ def realtime_sweep(bench: Bench, rates: list[float], seconds: float) -> list[dic
     return rows
 
 
+def transport_breakdown(bench: Bench, n: int) -> None:
+    channel = bench.robot.servos.channel
+    bench.start("echo", [sys.executable, __file__, "--echo-servos", bench.endpoint])
+    rows = [("hopper_zenoh frame ping-pong (1 frame each way)", frame_ping_pong(bench.endpoint, channel, n)),
+            ("moteus 2-servo cycle vs physics-free responder", moteus_cycles(bench.endpoint, bench.robot, n))]
+    bench.stop("echo")
+    bench.sim("lockstep")
+    rows.append(("moteus 2-servo cycle vs hopper-sim (lockstep)", moteus_cycles(bench.endpoint, bench.robot, n)))
+    bench.stop("sim")
+    for name, (p50, p99) in rows:
+        print(f"  {name:50s} p50 {p50:6.0f} us  p99 {p99:6.0f} us", flush=True)
+
+
 def lockstep_run(bench: Bench, robot_seconds: float) -> tuple[float, dict[str, float]]:
     bench.sim("lockstep")
     bench.hold()
     t_ready = bench.bridge("lockstep")
+    bench.last_stamp_ns = 0  # forget earlier runs' (monotonic) stamps
     target_ns = round(robot_seconds * 1e9)
     deadline = t_ready + 20 * robot_seconds
     while bench.last_stamp_ns < target_ns:
@@ -234,8 +380,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rates", type=float, nargs="+", default=[250, 500, 750, 1000, 1250, 1500, 2000])
     p.add_argument("--seconds", type=float, default=5.0, help="measurement window per rate (default 5)")
     p.add_argument("--robot-seconds", type=float, default=22.0, help="lockstep run length in sim time (default 22)")
+    p.add_argument("--samples", type=int, default=2000, help="round trips per transport measurement (default 2000)")
+    p.add_argument("--echo-servos", metavar="ENDPOINT", help=argparse.SUPPRESS)  # child role
     args = p.parse_args(argv)
     robot = load_robot()
+    if args.echo_servos:
+        echo_servos(args.echo_servos, robot)
+        return 0
 
     print("1. CPU cost per call, in this process (µs)")
     costs = cpu_costs(robot)
@@ -249,6 +400,8 @@ def main(argv: list[str] | None = None) -> int:
 
     bench = Bench(robot)
     try:
+        print(f"2. transport, {args.samples} round trips each", flush=True)
+        transport_breakdown(bench, args.samples)
         print("2./3. real time: bridge cycle and missed ticks per control rate "
               f"({args.seconds:.0f} s each; sim realtime at {robot.sim.rate_hz:.0f} Hz)", flush=True)
         rows = realtime_sweep(bench, args.rates, args.seconds)

@@ -179,6 +179,18 @@ def test_torque_and_position_limits_are_clamped_and_counted(servos: Servos) -> N
     assert rig.core.on_command(command(2, hip=target(kp=-1.0))) is False and c.rejected == 1
 
 
+def test_overflowing_commands_never_reach_the_servos(servos: Servos) -> None:
+    rig = Rig(servos)
+    rig.core.on_controller_alive(True)
+    rig.hip = reply(vel_rps=1.0)
+    huge = target(q=2.0, qd=-1.0, kp=1e308, kd=1e308)  # kp term +inf, kd term -inf: NaN
+    rig.tick(cmd_for_last=True, hip=huge, knee=target(q=1.0, kp=1e308))
+    out = rig.tick()
+    assert out["hip"].torque_nm == 0.0
+    assert out["knee"].torque_nm == pytest.approx(servos.torque_limit_nm / servos.knee.gear_ratio)
+    assert all(math.isfinite(c.torque_nm) for c in out.values()) and rig.core.counters.torque_clamps == 2
+
+
 # ------------------------------------------------------------------------------------------- safety
 def run_until_safe(rig: Rig, ticks: int = 30) -> int:
     for _ in range(ticks):

@@ -350,8 +350,8 @@ class BridgeCore:
 
     def _torque_command(self, name: str, joint_nm: float) -> ServoCommand:
         lim = self.cfg.torque_limit_nm
-        if abs(joint_nm) > lim:
-            joint_nm = math.copysign(lim, joint_nm)
+        if not abs(joint_nm) <= lim:  # over the limit, or NaN from an overflowing command (inf - inf)
+            joint_nm = 0.0 if math.isnan(joint_nm) else math.copysign(lim, joint_nm)
             self.counters.torque_clamps += 1
             self._clamps_this_tick += 1
         jm = self.maps[name]
