@@ -1,0 +1,181 @@
+"""In-process closed loop (dev tool, no zenoh): sim core + bridge core + estimator core + controller core
++ planner core, ticked exactly like ``hopper run`` in lockstep.  Prints the landing errors per jump.
+
+    .venv/bin/python bench/closed_loop.py --course course0 [--robot sim_tuned] [--set control.feedback=replan]
+
+Lockstep order per tick (as the multi-process stack): the bridge builds the servo commands from the
+last command and the last measured state, the sim applies them and answers with the state at t_k, the
+sim advances one period, the estimator and the controller answer the state, the bridge takes the command.
+A replan is solved synchronously and handed to the controller on the next tick (the multi-process
+planner answers within the controller's ``control.replan_timeout_s`` of sim time only if it is fast
+enough; this tool ignores that).  The numbers that count come from ``hopper run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from services.controller.core import Command, ControllerCore, Inputs
+from services.estimator.core import EstimatorCore
+from services.motor_bridge.core import SERVO_NAMES, BridgeCore, ServoCommand, ServoReply, make_encoder_source
+from services.planner.core import PlanOptions
+from services.planner.core import plan as solve_plan
+from services.planner.core import replan as solve_replan
+from services.planner.main import to_message
+from services.sim.core import SimCore
+from services.sim.replay import torque_writes
+from services.sim.servos import register_values
+from shared import messages as m
+from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
+from shared.service_cli import apply_overrides
+
+
+@dataclass
+class Landing:
+    """One touchdown: jump number (1-based), planned and measured x/z (m), flight time (s)."""
+
+    jump: int
+    x_planned: float
+    z_planned: float
+    x: float
+    z: float
+    flight_s: float
+
+    @property
+    def error_m(self) -> float:
+        return self.x - self.x_planned
+
+
+@dataclass
+class LoopResult:
+    landings: list[Landing] = field(default_factory=list)
+    final_state: str = ""
+    final_jump: int = 0
+    sim_time_s: float = 0.0
+    wall_s: float = 0.0
+    replans: int = 0
+    transitions: list[tuple[float, str, int, dict[str, float]]] = field(default_factory=list)
+
+    @property
+    def rms_m(self) -> float:
+        e = [x.error_m for x in self.landings]
+        return math.sqrt(sum(v * v for v in e) / len(e)) if e else math.nan
+
+    @property
+    def max_m(self) -> float:
+        return max((abs(x.error_m) for x in self.landings), default=math.nan)
+
+
+def _to_sim(sim: SimCore, robot: RobotConfig, commands: dict[str, ServoCommand]) -> dict[str, ServoReply]:
+    """Apply the bridge's servo commands to the sim; the replies at the current sim time."""
+    replies = {}
+    for name in SERVO_NAMES:
+        servo = getattr(robot.servos, name)
+        cmd = commands[name]
+        if not cmd.stop:
+            sim.write_registers(servo.id, torque_writes(cmd.torque_nm, cmd.max_torque_nm,
+                                                        robot.servos.watchdog_timeout_s))
+        values = register_values(sim.servos[servo.id], sim.readout(servo.id))
+        replies[name] = ServoReply.from_values(values)
+    return replies
+
+
+def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: m.Plan | None = None,
+             on_tick: Callable[[m.FootState, Command], None] | None = None) -> LoopResult:
+    """Run the course closed loop until the goal (final STAGING), a stall, or ``max_sim_s`` of sim time.
+
+    :param plan: the plan to run (default: the planner core's plan of the course).
+    :param on_tick: called with every estimate and the command answering it.
+    """
+    t0 = time.perf_counter()
+    sim = SimCore(robot, course)
+    bridge = BridgeCore(robot.servos, make_encoder_source("aux", robot.servos), sim.period_ns)
+    bridge.on_controller_alive(True)
+    est = EstimatorCore(robot)
+    first = plan or to_message(solve_plan(course, robot, options=PlanOptions(n_jumps=course.n_jumps)), 1, 0, 0)
+    est.set_plan(first)
+    ctrl = ControllerCore(robot, first)
+    plan = first
+    res = LoopResult()
+    pending: m.Plan | None = None
+    planned: dict[int, tuple[float, float]] = {}
+    launch: dict[int, float] = {}
+    fs: m.FootState | None = None
+    n_total = first.first_jump + len(first.jumps)
+    for _ in range(round(max_sim_s * robot.sim.rate_hz)):
+        commands, _ev = bridge.step(sim.time_ns)
+        js, _ev2 = bridge.on_replies(_to_sim(sim, robot, commands), sim.time_ns)
+        sim.step()
+        if js is None:
+            continue
+        fs = est.step(js)
+        inp = Inputs(fs.stamp_ns * 1e-9, fs.hip_pos_rad, fs.knee_pos_rad, fs.hip_vel_radps, fs.knee_vel_radps,
+                     fs.hip_tau_nm, fs.knee_tau_nm, fs.yaw_pos_rad, foot_x_m=fs.foot_x_m, foot_z_m=fs.foot_z_m,
+                     valid=fs.valid, plan=pending)
+        pending = None
+        cmd, events = ctrl.step(inp)
+        if on_tick is not None:
+            on_tick(fs, cmd)
+        for ev in events:
+            if ev.event == "plan_adopted" and ev.values.get("first_jump", 0) > 0:
+                res.replans += 1
+            if ev.event != "transition":
+                continue
+            res.transitions.append((inp.t_s, ev.to_state, ev.jump, ev.values))
+            if ev.to_state == "EXERTION":
+                pj = plan.jumps[ev.jump - plan.first_jump]
+                planned[ev.jump] = (pj.x_land_m, pj.z_land_m)
+            elif ev.to_state == "FLIGHT":
+                launch[ev.jump - 1] = inp.t_s
+            elif ev.to_state == "TOUCHDOWN":
+                xp, zp = planned[ev.jump - 1]
+                res.landings.append(Landing(ev.jump, xp, zp, fs.foot_x_m, fs.foot_z_m, inp.t_s - launch[ev.jump - 1]))
+        if cmd.replan is not None:
+            rp = solve_replan(course, robot, (cmd.replan.x_m, cmd.replan.z_m), cmd.replan.next_jump)
+            pending = to_message(rp, plan.plan_id + 1, cmd.replan.next_jump, fs.stamp_ns)
+            est.set_plan(pending)
+            plan = pending
+        bridge.on_command(m.JointCommand(stamp_ns=fs.stamp_ns, seq=fs.seq, hip=cmd.hip, knee=cmd.knee,
+                                         state=cmd.state, jump=cmd.jump, source_seq=fs.seq))
+        if ctrl.k >= n_total and ctrl.state.value == "STAGING":
+            break
+    res.final_state, res.final_jump = ctrl.state.value, ctrl.k
+    res.sim_time_s = sim.time_s
+    res.wall_s = time.perf_counter() - t0
+    return res
+
+
+def build_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--course", default="seed_parkour")
+    p.add_argument("--robot", default="sim_tuned")
+    p.add_argument("--set", action="append", default=[], dest="overrides", metavar="FIELD=VALUE")
+    p.add_argument("--max-sim-s", type=float, default=60.0)
+    p.add_argument("--transitions", action="store_true", help="print every transition")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    build_parser(p)
+    args = p.parse_args(argv)
+    robot = apply_overrides(load_robot(resolve_robot_path(args.robot)), args.overrides)
+    course = load_course(resolve_course_path(args.course))
+    res = run_loop(robot, course, args.max_sim_s)
+    if args.transitions:
+        for t_s, to, k, vals in res.transitions:
+            print(f"  {t_s:8.3f} s -> {to:10s} k={k} " + " ".join(f"{a}={b:.4g}" for a, b in vals.items()))
+    for ln in res.landings:
+        print(f"jump {ln.jump:2d}: planned x {ln.x_planned:.3f} z {ln.z_planned:.2f}; landed x {ln.x:.3f} "
+              f"z {ln.z:+.3f}; error {100 * ln.error_m:+5.1f} cm; flight {ln.flight_s:.3f} s")
+    print(f"{course.name}: {len(res.landings)} landings, RMS {100 * res.rms_m:.2f} cm, max {100 * res.max_m:.2f} cm; "
+          f"final {res.final_state} k={res.final_jump}; replans {res.replans}; sim {res.sim_time_s:.1f} s, "
+          f"wall {res.wall_s:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
