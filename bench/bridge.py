@@ -187,8 +187,8 @@ def echo_servos(endpoint: str, robot: RobotConfig) -> None:
                                      is_extended_id=True, is_fd=True, bitrate_switch=True))
 
 
-def frame_ping_pong(endpoint: str, channel: str, n: int) -> tuple[float, float]:
-    """One frame out, one back, blocking ``recv`` (no asyncio, no moteus)."""
+def frame_ping_pong(endpoint: str, channel: str, n: int, gap_s: float) -> tuple[float, float]:
+    """One frame out, one back, blocking ``recv`` (no asyncio, no moteus); ``gap_s`` idle between pings."""
     with can.Bus(interface="hopper_zenoh", channel=channel, zenoh_connect=endpoint, sender="bench") as bus:
         ping = can.Message(arbitration_id=0x7E, data=bytes(32), is_extended_id=True, is_fd=True)
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -202,6 +202,8 @@ def frame_ping_pong(endpoint: str, channel: str, n: int) -> tuple[float, float]:
             pass
         samples = []
         for _ in range(n):
+            if gap_s:
+                time.sleep(gap_s)  # idle like a control loop between ticks, not a synchronisation
             t0 = time.perf_counter_ns()
             bus.send(ping)
             if bus.recv(1.0) is None:
@@ -347,7 +349,8 @@ def realtime_sweep(bench: Bench, rates: list[float], seconds: float) -> list[dic
 def transport_breakdown(bench: Bench, n: int) -> None:
     channel = bench.robot.servos.channel
     bench.start("echo", [sys.executable, __file__, "--echo-servos", bench.endpoint])
-    rows = [("hopper_zenoh frame ping-pong (1 frame each way)", frame_ping_pong(bench.endpoint, channel, n)),
+    rows = [("hopper_zenoh frame ping-pong, back to back", frame_ping_pong(bench.endpoint, channel, n, 0.0)),
+            ("hopper_zenoh frame ping-pong, 1 ms idle between", frame_ping_pong(bench.endpoint, channel, n, 1e-3)),
             ("moteus 2-servo cycle vs physics-free responder", moteus_cycles(bench.endpoint, bench.robot, n))]
     bench.stop("echo")
     bench.sim("lockstep")

@@ -280,12 +280,13 @@ def test_lockstep_runs_are_identical(spawn: Any, router: ZenohSettings, wait_unt
             runs.append(probe.states[:200])
             status = probe.status("motor_bridge")
             # a wait that timed out (an overloaded box) would let a tick go without its input
-            assert status["command_wait_timeouts"] == 0 and status["tick_wait_timeouts"] == 0, status
+            assert status["command_wait_timeouts"] == status["tick_wait_timeouts"] == status["no_reply"] == 0, status
             for proc in reversed(procs):
                 proc.stop()
         finally:
             probe.close()
-    assert runs[0] == runs[1]
+    first_diff = next((i for i, (a, b) in enumerate(zip(*runs)) if a != b), None)
+    assert first_diff is None, (first_diff, runs[0][first_diff], runs[1][first_diff])
     assert len({(s.hip_pos_rad, s.knee_pos_rad) for s in runs[0]}) > 100  # the leg moved: not trivially equal
 
 

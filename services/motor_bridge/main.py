@@ -4,7 +4,8 @@ One long-lived asyncio loop owns the moteus transport (``moteus.PythonCan`` on `
 ``servos.channel``: ``hopper_zenoh`` for the simulator, ``socketcan``/``pcan``/... on the rig).  Each tick
 is one ``transport.cycle`` carrying, for both servos, the command built by the library
 (``make_position`` / ``make_stop``, with ``watchdog_timeout`` on every position command) and the
-query; every call is bounded by ``servos.call_timeout_s``.  Decisions are made by
+query; every call is bounded by ``servos.call_timeout_s`` (in lockstep by ``servos.lockstep_wait_s`` if that
+is longer: a late reply there must not cost a tick).  Decisions are made by
 :class:`~services.motor_bridge.core.BridgeCore`.
 
 Time modes (``--time-mode``):
@@ -120,6 +121,8 @@ class BridgeService:
         self.startup_timeout_s = startup_timeout_s
         rate_hz = robot.sim.rate_hz if self.lockstep else robot.control.rate_hz
         self.period_ns = round(1e9 / rate_hz)
+        self.cycle_timeout_s = (max(self.servos.call_timeout_s, self.servos.lockstep_wait_s) if self.lockstep
+                                else self.servos.call_timeout_s)
         self.core = BridgeCore(self.servos, encoders, self.period_ns)
         self.svc = Service(SERVICE, zenoh, info=self._info)
         self.ids = {name: getattr(self.servos, name).id for name in SERVO_NAMES}
@@ -216,7 +219,7 @@ class BridgeService:
         t0 = time.perf_counter_ns()
         frames = [self._frame(self.controllers[name], commands[name]) for name in SERVO_NAMES]
         try:
-            results = await asyncio.wait_for(self.transport.cycle(frames), self.servos.call_timeout_s)
+            results = await asyncio.wait_for(self.transport.cycle(frames), self.cycle_timeout_s)
         except TimeoutError:
             return None
         except (can.CanError, OSError) as exc:
