@@ -143,21 +143,14 @@ def test_bridge_reads_back_what_the_sim_simulates(stack: Stack, probe: Probe, wa
     assert len(states) >= 250
     assert [s.stamp_ns for s in states] == [states[0].stamp_ns + i * PERIOD_NS for i in range(len(states))]
     kin = RigKinematics.from_config(ROBOT.geometry)
-    lag = 1.0 / ROBOT.sim.substeps  # one physics sub-step, as a fraction of the period
     period_s = PERIOD_NS * 1e-9
     worst = dict.fromkeys(("boom", "foot", "hip_z", "tau", "vel"), 0.0)
     for prev, s in itertools.pairwise(states):
         truth = probe.truth[s.stamp_ns]
         worst["boom"] = max(worst["boom"], abs(s.pitch_pos_rad - truth.pitch_rad), abs(s.yaw_pos_rad - truth.yaw_rad))
-        # The sim's foot/hip truth is MuJoCo's xpos after mj_step, computed at the start of the last physics
-        # sub-step: compare it with the joint states' FK at t and at t - one sub-step (interpolated).
-        now = kin.cylinder_pose(s.pitch_pos_rad, s.yaw_pos_rad, s.hip_pos_rad, s.knee_pos_rad)
-        before = kin.cylinder_pose(prev.pitch_pos_rad, prev.yaw_pos_rad, prev.hip_pos_rad, prev.knee_pos_rad)
-        foot = (now.foot_x_m, now.foot_z_m, now.hip_z_m)
-        lagged = tuple(a - lag * (a - b) for a, b in zip(foot, (before.foot_x_m, before.foot_z_m, before.hip_z_m)))
-        for name, i in (("foot", 0), ("foot", 1), ("hip_z", 2)):
-            err = min(abs(p[i] - (truth.foot_x_m, truth.foot_z_m, truth.hip_z_m)[i]) for p in (foot, lagged))
-            worst[name] = max(worst[name], err)
+        pose = kin.cylinder_pose(s.pitch_pos_rad, s.yaw_pos_rad, s.hip_pos_rad, s.knee_pos_rad)
+        worst["foot"] = max(worst["foot"], abs(pose.foot_x_m - truth.foot_x_m), abs(pose.foot_z_m - truth.foot_z_m))
+        worst["hip_z"] = max(worst["hip_z"], abs(pose.hip_z_m - truth.hip_z_m))
         # the torque a servo reports is the PD the bridge evaluated on the previous state
         for tau, target, q, qd in ((s.hip_tau_nm, cmd.hip, prev.hip_pos_rad, prev.hip_vel_radps),
                                    (s.knee_tau_nm, cmd.knee, prev.knee_pos_rad, prev.knee_vel_radps)):
@@ -172,7 +165,7 @@ def test_bridge_reads_back_what_the_sim_simulates(stack: Stack, probe: Probe, wa
             worst["vel"] = max(worst["vel"], err / (1e-6 + 0.5 * period_s * abs(v1 - v0)))
     print("worst disagreement:", worst)
     assert worst["boom"] <= 2 * F32_ANGLE_RAD
-    assert worst["foot"] <= 5e-5 and worst["hip_z"] <= 5e-5
+    assert worst["foot"] <= 2e-6 and worst["hip_z"] <= 2e-6  # float32 joint angles -> well below 1 um
     assert worst["tau"] <= 1e-4
     assert worst["vel"] <= 1.0  # as a fraction of the allowed error
     moved = max(abs(s.hip_vel_radps) + abs(s.knee_vel_radps) + abs(s.pitch_vel_radps) for s in states)
