@@ -174,7 +174,7 @@ def test_bridge_reads_back_what_the_sim_simulates(stack: Stack, probe: Probe, wa
     hold.stop()
     assert bridge.stop() == 0
     shutdown = probe.event("shutdown")
-    assert shutdown is not None
+    assert shutdown is not None and shutdown.reason == "servos stopped"
     status = probe.status("sim")
     assert status[f"servo{SERVOS.hip.id}_mode"] == 0 and status[f"servo{SERVOS.knee.id}_mode"] == 0
 

@@ -256,7 +256,8 @@ class BridgeService:
         advances it unseen, and a stop cycle counts only once its ``SIM_TICK`` arrived too.
         """
         deadline = time.monotonic() + self.startup_timeout_s
-        self._alive.update(self.svc.alive(ALIVE_QUERY_TIMEOUT_S))
+        for name in self.svc.alive(ALIVE_QUERY_TIMEOUT_S):  # a controller up before us is seen at the first tick
+            self._on_alive(name, True)
         if self.lockstep and not await self._wait_for(lambda: self.sim_name in self._alive, self.startup_timeout_s):
             raise HopperError(f"no simulator {self.sim_name!r} on the bus after {self.startup_timeout_s:.1f} s "
                               "(lockstep needs one; use --time-mode realtime for hardware)")
@@ -326,16 +327,13 @@ class BridgeService:
             self.controllers = make_controllers(self.servos, self.encoders, self.transport)
             if not await self._startup():
                 return
-            # a controller that is up before we are ready is seen at the first tick (lockstep determinism)
-            if self.controller_name in self.svc.alive(ALIVE_QUERY_TIMEOUT_S):
-                self._on_alive(self.controller_name, True)
             self._publish(Event("ready", f"servos {self.ids} stopped without fault; "
                                          f"{'lockstep' if self.lockstep else 'realtime'} at "
                                          f"{1e9 / self.period_ns:.1f} Hz"), self._now_ns())
             await (self._run_lockstep() if self.lockstep else self._run_realtime())
         finally:
-            await self._cycle(STOP_ALL)
-            self._publish(Event("shutdown", "servos stopped"), self._now_ns())
+            stopped = await self._cycle(STOP_ALL) is not None
+            self._publish(Event("shutdown", "servos stopped" if stopped else "stop sent, no reply"), self._now_ns())
             self.transport.close()
             self._loop = None
 
