@@ -32,6 +32,7 @@ from services.sim.replay import torque_writes
 from services.sim.servos import register_values
 from shared import messages as m
 from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
+from shared.errors import HopperError
 from shared.service_cli import apply_overrides
 
 
@@ -59,6 +60,8 @@ class LoopResult:
     sim_time_s: float = 0.0
     wall_s: float = 0.0
     replans: int = 0
+    torque_clips: int = 0
+    replan_failures: list[str] = field(default_factory=list)
     transitions: list[tuple[float, str, int, dict[str, float]]] = field(default_factory=list)
 
     @property
@@ -136,15 +139,21 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
                 xp, zp = planned[ev.jump - 1]
                 res.landings.append(Landing(ev.jump, xp, zp, fs.foot_x_m, fs.foot_z_m, inp.t_s - launch[ev.jump - 1]))
         if cmd.replan is not None:
-            rp = solve_replan(course, robot, (cmd.replan.x_m, cmd.replan.z_m), cmd.replan.next_jump)
-            pending = to_message(rp, plan.plan_id + 1, cmd.replan.next_jump, fs.stamp_ns)
-            est.set_plan(pending)
-            plan = pending
+            try:
+                rp = solve_replan(course, robot, (cmd.replan.x_m, cmd.replan.z_m), cmd.replan.next_jump)
+            except (HopperError, ValueError) as exc:  # the planner service answers nothing then: the old plan stays
+                res.replan_failures.append(f"jump {cmd.replan.next_jump + 1}: {type(exc).__name__}: {exc}")
+                rp = None
+            if rp is not None and rp.status != "infeasible":
+                pending = to_message(rp, plan.plan_id + 1, cmd.replan.next_jump, fs.stamp_ns)
+                est.set_plan(pending)
+                plan = pending
         bridge.on_command(m.JointCommand(stamp_ns=fs.stamp_ns, seq=fs.seq, hip=cmd.hip, knee=cmd.knee,
                                          state=cmd.state, jump=cmd.jump, source_seq=fs.seq))
         if ctrl.k >= n_total and ctrl.state.value == "STAGING":
             break
     res.final_state, res.final_jump = ctrl.state.value, ctrl.k
+    res.torque_clips = ctrl.clip_count
     res.sim_time_s = sim.time_s
     res.wall_s = time.perf_counter() - t0
     return res
@@ -172,8 +181,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"jump {ln.jump:2d}: planned x {ln.x_planned:.3f} z {ln.z_planned:.2f}; landed x {ln.x:.3f} "
               f"z {ln.z:+.3f}; error {100 * ln.error_m:+5.1f} cm; flight {ln.flight_s:.3f} s")
     print(f"{course.name}: {len(res.landings)} landings, RMS {100 * res.rms_m:.2f} cm, max {100 * res.max_m:.2f} cm; "
-          f"final {res.final_state} k={res.final_jump}; replans {res.replans}; sim {res.sim_time_s:.1f} s, "
+          f"final {res.final_state} k={res.final_jump}; replans {res.replans}; clipped ticks {res.torque_clips}; "
+          f"sim {res.sim_time_s:.1f} s, "
           f"wall {res.wall_s:.1f} s")
+    for why in res.replan_failures:
+        print(f"replan failed: {why[:200]}")
     return 0
 
 

@@ -25,16 +25,19 @@ from shared import topics as t
 from shared.config import RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log, repair
-from shared.runtime import Service, setup_logging, wait_alive
+from shared.runtime import Service, query_status, setup_logging, wait_alive
 from shared.service_cli import apply_overrides
 from shared.zenoh_config import ZenohSettings
 
 SERVICES_SIM = ("sim", "planner", "estimator", "controller")
+SURFACE_TOL_M = 0.03  # a touchdown further than this from the planned surface height is a missed landing (m)
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--course", default="seed_parkour", help="course name or TOML path (default %(default)s)")
-    p.add_argument("--robot", default="thesis_leg_v2", help="robot config name or TOML path (default %(default)s)")
+    p.add_argument("--robot", default="sim_tuned",
+                   help="robot config name or TOML path (default %(default)s: the thesis leg tuned for the sim; "
+                        "thesis_leg_v2 for the rig as the thesis ran it)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="override a robot config field for every service, e.g. control.feedback=replan")
     p.add_argument("--realtime", action="store_true", help="run the sim at wall-clock rate (default: lockstep)")
@@ -44,6 +47,8 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout-s", type=float, default=180.0, help="wall-clock limit of the whole run (s)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--keep-going", action="store_true",
+                   help="do not end the run at a landing off the planned surface (default: that is a failure)")
 
 
 @dataclass
@@ -58,9 +63,10 @@ class Monitor:
     finished: threading.Event = field(default_factory=threading.Event)
     failure: str = ""
     lines: list[str] = field(default_factory=list)
-    _planned: dict[int, float] = field(default_factory=dict)
+    _planned: dict[int, tuple[float, float]] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     backflip: bool = False
+    surface_tol_m: float = SURFACE_TOL_M
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
@@ -79,15 +85,23 @@ class Monitor:
             self.state, self.jump = ev.to_state, ev.jump
             plan = self.plan
             if ev.to_state == "EXERTION" and plan is not None and 0 <= ev.jump - plan.first_jump < len(plan.jumps):
-                self._planned[ev.jump] = plan.jumps[ev.jump - plan.first_jump].x_land_m
+                pj = plan.jumps[ev.jump - plan.first_jump]
+                self._planned[ev.jump] = (pj.x_land_m, pj.z_land_m)
             if ev.to_state == "TOUCHDOWN":
-                x = self.foot.foot_x_m if self.foot is not None else math.nan
-                planned = self._planned.get(ev.jump - 1, math.nan)
-                self.say(f"jump {ev.jump}/{self.n_jumps}: touchdown at x = {x:.3f} m "
-                         f"(planned {planned:.3f} m, error {100 * (x - planned):+.1f} cm)")
+                self._touchdown(ev.jump)
             done_state = "REPOSITION" if self.backflip else "STAGING"
             if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state == done_state:
                 self.finished.set()
+
+    def _touchdown(self, jump: int) -> None:
+        """Report the landing of ``jump`` (1-based); a landing off the planned surface ends the run."""
+        x, z = (self.foot.foot_x_m, self.foot.foot_z_m) if self.foot is not None else (math.nan, math.nan)
+        xp, zp = self._planned.get(jump - 1, (math.nan, math.nan))
+        self.say(f"jump {jump}/{self.n_jumps}: touchdown at x = {x:.3f} m, z = {z:+.3f} m "
+                 f"(planned {xp:.3f} m, error {100 * (x - xp):+.1f} cm)")
+        if self.surface_tol_m > 0.0 and not abs(z - zp) <= self.surface_tol_m:
+            self.fail(f"jump {jump} missed its landing: foot at z = {z:+.3f} m, planned surface z = {zp:.3f} m "
+                      f"(x = {x:.3f} m, planned {xp:.3f} m)")
 
     def on_foot(self, foot: m.FootState) -> None:
         self.foot = foot
@@ -149,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     say(f"hopper run: course {course.name} ({course_path}), robot {robot.name}, "
         f"{'real-time' if args.realtime else 'lockstep'}{', hardware' if args.hardware else ''}; output {out}/")
-    mon = Monitor(n_jumps=course.n_jumps or 0, backflip=robot.control.backflip)
+    mon = Monitor(n_jumps=course.n_jumps or 0, backflip=robot.control.backflip,
+                  surface_tol_m=0.0 if args.keep_going else SURFACE_TOL_M)
     services = ("planner", "estimator", "controller") if args.hardware else SERVICES_SIM
     t0 = time.monotonic()
     with ProcessGroup(log_dir=out / "logs") as pg:
@@ -172,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
             start("motor_bridge")
             _require_alive(svc, pg, {"motor_bridge"}, 30.0)
             svc.watch_alive(mon.on_alive)
+            (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in pg.procs}))
             say("all services up; running")
             printed = 0
             while not mon.finished.wait(0.2):
@@ -185,9 +201,11 @@ def run(args: argparse.Namespace) -> int:
                              f"jump {mon.jump}/{mon.n_jumps}")
             _flush_lines(mon, printed, say)
             mon.finished.set()
+            statuses = {st.service: st.info for st in query_status(svc.session, svc.ns)}
         codes = pg.stop_all()
     log_path = out / "run.mcap"
     summary = _summarize(log_path, course.goal_x_m, mon, codes)
+    summary.services = statuses
     (out / "summary.json").write_text(json.dumps(summary.to_json(), indent=2))
     if not args.no_plots:
         _plots(log_path, out, course_path, say)

@@ -47,6 +47,7 @@ class RunSummary:
     duration_s: float = math.nan
     sequence_gaps: dict[str, int] = field(default_factory=dict)
     failure: str = ""
+    services: dict[str, dict[str, float]] = field(default_factory=dict)  # each service's status info at the end
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
