@@ -108,3 +108,58 @@ def proves_infeasible(cm: CourseModel, jm: JumpModel, n_jumps: int, *, cell_m: f
     arcs = cells.build_arcs(cm, jm, layers, max_reach(jm, cm), cells.BoundCache())
     lb, _, _ = cells.dp_bound(layers, arcs, [a.bounds.t_lb for a in arcs])
     return not np.isfinite(lb)
+
+
+class CellToGo:
+    """A cheap, per-course lower bound for replanning: a backward min-plus DP over landing cells.
+
+    The inner cells (every allowed segment cut into ``cell_m`` pieces) and the rigorous constant bound of every
+    cell-to-cell arc depend only on the course, so ``value[k, c]`` (s), a lower bound on any k-jump chain from a
+    landing in cell ``c`` to the goal, is computed once. A start then only needs its own arcs to every cell.
+    """
+
+    def __init__(self, cm: CourseModel, jm: JumpModel, cell_m: float) -> None:
+        self.cm, self.jm = cm, jm
+        layers = cells.initial_layers(cm, 2, cell_m)
+        self.inner, self.goal = layers[1], layers[2]
+        self.reach = max_reach(jm, cm)
+        self.cache = cells.BoundCache()
+        self.step = cells.build_arcs(cm, jm, [self.inner, self.inner], self.reach, self.cache)[0]
+        last = cells.build_arcs(cm, jm, [self.inner, self.goal], self.reach, self.cache)[0]
+        first = np.full(self.inner.size, np.inf)
+        np.minimum.at(first, last.src, last.bounds.t_lb)
+        self.value = first[None, :]
+
+    def _extend(self, k_max: int) -> None:
+        rows = [self.value]
+        last = self.value[-1]
+        for _ in range(self.value.shape[0], k_max):
+            nxt = np.full(self.inner.size, np.inf)
+            np.minimum.at(nxt, self.step.src, self.step.bounds.t_lb + last[self.step.dst])
+            rows.append(nxt[None, :])
+            last = nxt
+        self.value = np.concatenate(rows)
+
+    def _first_jump(self, start: tuple[float, float], lo: FloatArray, hi: FloatArray,
+                    z: FloatArray) -> FloatArray:
+        """A valid bound (s) on a jump from ``start`` to a landing in each cell ``[lo, hi]`` at ``z`` (m).
+
+        It drops the speed and clearance limits: ``t² = (2/g)(a·tan θ − b)`` is increasing in ``a`` and linear in
+        ``tan θ``, so its minimum over the cell and ``[θ_min, θ_max]`` is at ``a_lo`` and an end of the θ range;
+        cells out of reach (or not ahead of the start) get ``inf``.
+        """
+        jm, (sx, sz) = self.jm, start
+        a_lo = lo - sx + jm.dx_foot
+        b = z - sz + jm.dz_foot
+        s = (2.0 / jm.g) * np.minimum(a_lo * np.tan(jm.th_min) - b, a_lo * np.tan(jm.th_max) - b)
+        t = np.sqrt(np.maximum(s, jm.t_min**2))
+        return np.where((hi > sx) & (lo - sx <= self.reach), t, np.inf)
+
+    def bound(self, start: tuple[float, float], n_jumps: int) -> float:
+        """Lower bound (s) on every ``n_jumps``-jump chain from the landing ``start = (x, z)`` (m) to the goal."""
+        if n_jumps == 1:
+            g = self.goal
+            return float(self._first_jump(start, g.lo, g.hi, g.z)[0])
+        self._extend(n_jumps - 1)
+        first = self._first_jump(start, self.inner.lo, self.inner.hi, self.inner.z)
+        return float(np.min(first + self.value[n_jumps - 2]))

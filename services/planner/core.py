@@ -20,15 +20,18 @@ from typing import Any, Literal
 import numpy as np
 
 from services.planner import checker, primal
-from services.planner.bound import lower_bound, proves_infeasible
+from services.planner.bound import CellToGo, lower_bound, proves_infeasible
 from services.planner.course_model import CourseModel, build_course_model
 from services.planner.diagnose import diagnose
 from services.planner.jump import JumpModel, flight
+from services.planner.polish import polish
 from services.planner.relaxation import milp_bound
 from shared.config import Course, RobotConfig
 from shared.errors import PlanningError
 
 Status = Literal["optimal", "feasible", "infeasible"]
+LOOSEN = (0.05, 0.01)
+"""Speed limits widened (m/s) and clearances lowered (m) for the grid that only picks a sequence to polish."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,8 @@ class PlanOptions:
     :param bound_budget_s: wall-clock budget of the bound (s); the gap reached is reported either way.
     :param bound_rounds: also stop the bound after this many refinement rounds (deterministic runs).
     :param milp_max_arcs: solve the cvxpy relaxation only when at most this many arcs survive.
+    :param quick_bound: report only the planner's cached cell bound (a few ms, gap of a few %; for replanning
+        within a control deadline) instead of the budgeted certificate.
     """
 
     n_jumps: int | None = None
@@ -56,6 +61,7 @@ class PlanOptions:
     bound_budget_s: float = 10.0
     bound_rounds: int | None = None
     milp_max_arcs: int = 600
+    quick_bound: bool = False
 
 
 @dataclass(frozen=True)
@@ -105,25 +111,161 @@ class Plan:
         return clean(asdict(self))
 
 
+class Planner:
+    """A course prepared for planning, pure: the landing grid, its pair costs and the DP value-to-go tables are
+    computed once (they depend only on the course and the robot model); each plan or replan then only adds the
+    jumps from its start to every grid landing, a table look-up for the rest, and the polish.
+
+    :raises ConfigError: if the course is invalid for the planner.
+    """
+
+    def __init__(self, course: Course, robot: RobotConfig, options: PlanOptions | None = None) -> None:
+        self.course, self.robot = course, robot
+        self.options = options or PlanOptions()
+        self.jm = JumpModel.from_config(robot.planner)
+        self.model = build_course_model(course)
+        self.grid = _GridDP(self.model, self.jm, self.options.grid_m)
+        self._loose: _GridDP | None = None
+        self._cell_togo: CellToGo | None = None
+
+    def plan(self, start: tuple[float, float] | None = None, options: PlanOptions | None = None) -> Plan:
+        """Plan the course (or its rest, from a measured landing ``start = (x, z)`` in m).
+
+        ``options.grid_m`` is the planner's (fixed at construction); the other options apply per call.
+
+        :raises ConfigError: if the start is invalid (not finite, or not before the goal).
+        """
+        t0 = time.perf_counter()
+        opts = options or self.options
+        cm = build_course_model(self.course, start)
+        fixed = opts.n_jumps if opts.n_jumps is not None else (self.course.n_jumps if start is None else None)
+        result = self._solve(cm, fixed, opts, t0)
+        if isinstance(result, Plan):
+            return result
+        return _infeasible_plan(cm, self.jm, result, opts, t0)
+
+    def replan(self, landing: tuple[float, float], jumps_done: int, options: PlanOptions | None = None) -> Plan:
+        """Plan the rest of the course from a measured landing ``(x, z)`` (m) after ``jumps_done`` jumps.
+
+        With a course ``n_jumps`` the rest first gets exactly the remaining count; if that cannot reach the goal
+        (or the course has no count) N is chosen as in :meth:`plan` (fewest jumps by default).
+
+        :raises PlanningError: if ``jumps_done`` leaves no jump of the course's count.
+        :raises ConfigError: if the landing is invalid (not finite, or not before the goal).
+        """
+        t0 = time.perf_counter()
+        opts = options or self.options
+        if opts.n_jumps is None and self.course.n_jumps is not None:
+            remaining = self.course.n_jumps - jumps_done
+            if remaining < 1:
+                raise PlanningError(f"{jumps_done} jumps done; the course has only {self.course.n_jumps}")
+            result = self._solve(build_course_model(self.course, landing), remaining, opts, t0)
+            if isinstance(result, Plan):
+                return result
+        return self.plan(landing, opts)
+
+    def _solve(self, cm: CourseModel, fixed: int | None, opts: PlanOptions, t0: float) -> Plan | int:
+        """The plan from the start of ``cm`` with ``fixed`` (else chosen) N, or the N the grid found no chain for.
+
+        When the grid has no chain of a fixed N (tight chains, e.g. full speed and clearance at once, can fall
+        between grid points), the loosened grid picks the sequence and the polish must make it feasible.
+        """
+        st = (cm.start_x_m, cm.start_z_m)
+        offset = len(self.model.segments) - len(cm.segments)
+        totals = self.grid.totals(st, fixed if fixed is not None else opts.n_max)
+        n = fixed if fixed is not None else _choose_n(totals, opts)
+        if math.isfinite(totals[n]):
+            cand = _best_primal(cm, self.jm, self.robot, self.grid.chain(st, n, offset))
+            if cand is None:
+                raise PlanningError(f"no checker-valid plan for {cm.name} from the grid chain")
+        elif fixed is not None and math.isfinite(self._loosened().totals(st, n)[n]):
+            cand = _best_primal(cm, self.jm, self.robot, self._loosened().chain(st, n, offset), polished_only=True)
+            if cand is None:
+                return n
+        else:
+            return n
+        if opts.quick_bound:
+            lb = min(self._cells().bound(st, n), cand.total_s)
+        else:
+            lb = _bound(cm, self.jm, cand, opts, t0)
+        return _report(cm, self.jm, cand, lb, opts=opts, t0=t0, offset=offset)
+
+    def prepare_replanning(self) -> None:
+        """Build the tables replanning uses (loosened grid, cell bound) now, so that no replan pays for them."""
+        self._loosened()
+        self._cells()
+
+    def _loosened(self) -> _GridDP:
+        """The grid DP with loosened limits (``LOOSEN``), built on first use."""
+        if self._loose is None:
+            self._loose = _GridDP(self.model, self.jm, self.options.grid_m, loosen=LOOSEN)
+        return self._loose
+
+    def _cells(self) -> CellToGo:
+        """The per-course cell bound, built on first use."""
+        if self._cell_togo is None:
+            self._cell_togo = CellToGo(self.model, self.jm, self.options.cell_m)
+        return self._cell_togo
+
+
+class _GridDP:
+    """Grid pair costs and value-to-go tables of one course; ``loosen = (dv, dh)`` widens the speed limits by
+    ``dv`` (m/s) and lowers every clearance height by ``dh`` (m), to pick sequences for the polish only."""
+
+    def __init__(self, model: CourseModel, jm: JumpModel, grid_m: float,
+                 loosen: tuple[float, float] = (0.0, 0.0)) -> None:
+        dv, dh = loosen
+        self.jm = replace(jm, v_min=jm.v_min - dv, v_max=jm.v_max + dv)
+        self.model = replace(model, edges=tuple(replace(e, height_m=e.height_m - dh) for e in model.edges))
+        self.grid = primal.build_grid(self.model, grid_m)
+        self.cost, self.theta = primal.pair_costs(self.model, self.jm, self.grid)
+        self.togo = primal.ToGo.start(self.cost)
+        self._last_row: tuple[tuple[float, float], np.ndarray, np.ndarray] | None = None
+
+    def _first_row(self, start: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        """Jump costs (s) and angles (rad) from ``start`` to every grid landing (the last start's are kept)."""
+        if start == (self.model.start_x_m, self.model.start_z_m):
+            return self.cost[0], self.theta[0]
+        if self._last_row is None or self._last_row[0] != start:
+            self._last_row = (start, *primal.start_costs(self.model, self.jm, self.grid, start))
+        return self._last_row[1], self._last_row[2]
+
+    def totals(self, start: tuple[float, float], n_max: int) -> np.ndarray:
+        """Best grid total (s) from ``start`` for N = 0..n_max (inf where none)."""
+        return self.togo.totals(self._first_row(start)[0], n_max)
+
+    def chain(self, start: tuple[float, float], n: int, offset: int) -> primal.Candidate:
+        """The best n-jump grid chain from ``start``, its segments renumbered for a model missing ``offset``."""
+        first, first_th = self._first_row(start)
+        c = self.togo.chain(self.grid, self.theta, start, first=first, first_theta=first_th, n=n)
+        return replace(c, segs=tuple(s - offset for s in c.segs))
+
+
 def plan(course: Course, robot: RobotConfig, start: tuple[float, float] | None = None,
          options: PlanOptions | None = None) -> Plan:
-    """Plan the course (or its rest, from a measured landing ``start = (x, z)`` in m).
+    """Plan the course (or its rest, from ``start = (x, z)``, m) with a fresh :class:`Planner`.
 
     :raises ConfigError: if the course or the start is invalid for the planner.
     """
-    t0 = time.perf_counter()
-    opts = options or PlanOptions()
-    cm = build_course_model(course, start)
-    jm = JumpModel.from_config(robot.planner)
-    grid = primal.build_grid(cm, opts.grid_m)
-    cost, theta = primal.pair_costs(cm, jm, grid)
-    n, values, args = _choose_n(cm, course, start, opts, cost)
-    goal = grid.x.size - 1
-    if not math.isfinite(values[n, goal]):
-        proven = proves_infeasible(cm, jm, n, cell_m=opts.cell_m)
-        note = "proven by the cell bound" if proven else "the landing grid found no plan; not proven infeasible"
-        return _infeasible(cm, n, f"{diagnose(cm, jm, grid, cost, n)} ({note})", t0)
-    cand = _best_primal(cm, jm, robot, primal.dp_chain(grid, theta, values, args, n=n, goal=goal))
+    return Planner(course, robot, options).plan(start)
+
+
+def replan(course: Course, robot: RobotConfig, landing: tuple[float, float], jumps_done: int,
+           options: PlanOptions | None = None) -> Plan:
+    """:meth:`Planner.replan` with a fresh :class:`Planner` (keep one per course to replan fast)."""
+    return Planner(course, robot, options).replan(landing, jumps_done)
+
+
+def _choose_n(totals: np.ndarray, opts: PlanOptions) -> int:
+    """The fewest jumps reaching the goal, or the fastest total, from the DP totals per N."""
+    finite = np.flatnonzero(np.isfinite(totals[1:])) + 1
+    if finite.size == 0:
+        return opts.n_max
+    return int(finite[0]) if opts.choose_n == "fewest" else int(finite[np.argmin(totals[finite])])
+
+
+def _bound(cm: CourseModel, jm: JumpModel, cand: primal.Candidate, opts: PlanOptions, t0: float) -> float:
+    """A proven lower bound (s) on the N-jump optimum from the start of ``cm``, within the options' budget."""
     budget = max(opts.bound_budget_s - (time.perf_counter() - t0), 0.0)
     res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, budget_s=budget,
                       max_rounds=opts.bound_rounds)
@@ -132,49 +274,25 @@ def plan(course: Course, robot: RobotConfig, start: tuple[float, float] | None =
     n_arcs = sum(a.src.size for a in res.arcs)
     if (cand.total_s - lb) > opts.gap_tol * cand.total_s and n_arcs <= opts.milp_max_arcs and left > 0:
         lb = max(lb, milp_bound(cm, jm, res.layers, res.arcs, time_limit_s=left))
-    lb = min(lb, cand.total_s)
-    return _report(cm, jm, cand, lb, opts=opts, t0=t0)
+    return min(lb, cand.total_s)
 
 
-def replan(course: Course, robot: RobotConfig, landing: tuple[float, float], jumps_done: int,
-           options: PlanOptions | None = None) -> Plan:
-    """Plan the rest of the course from a measured landing ``(x, z)`` (m) after ``jumps_done`` jumps.
-
-    With a course ``n_jumps`` the rest first gets exactly the remaining count; if that cannot reach the goal (or
-    the course has no count) N is chosen as in :func:`plan` (fewest jumps by default).
-    """
-    opts = options or PlanOptions()
-    if opts.n_jumps is not None:
-        return plan(course, robot, start=landing, options=opts)
-    if course.n_jumps is not None:
-        remaining = course.n_jumps - jumps_done
-        if remaining < 1:
-            raise PlanningError(f"{jumps_done} jumps done; the course has only {course.n_jumps}")
-        fixed = plan(course, robot, start=landing, options=replace(opts, n_jumps=remaining))
-        if fixed.status != "infeasible":
-            return fixed
-    return plan(course, robot, start=landing, options=opts)
+def _infeasible_plan(cm: CourseModel, jm: JumpModel, n: int, opts: PlanOptions, t0: float) -> Plan:
+    """The infeasible report: a grid from the start of ``cm`` names the blocker; the cell bound may prove it."""
+    grid = primal.build_grid(cm, opts.grid_m)
+    cost, _ = primal.pair_costs(cm, jm, grid)
+    proven = proves_infeasible(cm, jm, n, cell_m=opts.cell_m)
+    note = "proven by the cell bound" if proven else "the landing grid found no plan; not proven infeasible"
+    return _infeasible(cm, n, f"{diagnose(cm, jm, grid, cost, n)} ({note})", t0)
 
 
-def _choose_n(cm: CourseModel, course: Course, start: tuple[float, float] | None, opts: PlanOptions,
-              cost: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
-    fixed = opts.n_jumps if opts.n_jumps is not None else (course.n_jumps if start is None else None)
-    values, args = primal.dp_values(cost, fixed if fixed is not None else opts.n_max)
-    if fixed is not None:
-        return fixed, values, args
-    finite = np.flatnonzero(np.isfinite(values[1:, -1])) + 1
-    if finite.size == 0:
-        return opts.n_max, values, args
-    n = int(finite[0]) if opts.choose_n == "fewest" else int(finite[np.argmin(values[finite, -1])])
-    return n, values, args
-
-
-def _best_primal(cm: CourseModel, jm: JumpModel, robot: RobotConfig, cand: primal.Candidate) -> primal.Candidate:
-    """The polished chain if the checker accepts it, else the DP grid chain (which the checker must accept)."""
-    for c in (primal.polish(cm, jm, cand), cand):
+def _best_primal(cm: CourseModel, jm: JumpModel, robot: RobotConfig, cand: primal.Candidate, *,
+                 polished_only: bool = False) -> primal.Candidate | None:
+    """The polished chain if the checker accepts it, else the grid chain if allowed and accepted, else None."""
+    for c in (polish(cm, jm, cand), None if polished_only else cand):
         if c is not None and not _violations(cm, jm, robot, c):
             return c
-    raise PlanningError(f"no checker-valid plan for {cm.name}: " + "; ".join(_violations(cm, jm, robot, cand)))
+    return None
 
 
 def _violations(cm: CourseModel, jm: JumpModel, robot: RobotConfig, c: primal.Candidate) -> list[str]:
@@ -185,7 +303,7 @@ def _violations(cm: CourseModel, jm: JumpModel, robot: RobotConfig, c: primal.Ca
 
 
 def _report(cm: CourseModel, jm: JumpModel, c: primal.Candidate, lb: float, *, opts: PlanOptions,
-            t0: float) -> Plan:
+            t0: float, offset: int) -> Plan:
     t, v = flight(jm, c.x[:-1], c.z[:-1], c.x[1:], c.z[1:], theta=c.theta)
     jumps = []
     for k in range(len(c.segs)):
@@ -194,7 +312,7 @@ def _report(cm: CourseModel, jm: JumpModel, c: primal.Candidate, lb: float, *, o
             t_s=float(t[k]), v_mps=float(v[k]), theta_deg=math.degrees(th),
             x_takeoff_m=float(c.x[k] + jm.r * math.cos(th) - jm.dx_foot),
             z_takeoff_m=float(c.z[k] + jm.r * math.sin(th) - jm.dz_foot),
-            x_land_m=float(c.x[k + 1]), z_land_m=float(c.z[k + 1]), surface=c.segs[k],
+            x_land_m=float(c.x[k + 1]), z_land_m=float(c.z[k + 1]), surface=c.segs[k] + offset,
             surface_height_m=cm.segments[c.segs[k]].height_m, staging_theta_deg=180.0 - math.degrees(th)))
     obj = float(np.sum(t))
     gap = max(obj - lb, 0.0) / obj

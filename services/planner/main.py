@@ -7,7 +7,10 @@
 - answers the ``topics.PLAN_QUERY`` queryable: a CourseSpec payload plans that course from its start,
   a ReplanRequest payload replans the active course, no payload returns the active plan.
 
-Solving happens on one worker thread; the newest course always wins over queued ones.
+Solving happens on one worker thread; the newest course always wins over queued ones. One
+:class:`~services.planner.core.Planner` is kept for the active course (its grid tables are built once), so a
+replan after a landing takes milliseconds; replans report the planner's quick cell bound (status "feasible"
+with its gap unless that bound certifies them).
 """
 
 from __future__ import annotations
@@ -23,8 +26,7 @@ from typing import Any
 import zenoh
 
 from services.planner.core import Plan as CorePlan
-from services.planner.core import PlanOptions
-from services.planner.core import plan as solve_plan
+from services.planner.core import Planner, PlanOptions
 from shared import messages as m
 from shared import topics as t
 from shared.config import Course, RobotConfig, course_from_spec
@@ -53,6 +55,7 @@ class _Job:
     n_jumps: int | None
     first_jump: int
     reply: queue.Queue[m.Plan] | None = None
+    replan: bool = False
 
 
 class PlannerShell:
@@ -65,6 +68,7 @@ class PlannerShell:
         self._pub = svc.publisher(t.PLAN)
         self._ids = 0
         self._lock = threading.Lock()
+        self._planner: Planner | None = None
 
     # inputs -----------------------------------------------------------------------------------
     def on_course(self, spec: m.CourseSpec) -> None:
@@ -83,7 +87,7 @@ class PlannerShell:
     def _replan_job(self, req: m.ReplanRequest, reply: queue.Queue[m.Plan] | None = None) -> _Job:
         total = self.course.n_jumps or (self.active.first_jump + len(self.active.jumps) if self.active else None)
         remaining = None if total is None else max(1, total - req.next_jump)
-        return _Job(self.course, (req.x_m, req.z_m), remaining, req.next_jump, reply)
+        return _Job(self.course, (req.x_m, req.z_m), remaining, req.next_jump, reply, replan=True)
 
     def on_query(self, query: zenoh.Query) -> m.Plan | None:
         if query.payload is None:
@@ -122,9 +126,20 @@ class PlannerShell:
         with self._jobs.mutex:
             return any(j.first_jump == 0 and j.reply is None for j in self._jobs.queue)
 
+    def _planner_for(self, course: Course) -> Planner:
+        """The active course's planner, or a new one for another course (worker thread only)."""
+        if self._planner is not None and self._planner.course is course:
+            return self._planner
+        return Planner(course, self.robot)
+
     def _solve(self, job: _Job) -> None:
         try:
-            result = solve_plan(job.course, self.robot, start=job.start, options=PlanOptions(n_jumps=job.n_jumps))
+            planner = self._planner_for(job.course)
+            if job.replan and job.course.n_jumps is not None:
+                result = planner.replan(job.start or (0.0, 0.0), job.first_jump, PlanOptions(quick_bound=True))
+            else:
+                opts = PlanOptions(n_jumps=job.n_jumps, quick_bound=job.replan)
+                result = planner.plan(job.start, opts)
         except HopperError as exc:
             self.svc.log.error("planning failed: %s", exc)
             self.svc.counters.bad(str(exc))
@@ -142,6 +157,9 @@ class PlannerShell:
             self.course = job.course
             self.active = msg
         self._pub.put(msg)
+        if msg.status != "infeasible" and planner is not self._planner:
+            self._planner = planner
+            planner.prepare_replanning()
 
     def info(self) -> dict[str, Any]:
         a = self.active

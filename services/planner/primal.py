@@ -1,24 +1,22 @@
-"""Guess-free primal: a min-plus DP over a landing grid, then an SLSQP polish with the segment sequence fixed.
+"""Guess-free primal: a min-plus DP over a landing grid (then ``polish.py`` moves the landings continuously).
 
 The cost of a jump depends only on its two landings (the cheapest angle is the smallest feasible one, because the
-flight time rises with θ), so a DP with exactly N layers over grid landings picks a segment sequence; the polish
-then moves the landings and angles continuously. Neither step proves anything: the bound lives in ``bound.py``.
+flight time rises with θ). The grid pair costs and the backward DP tables ("value to go with n jumps left") depend
+only on the course, so they are computed once per course; a start anywhere on the course only adds one row (the
+jumps from the start to every grid landing). Nothing here proves anything: the bound lives in ``bound.py``.
 """
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
 
 from services.planner.course_model import CourseModel
 from services.planner.jump import Edge, FloatArray, JumpModel, flight, margins
 
 THETA_GRID = 41
 BISECT_STEPS = 40
-SAFETY = 1e-9
 
 
 @dataclass(frozen=True)
@@ -54,14 +52,20 @@ def build_grid(cm: CourseModel, step_m: float) -> Grid:
 
 
 def min_angle(jm: JumpModel, xp: FloatArray, zp: FloatArray, x: FloatArray, z: FloatArray, *,
-              edges: tuple[Edge, ...]) -> FloatArray:
+              edges: tuple[Edge, ...], cross: np.ndarray | None = None) -> FloatArray:
     """Smallest feasible launch angle (rad) per landing pair, NaN where none is found on the θ grid.
 
     A θ grid finds the first feasible angle, bisection sharpens it against the previous (infeasible) one.
+    ``cross`` (pairs × edges, bool) selects the edges each pair crosses; default: all of ``edges``.
     """
+    def worst(mg: FloatArray, mask: np.ndarray | None) -> FloatArray:
+        if mask is not None:
+            mg = np.concatenate((mg[..., :4], np.where(mask, mg[..., 4:], np.inf)), axis=-1)
+        return mg.min(axis=-1)
+
     th = np.linspace(jm.th_min, jm.th_max, THETA_GRID)
     mg = margins(jm, xp[..., None], zp[..., None], x[..., None], z[..., None], theta=th, edges=edges)
-    ok = mg.min(axis=-1) >= 0.0
+    ok = worst(mg, None if cross is None else cross[..., None, :]) >= 0.0
     k = np.argmax(ok, axis=-1)
     found = ok.any(axis=-1)
     lo = th[np.maximum(k - 1, 0)]
@@ -69,7 +73,7 @@ def min_angle(jm: JumpModel, xp: FloatArray, zp: FloatArray, x: FloatArray, z: F
     need = found & (k > 0)
     for _ in range(BISECT_STEPS):
         mid = 0.5 * (lo + hi)
-        good = margins(jm, xp, zp, x, z, theta=mid, edges=edges).min(axis=-1) >= 0.0
+        good = worst(margins(jm, xp, zp, x, z, theta=mid, edges=edges), cross) >= 0.0
         hi = np.where(need & good, mid, hi)
         lo = np.where(need & ~good, mid, lo)
     return np.where(found, hi, np.nan)
@@ -108,77 +112,74 @@ def max_reach(jm: JumpModel, cm: CourseModel) -> float:
     return float((jm.r + jm.v_max * min(t, jm.t_max)) * np.cos(jm.th_min) + abs(jm.dx_foot))
 
 
-def dp_values(cost: FloatArray, n_max: int) -> tuple[FloatArray, np.ndarray]:
-    """Min-plus DP from grid point 0: ``value[n, j]`` (s) of the best n-jump chain to ``j`` and its argmins."""
-    m = cost.shape[0]
-    value = np.full((n_max + 1, m), np.inf)
-    arg = np.zeros((n_max + 1, m), dtype=int)
-    value[0, 0] = 0.0
-    for n in range(1, n_max + 1):
-        tot = value[n - 1][:, None] + cost
-        arg[n] = np.argmin(tot, axis=0)
-        value[n] = tot[arg[n], np.arange(m)]
-    return value, arg
+def start_costs(cm: CourseModel, jm: JumpModel, grid: Grid, start: tuple[float, float]) -> tuple[FloatArray,
+                                                                                                 FloatArray]:
+    """Cost (s) and angle (rad) of the cheapest jump from ``start = (x, z)`` (m) to every grid landing
+    (inf/NaN where none is found, and for the grid's own start point)."""
+    sx, sz = start
+    cost = np.full(grid.x.size, np.inf)
+    theta = np.full(grid.x.size, np.nan)
+    live = np.flatnonzero((grid.seg >= 0) & (grid.x > sx) & (grid.x - sx <= max_reach(jm, cm)))
+    if live.size == 0:
+        return cost, theta
+    edges = tuple(e for e in cm.edges if sx < e.x_m < grid.x[live].max())
+    ex = np.array([e.x_m for e in edges])
+    cross = (sx < ex[None, :]) & (ex[None, :] < grid.x[live][:, None])
+    xp, zp = np.full(live.size, sx), np.full(live.size, sz)
+    th = min_angle(jm, xp, zp, grid.x[live], grid.z[live], edges=edges, cross=cross)
+    t, _ = flight(jm, xp, zp, grid.x[live], grid.z[live], theta=np.where(np.isnan(th), jm.th_min, th))
+    cost[live] = np.where(np.isnan(th), np.inf, t)
+    theta[live] = th
+    return cost, theta
 
 
-def dp_chain(grid: Grid, theta: FloatArray, value: FloatArray, arg: np.ndarray, *, n: int,
-             goal: int) -> Candidate:
-    """Backtrack the n-jump DP chain ending at grid point ``goal``."""
-    idx = [goal]
-    for k in range(n, 0, -1):
-        idx.append(int(arg[k, idx[-1]]))
-    idx.reverse()
-    th = np.array([theta[i, j] for i, j in itertools.pairwise(idx)])
-    return Candidate(grid.x[idx], grid.z[idx], th, tuple(int(grid.seg[i]) for i in idx[1:]),
-                     float(value[n, goal]))
+@dataclass
+class ToGo:
+    """Backward DP over the grid: ``value[n, j]`` (s) is the best n-jump chain from landing ``j`` to the goal
+    (the last grid point) and ``nxt[n, j]`` its next landing. Grows on demand with :meth:`extend`."""
 
+    cost: FloatArray
+    value: FloatArray
+    nxt: np.ndarray
 
-def chain_edges(cm: CourseModel, segs: tuple[int, ...]) -> list[tuple[Edge, ...]]:
-    """Edges crossed by each jump of a segment sequence (fixed by the sequence)."""
-    out = []
-    prev_hi = cm.start_x_m
-    for s in segs:
-        seg = cm.segments[s]
-        out.append(cm.crossed(prev_hi, seg.lo_m))
-        prev_hi = seg.hi_m
-    return out
+    @classmethod
+    def start(cls, cost: FloatArray) -> ToGo:
+        value = np.full((1, cost.shape[0]), np.inf)
+        value[0, -1] = 0.0
+        return cls(cost, value, np.zeros((1, cost.shape[0]), dtype=int))
 
+    def extend(self, n_max: int) -> None:
+        """Compute the tables up to ``n_max`` jumps left."""
+        if self.value.shape[0] > n_max:
+            return
+        rows_v, rows_a = [self.value], [self.nxt]
+        last = self.value[-1]
+        for _ in range(self.value.shape[0], n_max + 1):
+            tot = self.cost + last[None, :]
+            arg = np.argmin(tot, axis=1)
+            last = tot[np.arange(arg.size), arg]
+            rows_v.append(last[None, :])
+            rows_a.append(arg[None, :])
+        self.value, self.nxt = np.concatenate(rows_v), np.concatenate(rows_a)
 
-def polish(cm: CourseModel, jm: JumpModel, cand: Candidate) -> Candidate | None:
-    """SLSQP over the inner landings and all angles, with the segment sequence fixed; None if it fails."""
-    n = len(cand.segs)
-    edges = chain_edges(cm, cand.segs)
-    z = cand.z
-    x_end = cand.x[-1]
+    def totals(self, first: FloatArray, n_max: int) -> FloatArray:
+        """Best total (s) from a start with jump costs ``first`` (to every grid landing), for n = 0..n_max."""
+        self.extend(n_max - 1)
+        out = np.full(n_max + 1, np.inf)
+        out[1:] = np.min(first[None, :] + self.value[:n_max], axis=1)
+        return out
 
-    def unpack(v: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return np.concatenate(([cand.x[0]], v[: n - 1], [x_end])), v[n - 1:]
-
-    def total(v: FloatArray) -> float:
-        x, th = unpack(v)
-        a = x[1:] - x[:-1] + jm.dx_foot
-        b = z[1:] - z[:-1] + jm.dz_foot
-        return float(np.sum(np.sqrt(np.maximum((2 / jm.g) * (a * np.tan(th) - b), 1e-12))))
-
-    def cons(v: FloatArray) -> FloatArray:
-        x, th = unpack(v)
-        a = x[1:] - x[:-1] + jm.dx_foot
-        b = z[1:] - z[:-1] + jm.dz_foot
-        s = (2 / jm.g) * (a * np.tan(th) - b)
-        parts = [s - (jm.t_min + SAFETY) ** 2]
-        for k in range(n):
-            if s[k] <= 0:
-                parts.append(np.full(3 + len(edges[k]), s[k]))
-            else:
-                parts.append(margins(jm, x[k], z[k], x[k + 1], z[k + 1], theta=th[k], edges=edges[k])[1:] - SAFETY)
-        return np.concatenate(parts)
-
-    bounds = [(cm.segments[s].lo_m, cm.segments[s].hi_m) for s in cand.segs[:-1]]
-    bounds += [(jm.th_min, jm.th_max)] * n
-    v0 = np.concatenate((cand.x[1:-1], np.clip(cand.theta, jm.th_min, jm.th_max)))
-    res = minimize(total, v0, method="SLSQP", bounds=bounds, constraints=[{"type": "ineq", "fun": cons}],
-                   options={"ftol": 1e-13, "maxiter": 300})
-    x, th = unpack(res.x)
-    if not np.all(cons(res.x) >= -0.5 * SAFETY):
-        return None
-    return Candidate(x, z, th, cand.segs, total(res.x))
+    def chain(self, grid: Grid, theta: FloatArray, start: tuple[float, float], *, first: FloatArray,
+              first_theta: FloatArray, n: int) -> Candidate:
+        """The best n-jump chain from ``start`` (m), first jump costs/angles ``first``/``first_theta``."""
+        self.extend(n - 1)
+        j = int(np.argmin(first + self.value[n - 1]))
+        total = float(first[j] + self.value[n - 1, j])
+        idx, th = [j], [float(first_theta[j])]
+        for k in range(n - 1, 0, -1):
+            nxt = int(self.nxt[k, idx[-1]])
+            th.append(float(theta[idx[-1], nxt]))
+            idx.append(nxt)
+        x = np.concatenate(([start[0]], grid.x[idx]))
+        z = np.concatenate(([start[1]], grid.z[idx]))
+        return Candidate(x, z, np.array(th), tuple(int(grid.seg[i]) for i in idx), total)
