@@ -52,12 +52,14 @@ def table(p: Plan) -> str:
 
 
 def as_json(p: Plan) -> str:
-    """The CLI's JSON object: status, objective, bound, gap, solve_time_s and the jumps."""
+    """The CLI's JSON object: status, objective, bound, gap, solve_time_s and the jumps (``x/z_takeoff``: the
+    contact point each jump leaves from; ``x0/z0_foot``: the foot's ballistic start; ``x/z_land``: the landing)."""
     d = p.to_dict()
     out = {"status": p.status, "objective": d["objective_s"], "bound": d["bound_s"], "gap": d["gap"],
            "solve_time_s": p.solve_time_s, "message": p.message, "n_jumps": p.n_jumps,
-           "jumps": [{"t": j.t_s, "v": j.v_mps, "theta_deg": j.theta_deg, "x_land": j.x_land_m,
-                      "z_land": j.z_land_m, "surface": j.surface} for j in p.jumps]}
+           "jumps": [{"t": j.t_s, "v": j.v_mps, "theta_deg": j.theta_deg, "x_takeoff": j.x_takeoff_m,
+                      "z_takeoff": j.z_takeoff_m, "x0_foot": j.x0_foot_m, "z0_foot": j.z0_foot_m,
+                      "x_land": j.x_land_m, "z_land": j.z_land_m, "surface": j.surface} for j in p.jumps]}
     return json.dumps(out)
 
 

@@ -66,14 +66,19 @@ class PlanOptions:
 
 @dataclass(frozen=True)
 class JumpPlan:
-    """One planned jump: flight time (s), launch speed (m/s), launch angle (deg), take-off foot point and landing
-    (m), landing segment index and surface height (m), and the staging angle 180° − θ (deg)."""
+    """One planned jump: flight time (s), launch speed (m/s), launch angle (deg); ``x/z_takeoff_m`` the contact
+    point the jump leaves from (the previous landing, as in the bus ``PlanJump``), ``x0/z0_foot_m`` the foot's
+    ballistic start in the flight posture (contact + r·(cos θ, sin θ) − hip→foot offset), the landing (m), the
+    landing segment index (of the whole course's segments) and surface height (m), and the staging angle
+    180° − θ (deg)."""
 
     t_s: float
     v_mps: float
     theta_deg: float
     x_takeoff_m: float
     z_takeoff_m: float
+    x0_foot_m: float
+    z0_foot_m: float
     x_land_m: float
     z_land_m: float
     surface: int
@@ -310,8 +315,9 @@ def _report(cm: CourseModel, jm: JumpModel, c: primal.Candidate, lb: float, *, o
         th = float(c.theta[k])
         jumps.append(JumpPlan(
             t_s=float(t[k]), v_mps=float(v[k]), theta_deg=math.degrees(th),
-            x_takeoff_m=float(c.x[k] + jm.r * math.cos(th) - jm.dx_foot),
-            z_takeoff_m=float(c.z[k] + jm.r * math.sin(th) - jm.dz_foot),
+            x_takeoff_m=float(c.x[k]), z_takeoff_m=float(c.z[k]),
+            x0_foot_m=float(c.x[k] + jm.r * math.cos(th) - jm.dx_foot),
+            z0_foot_m=float(c.z[k] + jm.r * math.sin(th) - jm.dz_foot),
             x_land_m=float(c.x[k + 1]), z_land_m=float(c.z[k + 1]), surface=c.segs[k] + offset,
             surface_height_m=cm.segments[c.segs[k]].height_m, staging_theta_deg=180.0 - math.degrees(th)))
     obj = float(np.sum(t))

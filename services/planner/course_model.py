@@ -1,7 +1,7 @@
 """The course as the planner sees it: allowed landing segments, edges and the start/goal landings.
 
-Built from :class:`~shared.config.Course` (already validated by ``shared.config``); this module adds the checks
-the planner needs (finite numbers, a goal on the floor, a start that is not inside a box) and derives:
+Built from :class:`~shared.config.Course` (validated again here: a course built in code may have skipped it) and a
+start that must be finite and before the goal, this module derives:
 
 * **segments**: closed x intervals (m) where a landing is allowed, each on one surface (floor or a box top),
   at least ``edge_margin_m`` from every edge and outside every restricted area;
@@ -57,20 +57,6 @@ class CourseModel:
         return next(i for i, s in enumerate(self.segments) if s.lo_m <= self.goal_x_m <= s.hi_m)
 
 
-def _validate(course: Course) -> None:
-    """Checks beyond ``Course.validate``: finite values and a goal the planner can land on."""
-    nums = [course.start_x_m, course.goal_x_m, course.edge_margin_m, course.clearance_margin_m]
-    for o in course.obstacles:
-        nums += [o.x_m, o.height_m, o.width_m]
-    for r in course.restricted:
-        nums += [r.x_m, r.half_width_m]
-    if not all(math.isfinite(v) for v in nums):
-        raise ConfigError("course", "every number must be finite")
-    for i, o in enumerate(course.obstacles):
-        if o.front_m < course.goal_x_m < o.back_m:
-            raise ConfigError("goal_x_m", f"lies on obstacle {i}", course.goal_x_m)
-
-
 def _subtract(lo: float, hi: float, holes: list[tuple[float, float]]) -> list[tuple[float, float]]:
     """``[lo, hi]`` minus open intervals ``(a, b)``, as closed intervals in x order."""
     parts = [(lo, hi)]
@@ -93,7 +79,7 @@ def build_course_model(course: Course, start: tuple[float, float] | None = None)
 
     :raises ConfigError: if the course fails the planner's extra validation or the start lies beyond the goal.
     """
-    _validate(course)
+    course.validate()
     mh, mv = course.edge_margin_m, course.clearance_margin_m
     obst = sorted(enumerate(course.obstacles), key=lambda io: io[1].x_m)
     if start is None:

@@ -37,11 +37,10 @@ from shared.service_cli import add_common_args, load_common, run_main
 
 def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int) -> m.Plan:
     """The core result as the bus message (``x/z_takeoff_m`` = the contact point each jump leaves from)."""
-    contacts = [(p.start_x_m, p.start_z_m)] + [(j.x_land_m, j.z_land_m) for j in p.jumps]
-    jumps = tuple(m.PlanJump(t_s=j.t_s, v_mps=j.v_mps, theta_deg=j.theta_deg, x_takeoff_m=contacts[i][0],
-                             z_takeoff_m=contacts[i][1], x_land_m=j.x_land_m, z_land_m=j.z_land_m,
+    jumps = tuple(m.PlanJump(t_s=j.t_s, v_mps=j.v_mps, theta_deg=j.theta_deg, x_takeoff_m=j.x_takeoff_m,
+                             z_takeoff_m=j.z_takeoff_m, x_land_m=j.x_land_m, z_land_m=j.z_land_m,
                              surface=j.surface, surface_height_m=j.surface_height_m,
-                             staging_theta_deg=j.staging_theta_deg) for i, j in enumerate(p.jumps))
+                             staging_theta_deg=j.staging_theta_deg) for j in p.jumps)
     return m.Plan(stamp_ns=stamp_ns, seq=plan_id, plan_id=plan_id, course_name=p.course_name, status=p.status,
                   objective_s=p.objective_s, bound_s=p.bound_s, gap=p.gap, solve_time_s=p.solve_time_s,
                   start_x_m=p.start_x_m, start_z_m=p.start_z_m, first_jump=first_jump, jumps=jumps,
