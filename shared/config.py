@@ -321,6 +321,7 @@ class Course:
     restricted: list[RestrictedArea] = field(default_factory=list)
 
     def validate(self) -> None:
+        self._validate_finite()
         if self.goal_x_m <= self.start_x_m:
             raise ConfigError("goal_x_m", f"must be beyond start_x_m ({self.start_x_m})", self.goal_x_m)
         order = sorted(range(len(self.obstacles)), key=lambda i: self.obstacles[i].x_m)
@@ -342,6 +343,19 @@ class Course:
                 raise ConfigError("goal_x_m", f"lies in restricted area {i}", self.goal_x_m)
             if abs(self.start_x_m - r.x_m) < r.half_width_m:
                 raise ConfigError("start_x_m", f"lies in restricted area {i}", self.start_x_m)
+
+    def _validate_finite(self) -> None:
+        """Every number must be finite (a bus CourseSpec or a Course built in code can carry NaN or inf)."""
+        nums = {"start_x_m": self.start_x_m, "goal_x_m": self.goal_x_m, "edge_margin_m": self.edge_margin_m,
+                "clearance_margin_m": self.clearance_margin_m}
+        for i, o in enumerate(self.obstacles):
+            nums |= {f"obstacles[{i}].x_m": o.x_m, f"obstacles[{i}].height_m": o.height_m,
+                     f"obstacles[{i}].width_m": o.width_m}
+        for i, r in enumerate(self.restricted):
+            nums |= {f"restricted[{i}].x_m": r.x_m, f"restricted[{i}].half_width_m": r.half_width_m}
+        for name, v in nums.items():
+            if not math.isfinite(v):
+                raise ConfigError(name, "must be finite", v)
 
 
 def load_robot(path: str | Path = DEFAULT_ROBOT) -> RobotConfig:
