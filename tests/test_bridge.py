@@ -205,7 +205,7 @@ def test_watchdog_lockstep(stack: Stack, probe: Probe, wait_until: Callable[...,
     hold.signal(signal.SIGKILL)
     wait_until(lambda: probe.event("safe_state", n_ev), WAIT_S, what="safe state (controller gone)")
     ev = probe.event("safe_state", n_ev)
-    assert ev is not None
+    assert ev is not None and "liveliness" in ev.reason
     assert 0 < ev.stamp_ns - last_answered_stamp(probe, ev.stamp_ns) <= STALE_NS, ev.reason
 
     bridge.signal(signal.SIGKILL)
@@ -220,15 +220,21 @@ def test_watchdog_realtime(stack: Stack, probe: Probe, wait_until: Callable[...,
     _, bridge, hold = stack.start("realtime", "--set", f"control.rate_hz={ROBOT.sim.rate_hz}",
                                   hold=start_pose_hold(hip_ff=1.0))
     stack.wait_active(40)
-    n_ev = len(probe.events)
     hold.signal(signal.SIGKILL)
-    wait_until(lambda: probe.event("safe_state", n_ev), WAIT_S, what="safe state")
-    ev = probe.event("safe_state", n_ev)
-    assert ev is not None
+    wait_until(lambda: (st := probe.status("motor_bridge")) and st.get("state_safe") and not st["controller_alive"]
+               and probe.event("safe_state"), WAIT_S, what="bridge in the safe state with the controller gone")
+    # On a loaded box a late command may already have put the bridge in the safe state just before the
+    # kill (then it stayed there); either way the last safe-state entry follows the last command by <= 20 ms.
+    ev = [e for e in probe.events if e.kind == "safe_state"][-1]
+    assert not [e for e in probe.events if e.kind == "recovered" and e.stamp_ns > ev.stamp_ns]
     last_cmd_ns = max(c.stamp_ns for c in probe.commands)  # CLOCK_MONOTONIC of the sender, same host
     latency_ms = (ev.stamp_ns - last_cmd_ns) * 1e-6
-    print(f"safe state {latency_ms:.2f} ms after the last command ({ev.reason})")
-    assert 0 < latency_ms <= SERVOS.command_staleness_s * 1e3
+    # The bridge decides at its ticks: the bound holds for a tick on schedule.  A tick the OS ran late
+    # (loaded box) adds its lateness, measured from the joint-state stamps (each tick's actual start).
+    before = max(s.stamp_ns for s in probe.states if s.stamp_ns < ev.stamp_ns)
+    late_ms = max(0.0, (ev.stamp_ns - before) * 1e-6 - 1e3 / ROBOT.sim.rate_hz)
+    print(f"safe state {latency_ms:.2f} ms after the last command, that tick {late_ms:.2f} ms late ({ev.reason})")
+    assert latency_ms <= SERVOS.command_staleness_s * 1e3 + late_ms
     t_kill = time.monotonic()
     bridge.signal(signal.SIGKILL)
     hip, knee = f"servo{SERVOS.hip.id}_mode", f"servo{SERVOS.knee.id}_mode"

@@ -298,8 +298,8 @@ class BridgeService:
                 self.command_wait_timeouts += 1
 
     def _answered(self, seq: int) -> Callable[[], bool]:
-        """Condition: the command in use answers joint state ``seq`` (or a later one)."""
-        return lambda: self.core.command_source_seq >= seq
+        """Condition: the command in use answers joint state ``seq`` (or a later one), or the controller is gone."""
+        return lambda: self.core.command_source_seq >= seq or not self.core.controller_alive
 
     async def _run_realtime(self) -> None:
         period = self.period_ns
