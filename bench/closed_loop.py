@@ -18,7 +18,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from services.controller.core import Command, ControllerCore, Inputs
 from services.estimator.core import EstimatorCore
@@ -26,6 +26,7 @@ from services.motor_bridge.core import SERVO_NAMES, BridgeCore, ServoCommand, Se
 from services.planner.core import PlanOptions
 from services.planner.core import plan as solve_plan
 from services.planner.core import replan as solve_replan
+from services.planner.jump import JumpModel, flight
 from services.planner.main import to_message
 from services.sim.core import SimCore
 from services.sim.replay import torque_writes
@@ -34,6 +35,7 @@ from shared import messages as m
 from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import HopperError
 from shared.service_cli import apply_overrides
+from shared.typed_config import override
 
 
 @dataclass
@@ -148,6 +150,7 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
                 pending = to_message(rp, plan.plan_id + 1, cmd.replan.next_jump, fs.stamp_ns)
                 est.set_plan(pending)
                 plan = pending
+                n_total = plan.first_jump + len(plan.jumps)
         bridge.on_command(m.JointCommand(stamp_ns=fs.stamp_ns, seq=fs.seq, hip=cmd.hip, knee=cmd.knee,
                                          state=cmd.state, jump=cmd.jump, source_seq=fs.seq))
         if ctrl.k >= n_total and ctrl.state.value == "STAGING":
@@ -159,12 +162,56 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
     return res
 
 
+def _single_jump_plan(theta_deg: float) -> m.Plan:
+    """A one-jump plan on flat ground at launch angle ``theta_deg`` (its landing is never used)."""
+    pj = m.PlanJump(t_s=0.5, v_mps=1.0, theta_deg=theta_deg, x_takeoff_m=0.0, z_takeoff_m=0.0, x_land_m=1.0,
+                    z_land_m=0.0, surface=0, surface_height_m=0.0, staging_theta_deg=180.0 - theta_deg)
+    return m.Plan(stamp_ns=0, seq=1, plan_id=1, course_name="flat", status="optimal", objective_s=0.5, bound_s=0.5,
+                  gap=0.0, solve_time_s=0.0, start_x_m=0.0, start_z_m=0.0, first_jump=0, jumps=(pj,), message="")
+
+
+def launch_speed(robot: RobotConfig, course: Course, theta_deg: float, force_n: float) -> tuple[float, float]:
+    """One flat-ground launch at ``theta_deg`` with exertion force ``force_n``: (effective launch speed in m/s,
+    touchdown foot x in m).
+
+    The effective speed is the one for which the planner's ballistic model (planner.* of ``robot``) lands
+    where the estimator saw the touchdown: it folds the launch-angle error into the speed.
+    """
+    flat = replace(course, obstacles=[], restricted=[])
+    rig = override(robot, "sim.start_theta_deg", str(180.0 - theta_deg))
+    rig = replace(rig, control=replace(rig.control, launch_model="table", launch_table_theta_deg=(theta_deg,),
+                                       launch_table_force_n=(force_n, force_n + 1e-9),
+                                       launch_table_v_mps=((0.0, 100.0),)))
+    res = run_loop(rig, flat, 3.0, plan=_single_jump_plan(theta_deg))
+    if not res.landings:
+        return math.nan, math.nan
+    x = res.landings[0].x
+    _, v = flight(JumpModel.from_config(robot.planner), 0.0, 0.0, x, 0.0, theta=math.radians(theta_deg))
+    return float(v), x
+
+
+def identify_launch(robot: RobotConfig, course: Course, thetas: list[float], forces: list[float]) -> None:
+    """Print the launch table (TOML) of single launches over ``thetas`` x ``forces``."""
+    rows = []
+    for th in thetas:
+        row = [launch_speed(robot, course, th, f) for f in forces]
+        print(f"# theta {th:g} deg: " + ", ".join(f"F {f:g} N -> v {v:.4f} (x {x:.3f})" for f, (v, x) in
+                                                  zip(forces, row, strict=True)))
+        rows.append([round(v, 4) for v, _ in row])
+    print(f"launch_table_theta_deg = {thetas}\nlaunch_table_force_n = {forces}\nlaunch_table_v_mps = {rows}")
+
+
 def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--course", default="seed_parkour")
     p.add_argument("--robot", default="sim_tuned")
     p.add_argument("--set", action="append", default=[], dest="overrides", metavar="FIELD=VALUE")
     p.add_argument("--max-sim-s", type=float, default=60.0)
     p.add_argument("--transitions", action="store_true", help="print every transition")
+    p.add_argument("--identify-launch", action="store_true",
+                   help="identify control.launch_table_* from single flat launches instead of running the course")
+    p.add_argument("--thetas", type=float, nargs="+", default=[65.0, 75.0, 85.0], help="launch angles (deg)")
+    p.add_argument("--forces", type=float, nargs="+", default=[10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0],
+                   help="exertion forces (N)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,6 +220,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     robot = apply_overrides(load_robot(resolve_robot_path(args.robot)), args.overrides)
     course = load_course(resolve_course_path(args.course))
+    if args.identify_launch:
+        identify_launch(robot, course, args.thetas, args.forces)
+        return 0
     res = run_loop(robot, course, args.max_sim_s)
     if args.transitions:
         for t_s, to, k, vals in res.transitions:

@@ -96,12 +96,13 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
             if prev is not None and msg.seq != prev + 1:
                 s.sequence_gaps[rec.key] = s.sequence_gaps.get(rec.key, 0) + 1
             last_seq[rec.key] = msg.seq
-        if isinstance(msg, m.Plan):
+        if isinstance(msg, m.Plan) and (plan is None or (msg.status != "infeasible" and msg.jumps)):
             if plan is None:
                 s.solver_status, s.plan_objective_s = msg.status, msg.objective_s
                 s.plan_bound_s, s.plan_gap, s.n_planned = msg.bound_s, msg.gap, msg.first_jump + len(msg.jumps)
             else:
                 s.n_replans += 1
+                s.n_planned = msg.first_jump + len(msg.jumps)  # a replan may change the number of jumps
             plan = msg
         elif isinstance(msg, m.FootState):
             last_foot = msg

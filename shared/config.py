@@ -195,6 +195,26 @@ class Control:
     input_staleness_s: float = field(metadata=_pos("s"))
     replan_timeout_s: float = field(metadata=_pos("s"))
     g_feedback_mps2: float = field(metadata=_pos("m/s^2"))
+    # exertion force: "energy" = the thesis' F = m v^2 / (2 d) (masses.exertion_mass_kg); "table" = a launch
+    # table identified on the rig or sim: per planned launch angle (launch_table_theta_deg, ascending) the
+    # effective launch speed (m/s, ascending) that each force in launch_table_force_n (N, ascending) gives
+    launch_model: Literal["energy", "table"] = "energy"
+    launch_table_theta_deg: tuple[float, ...] = ()
+    launch_table_force_n: tuple[float, ...] = ()
+    launch_table_v_mps: tuple[tuple[float, ...], ...] = ()
+
+    def validate(self) -> None:
+        if self.launch_model != "table":
+            return
+        th, f, v = self.launch_table_theta_deg, self.launch_table_force_n, self.launch_table_v_mps
+        if len(th) < 1 or len(f) < 2:
+            raise ConfigError("launch_table_force_n", "the table needs >= 1 angle and >= 2 forces", f)
+        if len(v) != len(th) or any(len(row) != len(f) for row in v):
+            raise ConfigError("launch_table_v_mps", f"needs {len(th)} rows of {len(f)} speeds", v)
+        for name, seq in (("launch_table_theta_deg", th), ("launch_table_force_n", f), *(
+                (f"launch_table_v_mps[{i}]", row) for i, row in enumerate(v))):
+            if any(b <= a for a, b in itertools.pairwise(seq)):
+                raise ConfigError(name, "must be strictly ascending", seq)
 
 
 @dataclass(frozen=True)

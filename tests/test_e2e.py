@@ -139,3 +139,29 @@ def test_run_log_is_complete_and_gapless_when_it_fails(tmp_path: Path) -> None:
     first = next(r.msg for r in read_log(tmp_path / "run.mcap", keys=[t.PLAN.key()]))
     assert isinstance(first, m.Plan) and first.status in ("optimal", "feasible")
     assert rc == (0 if summary["reached_goal"] else 1)
+
+
+# ---------------------------------------------------------------------------------------- the launch model
+def test_launch_table_inverts_each_identified_row_and_interpolates_angles() -> None:
+    from services.controller.core import LaunchTable
+
+    table = LaunchTable((65.0, 75.0), (15.0, 35.0, 55.0), ((0.8, 1.4, 1.7), (0.9, 1.3, 1.6)))
+    assert table.force_for(1.4, 65.0) == pytest.approx(35.0)
+    assert table.force_for(1.55, 65.0) == pytest.approx(45.0)
+    assert table.force_for(1.3, 75.0) == pytest.approx(35.0)
+    f65, f75 = 15.0 + 20.0 * 0.55 / 0.6, 35.0 + 20.0 * 0.05 / 0.3  # each row inverted at 1.35 m/s
+    assert table.force_for(1.35, 70.0) == pytest.approx(0.5 * (f65 + f75))  # halfway between the angles
+    assert table.force_for(3.0, 65.0) == 55.0 and table.force_for(0.1, 80.0) == 15.0  # held at the ends
+
+
+def test_launch_table_config_is_checked() -> None:
+    from shared.config import load_robot, resolve_robot_path
+    from shared.errors import ConfigError
+    from shared.typed_config import override
+
+    robot = load_robot(resolve_robot_path("sim_tuned"))
+    assert robot.control.launch_model == "table"
+    with pytest.raises(ConfigError, match="ascending"):
+        override(robot, "control.launch_table_force_n", "[15.0, 5.0, 35.0, 45.0, 55.0]")
+    with pytest.raises(ConfigError, match="rows"):
+        override(robot, "control.launch_table_theta_deg", "[65.0, 70.0]")

@@ -15,7 +15,8 @@ the robot config (``states.*``, ``triggers.*``, ``contact.*``, ``control.*``, ``
 - Contact = any ``abs(measured joint torque) > threshold``; the threshold of a jump is the climb
   threshold when it climbs more than ``contact.climb_height_m`` (strictly: the thesis' planner floats
   put its exact 0.2 m climbs a hair below 0.2 m, which the recorded phases confirm).
-- Exertion: force ``F = m v^2 / (2 d)`` frozen on entry along the leg, ``tau = J(q)^T F`` every tick.
+- Exertion: force ``F = m v^2 / (2 d)`` (or, with ``control.launch_model = "table"``, from an identified
+  launch table, see :class:`LaunchTable`) frozen on entry along the leg, ``tau = J(q)^T F`` every tick.
 
 Events (``Event.event``): ``transition`` (values: r, theta, foot speed, measured torques; on entry to
 EXERTION also v_des, v_real, force, stroke), ``hold``/``resume`` (safe posture on and off, values name the
@@ -28,6 +29,7 @@ Torques are in Nm, angles in rad unless a name says ``_deg``, lengths in m, spee
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -168,6 +170,40 @@ class _Jump:
     contact_threshold_nm: float
 
 
+def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
+    """Piecewise-linear y(x) through ascending ``xs``, held constant beyond the ends."""
+    if x <= xs[0]:
+        return ys[0]
+    if x >= xs[-1]:
+        return ys[-1]
+    i = bisect.bisect_right(xs, x) - 1
+    w = (x - xs[i]) / (xs[i + 1] - xs[i])
+    return ys[i] + w * (ys[i + 1] - ys[i])
+
+
+@dataclass(frozen=True, slots=True)
+class LaunchTable:
+    """Identified launch model (``control.launch_model = "table"``): exertion force (N) for a desired
+    launch speed (m/s) at a planned launch angle (deg), by inverting each angle's speed(force) row and
+    interpolating linearly between the angles (held constant outside the table)."""
+
+    theta_deg: tuple[float, ...]
+    force_n: tuple[float, ...]
+    v_mps: tuple[tuple[float, ...], ...]
+
+    @classmethod
+    def from_config(cls, robot: RobotConfig) -> LaunchTable:
+        c = robot.control
+        return cls(c.launch_table_theta_deg, c.launch_table_force_n, c.launch_table_v_mps)
+
+    def force_for(self, v_mps: float, launch_deg: float) -> float:
+        """Force (N) that launches at ``v_mps`` at ``launch_deg`` (180 deg - staging angle)."""
+        per_angle = tuple(_interp(v_mps, row, self.force_n) for row in self.v_mps)
+        if len(per_angle) == 1:
+            return per_angle[0]
+        return _interp(launch_deg, self.theta_deg, per_angle)
+
+
 def _checked_targets(robot: RobotConfig, leg: LegGeometry) -> tuple[dict[State, float], float]:
     """Target radius of every PD state (m) and the flight angle (deg); ConfigError when unusable."""
     lo, hi = abs(leg.l1_m - leg.l2_m), leg.l1_m + leg.l2_m
@@ -214,6 +250,7 @@ class ControllerCore:
         }
         self._radius, self._flight_theta_deg = _checked_targets(robot, self._leg)
         self._limit = robot.servos.torque_limit_nm
+        self._table = LaunchTable.from_config(robot) if robot.control.launch_model == "table" else None
         self.state = State.STAGING
         self.k = 0
         self.plan_id = -1
@@ -449,7 +486,10 @@ class ControllerCore:
         ratio = math.sin(2.0 * j.theta_s_rad) / math.sin(2.0 * leg.theta_rad)
         v_real = v_des * math.sqrt(ratio) if ratio > 0.0 else v_des
         stroke = self._tr.takeoff_r_m - leg.r_m
-        force = self.robot.masses.exertion_mass_kg * v_real * v_real / (2.0 * stroke)
+        if self._table is not None:
+            force = self._table.force_for(v_real, 180.0 - j.theta_s_deg)
+        else:
+            force = self.robot.masses.exertion_mass_kg * v_real * v_real / (2.0 * stroke)
         self._force = (force * math.sin(leg.theta_rad), -force * math.cos(leg.theta_rad))
         return self._go(State.EXERTION, leg, inp, v_des_mps=v_des, v_real_mps=v_real, force_n=force,
                         stroke_m=stroke, from_feedback=from_feedback)
