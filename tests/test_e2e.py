@@ -79,8 +79,8 @@ COURSES = [pytest.param("seed_parkour", 12, id="course2_seed_parkour"), pytest.p
            pytest.param("course1", 3, id="course1")]
 
 
-@pytest.mark.xfail(strict=True, reason="landing accuracy not reached yet in the sim: launches saturate on the servo "
-                   "torque-speed line (about 1.6 m/s), long jumps land short (see config/robots/sim_tuned.toml)")
+@pytest.mark.xfail(strict=True, reason="not reached yet: the sim's launches saturate at ~1.7 m/s (servo torque-speed "
+                   "line), which makes course 2 infeasible, and climbing jumps overshoot ~8 cm (sim_tuned.toml)")
 @pytest.mark.parametrize(("course", "n_jumps"), COURSES)
 def test_course_reaches_goal_on_plan(tmp_path: Path, course: str, n_jumps: int) -> None:
     rc, _, err = _finish(_start(course, tmp_path))
