@@ -1,8 +1,10 @@
 """Planner benchmark (prints a table; not a test).
 
-Cold-start solve time (median of ``--repeats``) and gap for courses 0, 1, 2 and random feasible courses of
-12/6, 20/10 and 30/15 jumps/obstacles (fixed seed), then replan time p50/p99 over every landing of the seed plan
-with perturbations. Run: ``.venv/bin/python bench/planner.py [--repeats 5] [--budget 10]``.
+Cold-start solve time (median of ``--repeats``, a fresh ``Planner`` each time: grid tables included) and gap
+for courses 0, 1, 2 and random feasible courses of 12/6, 20/10 and 30/15 jumps/obstacles (fixed seed), then
+replan time p50/p99 over every landing of the seed plan perturbed by 0, ±2.5 and ±5 cm, with one ``Planner``
+kept for the course (as the service does): quick cached bound, and the budgeted certificate.
+Run: ``.venv/bin/python bench/planner.py [--repeats 5] [--budget 10]``.
 """
 
 from __future__ import annotations
@@ -10,14 +12,10 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from dataclasses import replace
 
 import numpy as np
 
-from services.planner.core import Plan, PlanOptions, plan, replan
-from services.planner.course_model import build_course_model
-from services.planner.jump import JumpModel
-from services.planner.primal import build_grid, dp_values, pair_costs
+from services.planner.core import Plan, Planner, PlanOptions, plan
 from shared.config import Course, Obstacle, RobotConfig, load_course, load_robot, resolve_course_path
 
 SEED = 20240611
@@ -26,7 +24,6 @@ PERTURB_M = (-0.05, -0.025, 0.0, 0.025, 0.05)
 
 def random_course(rng: np.random.Generator, robot: RobotConfig, n_jumps: int, n_obst: int) -> Course:
     """A random course of ``n_obst`` boxes that some ``n_jumps``-jump chain can run (checked by the DP)."""
-    jm = JumpModel.from_config(robot.planner)
     while True:
         goal = round(0.6 * n_jumps, 2)
         centres = np.sort(rng.uniform(0.6, goal - 0.4, n_obst))
@@ -42,10 +39,7 @@ def random_course(rng: np.random.Generator, robot: RobotConfig, n_jumps: int, n_
         course = Course(name=f"random_{n_jumps}_{n_obst}", start_x_m=0.0, goal_x_m=goal, edge_margin_m=0.03,
                         clearance_margin_m=0.05, n_jumps=n_jumps, obstacles=obst)
         course.validate()
-        cm = build_course_model(course)
-        grid = build_grid(cm, 0.01)
-        values, _ = dp_values(pair_costs(cm, jm, grid)[0], n_jumps)
-        if np.isfinite(values[n_jumps, -1]):
+        if np.isfinite(Planner(course, robot).grid.totals((0.0, 0.0), n_jumps)[n_jumps]):
             return course
 
 
@@ -60,17 +54,17 @@ def cold(course: Course, robot: RobotConfig, opts: PlanOptions, repeats: int) ->
     return statistics.median(times), p
 
 
-def replan_times(robot: RobotConfig, seed: Plan, opts: PlanOptions) -> tuple[list[float], int]:
-    """Wall times (s) of replans from every seed landing, perturbed; and how many came back certified."""
-    course = load_course(resolve_course_path("seed_parkour"))
-    times, certified = [], 0
+def replan_times(planner: Planner, seed: Plan, opts: PlanOptions) -> tuple[list[float], int, float]:
+    """Wall times (s) of replans from every seed landing, perturbed; how many came back certified; worst gap."""
+    times, certified, worst = [], 0, 0.0
     for k, j in enumerate(seed.jumps[:-1], 1):
         for dx in PERTURB_M:
             t0 = time.perf_counter()
-            r = replan(course, robot, (j.x_land_m + dx, j.z_land_m), k, opts)
+            r = planner.replan((j.x_land_m + dx, j.z_land_m), k, opts)
             times.append(time.perf_counter() - t0)
             certified += r.status == "optimal"
-    return times, certified
+            worst = max(worst, r.gap)
+    return times, certified, worst
 
 
 def main() -> None:
@@ -92,12 +86,16 @@ def main() -> None:
         print(f"{c.name:<16} {p.n_jumps:>3} {len(c.obstacles):>3} {med:9.3f} {p.objective_s:11.7f} "
               f"{p.bound_s:11.7f} {p.gap:9.2e}  {p.status}")
     assert seed_plan is not None
-    for label, o in (("primal + 1 bound round", replace(opts, bound_budget_s=0.0)),
-                     (f"bound budget {args.replan_budget} s", replace(opts, bound_budget_s=args.replan_budget))):
-        times, cert = replan_times(robot, seed_plan, o)
+    t0 = time.perf_counter()
+    planner = Planner(load_course(resolve_course_path("seed_parkour")), robot)
+    planner.prepare_replanning()
+    print(f"seed Planner tables (grid, loosened grid, cell bound): {time.perf_counter() - t0:.3f} s, once per course")
+    for label, o in (("quick cached bound", PlanOptions(quick_bound=True)),
+                     (f"bound budget {args.replan_budget} s", PlanOptions(bound_budget_s=args.replan_budget))):
+        times, cert, worst = replan_times(planner, seed_plan, o)
         ms = np.array(times) * 1e3
         print(f"replan ({label}): n={ms.size} p50 {np.percentile(ms, 50):.1f} ms  p99 {np.percentile(ms, 99):.1f} ms"
-              f"  max {ms.max():.1f} ms  certified {cert}/{ms.size}")
+              f"  max {ms.max():.1f} ms  certified {cert}/{ms.size}  worst gap {worst:.2e}")
 
 
 if __name__ == "__main__":
