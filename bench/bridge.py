@@ -380,7 +380,8 @@ def lockstep_run(bench: Bench, robot_seconds: float) -> tuple[float, dict[str, f
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rates", type=float, nargs="+", default=[250, 500, 750, 1000, 1250, 1500, 2000])
+    p.add_argument("--rates", type=float, nargs="+", default=[130, 250, 500, 750, 1000],
+                   help="real-time control rates to try, Hz (default: the thesis rig's 130 Hz up to 1 kHz)")
     p.add_argument("--seconds", type=float, default=5.0, help="measurement window per rate (default 5)")
     p.add_argument("--robot-seconds", type=float, default=22.0, help="lockstep run length in sim time (default 22)")
     p.add_argument("--samples", type=int, default=2000, help="round trips per transport measurement (default 2000)")
