@@ -16,6 +16,7 @@ with its gap unless that bound certifies them).
 from __future__ import annotations
 
 import argparse
+import math
 import queue
 import sys
 import threading
@@ -35,6 +36,11 @@ from shared.runtime import Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
 
 
+def _wire(v: float) -> float:
+    """A total for the wire, which forbids inf/NaN: an infeasible report's (infinite) totals go out as 0."""
+    return v if math.isfinite(v) else 0.0
+
+
 def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int) -> m.Plan:
     """The core result as the bus message (``x/z_takeoff_m`` = the contact point each jump leaves from)."""
     jumps = tuple(m.PlanJump(t_s=j.t_s, v_mps=j.v_mps, theta_deg=j.theta_deg, x_takeoff_m=j.x_takeoff_m,
@@ -42,7 +48,8 @@ def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int) -> m.P
                              surface=j.surface, surface_height_m=j.surface_height_m,
                              staging_theta_deg=j.staging_theta_deg) for j in p.jumps)
     return m.Plan(stamp_ns=stamp_ns, seq=plan_id, plan_id=plan_id, course_name=p.course_name, status=p.status,
-                  objective_s=p.objective_s, bound_s=p.bound_s, gap=p.gap, solve_time_s=p.solve_time_s,
+                  objective_s=_wire(p.objective_s), bound_s=_wire(p.bound_s), gap=_wire(p.gap),
+                  solve_time_s=p.solve_time_s,
                   start_x_m=p.start_x_m, start_z_m=p.start_z_m, first_jump=first_jump, jumps=jumps,
                   message=p.message)
 
