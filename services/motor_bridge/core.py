@@ -241,7 +241,9 @@ class Counters:
     recoveries: int = 0
     faults: int = 0
     no_reply: int = 0
-    by_state: collections.Counter[str] = field(default_factory=collections.Counter)
+    # ticks per state; every key exists from the start, so the status thread never sees the dict grow
+    by_state: collections.Counter[str] = field(
+        default_factory=lambda: collections.Counter(dict.fromkeys((s.value for s in BridgeState), 0)))
 
 
 @dataclass(frozen=True)
