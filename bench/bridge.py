@@ -414,8 +414,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"4. lockstep: {args.robot_seconds:.0f} s of robot time at {robot.sim.rate_hz:.0f} Hz", flush=True)
         wall, st = lockstep_run(bench, args.robot_seconds)
         print(f"  wall time {wall:.1f} s ({args.robot_seconds / wall:.2f}x real time), "
-              f"cycle p50 {st.get('cycle_p50_us', math.nan):.0f} us p99 {st.get('cycle_p99_us', math.nan):.0f} us, "
+              f"{wall / args.robot_seconds * 1e6 / robot.sim.rate_hz:.0f} us per tick; "
               f"{st.get('command_wait_timeouts', math.nan):.0f} command wait timeouts")
+        for phase in ("cycle", "tick_wait", "command_wait"):
+            print(f"    {phase:13s} p50 {st.get(f'{phase}_p50_us', math.nan):6.0f} us  "
+                  f"p99 {st.get(f'{phase}_p99_us', math.nan):6.0f} us")
     finally:
         bench.close()
     return 0

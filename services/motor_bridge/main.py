@@ -60,7 +60,7 @@ SERVICE = "motor_bridge"
 TIME_MODES = ("lockstep", "realtime")
 STOP_ALL = dict.fromkeys(SERVO_NAMES, STOP)
 ALIVE_QUERY_TIMEOUT_S = 1.0  # bound of the start-up liveliness query (it returns as soon as the router answered)
-CYCLE_WINDOW = 4096  # cycle durations kept for the status percentiles
+TIMING_WINDOW = 4096  # durations kept per phase for the status percentiles
 FINE_SLEEP_NS = 1_500_000  # asyncio timers fire up to ~1 ms late; the last 1.5 ms of a wait is a blocking sleep
 log = logging.getLogger(f"hopper.{SERVICE}")
 
@@ -131,7 +131,9 @@ class BridgeService:
         self.command_wait_timeouts = 0
         self._alive: set[str] = set()
         self.cycles = 0
-        self._cycle_ns: collections.deque[int] = collections.deque(maxlen=CYCLE_WINDOW)
+        # wall time per phase of a tick: the CAN cycle, and in lockstep the waits for SIM_TICK and the command
+        self._timings: dict[str, collections.deque[int]] = {
+            name: collections.deque(maxlen=TIMING_WINDOW) for name in ("cycle", "tick_wait", "command_wait")}
         self._sim_tick = -1
         self._sim_time_ns = 0
         self._modes = dict.fromkeys(SERVO_NAMES, -1)
@@ -155,10 +157,10 @@ class BridgeService:
         out.update(missed_ticks=float(self.missed_ticks), tick_wait_timeouts=float(self.tick_wait_timeouts),
                    command_wait_timeouts=float(self.command_wait_timeouts),
                    cycles=float(self.cycles), lockstep=float(self.lockstep), rate_hz=1e9 / self.period_ns)
-        window = sorted(self._cycle_ns)
-        if window:
-            for name, q in (("p50", 0.5), ("p99", 0.99), ("max", 1.0)):
-                out[f"cycle_{name}_us"] = window[min(len(window) - 1, int(q * len(window)))] * 1e-3
+        for phase, samples in self._timings.items():
+            window = sorted(samples)
+            for name, q in (("p50", 0.5), ("p99", 0.99), ("max", 1.0)) if window else ():
+                out[f"{phase}_{name}_us"] = window[min(len(window) - 1, int(q * len(window)))] * 1e-3
         return out
 
     # ------------------------------------------------------------------------------ bus -> loop
@@ -226,7 +228,7 @@ class BridgeService:
             log.warning("CAN cycle failed: %s", exc)
             return None
         self.cycles += 1
-        self._cycle_ns.append(time.perf_counter_ns() - t0)
+        self._timings["cycle"].append(time.perf_counter_ns() - t0)
         by_id = {r.id: r.values for r in results}
         if any(self.ids[name] not in by_id for name in SERVO_NAMES):
             return None
@@ -244,10 +246,13 @@ class BridgeService:
 
     async def _await_sim(self, tick: int) -> bool:
         """Lockstep: wait for the sim to publish a tick after ``tick``; False (counted) on timeout."""
-        if not self.lockstep or await self._wait_for(lambda: self._sim_tick > tick, self.servos.lockstep_wait_s):
+        if not self.lockstep:
             return True
-        self.tick_wait_timeouts += 1
-        return False
+        t0 = time.perf_counter_ns()
+        ok = await self._wait_for(lambda: self._sim_tick > tick, self.servos.lockstep_wait_s)
+        self._timings["tick_wait"].append(time.perf_counter_ns() - t0)
+        self.tick_wait_timeouts += not ok
+        return ok
 
     async def _startup(self) -> bool:
         """Stop both servos until they report STOPPED without fault; False if asked to stop meanwhile.
@@ -293,9 +298,11 @@ class BridgeService:
             tick = self._sim_tick
             state = await self._tick(self._sim_time_ns)
             await self._await_sim(tick)
-            if (state is not None and self.core.controller_alive and self.core.state is not BridgeState.FAULTED
-                    and not await self._wait_for(self._answered(state.seq), self.servos.lockstep_wait_s)):
-                self.command_wait_timeouts += 1
+            if state is not None and self.core.controller_alive and self.core.state is not BridgeState.FAULTED:
+                t0 = time.perf_counter_ns()
+                ok = await self._wait_for(self._answered(state.seq), self.servos.lockstep_wait_s)
+                self._timings["command_wait"].append(time.perf_counter_ns() - t0)
+                self.command_wait_timeouts += not ok
 
     def _answered(self, seq: int) -> Callable[[], bool]:
         """Condition: the command in use answers joint state ``seq`` (or a later one), or the controller is gone."""
