@@ -26,11 +26,17 @@ _LOOPBACK_HOSTS = ("127.", "localhost", "[::1]")
 
 
 def _check_endpoint(ep: str, what: str) -> str:
+    if not (ep.isascii() and ep.isprintable()) or " " in ep:
+        raise ConfigError(what, "must be printable ASCII with no spaces", ep)
     proto, sep, addr = ep.partition("/")
     if not sep or proto not in ("tcp", "tls", "quic", "unixsock-stream", "ws") or not addr:
         raise ConfigError(what, "must look like tcp/127.0.0.1:7447", ep)
-    if proto != "unixsock-stream" and ":" not in addr:
-        raise ConfigError(what, "must include a port", ep)
+    if proto != "unixsock-stream":
+        host, colon, port = addr.rpartition(":")
+        if not colon or not host:
+            raise ConfigError(what, "must include a host and a port", ep)
+        if not (port.isascii() and port.isdigit() and 0 <= int(port) <= 65535):
+            raise ConfigError(what, "port must be a number from 0 to 65535", ep)
     return ep
 
 
