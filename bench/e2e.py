@@ -1,0 +1,121 @@
+"""End-to-end benchmark of ``hopper run`` (prints figures; not a test).  Run: ``.venv/bin/python bench/e2e.py``.
+
+1. **Lockstep wall time** of the seed course (every service in its own process, the sim in lockstep):
+   wall seconds of the whole ``hopper run`` (start-up, plan, run, shutdown) and the sim seconds it covered.
+   Target <= 30 s on the 2-core machine.
+2. **Real time** at 500 Hz and 1 kHz (``--realtime``; bridge at ``control.rate_hz``, sim at ``sim.rate_hz``):
+   the bridge's missed ticks, and the latency of each stage measured from the run's own log.  All processes
+   share CLOCK_MONOTONIC: a JointState's ``stamp_ns`` is the bridge's tick start, and the recorder stamps every
+   message with its monotonic receive time, so per state ``seq``:
+
+   - ``bridge``:   tick start -> joint state received (the CAN cycle to the sim over zenoh and back, publish);
+   - ``estimate``: joint state received -> foot state received (estimator hop);
+   - ``command``:  foot state received -> the command answering it received (controller hop);
+   - ``loop``:     tick start -> command received (the command reaches the bridge over the same router).
+
+   p50 and p99 in ms.  Targets: loop p50 <= 0.3 ms, p99 <= 1 ms.
+
+Every process stays on 127.0.0.1 (``hopper run`` picks a free port); each run is bounded by ``--timeout-s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from shared import messages as m
+from shared import topics as t
+from shared.mcap_io import read_log
+
+HOPPER = str(Path(sys.executable).parent / "hopper")
+
+
+def _hopper_run(out: Path, course: str, extra: list[str], timeout_s: float) -> tuple[int, float, str]:
+    """Run ``hopper run``; (exit code, wall s, last stderr line)."""
+    argv = [HOPPER, "run", "--course", course, "--out", str(out), "--no-plots", "--quiet", "--keep-going",
+            "--timeout-s", str(timeout_s), *extra]
+    t0 = time.monotonic()
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s + 120.0, check=False)
+    wall = time.monotonic() - t0
+    lines = proc.stderr.strip().splitlines()
+    return proc.returncode, wall, lines[-1] if lines else ""
+
+
+def _pct(values: list[float]) -> tuple[float, float]:
+    """(p50, p99) of ``values``."""
+    if len(values) < 2:
+        return float("nan"), float("nan")
+    q = statistics.quantiles(values, n=100, method="inclusive")
+    return statistics.median(values), q[98]
+
+
+def lockstep(course: str, timeout_s: float) -> None:
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d)
+        rc, wall, err = _hopper_run(out, course, [], timeout_s)
+        s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    jumps = s.get("jumps", [])
+    print(f"lockstep {course}: wall {wall:.1f} s (target <= 30 s) for {s.get('duration_s') or float('nan'):.1f} s "
+          f"of logged time; {len(jumps)} jumps, reached goal {s.get('reached_goal')}; exit {rc} {err}")
+
+
+def _latencies(log: Path) -> dict[str, list[float]]:
+    """Per-stage latencies (ms) from a real-time run's log (see the module docstring)."""
+    state: dict[int, tuple[int, int]] = {}  # seq -> (tick start, received)
+    foot: dict[int, int] = {}
+    out: dict[str, list[float]] = {"bridge": [], "estimate": [], "command": [], "loop": []}
+    keys = [t.JOINT_STATE.key(), t.FOOT_STATE.key(), t.JOINT_COMMAND.key()]
+    for rec in read_log(log, keys=keys):
+        msg = rec.msg
+        if isinstance(msg, m.JointState):
+            state[msg.seq] = (msg.stamp_ns, rec.log_time_ns)
+            out["bridge"].append((rec.log_time_ns - msg.stamp_ns) * 1e-6)
+        elif isinstance(msg, m.FootState) and msg.seq in state:
+            foot[msg.seq] = rec.log_time_ns
+            out["estimate"].append((rec.log_time_ns - state[msg.seq][1]) * 1e-6)
+        elif isinstance(msg, m.JointCommand) and msg.source_seq in foot:
+            out["command"].append((rec.log_time_ns - foot[msg.source_seq]) * 1e-6)
+            out["loop"].append((rec.log_time_ns - state[msg.source_seq][0]) * 1e-6)
+    return out
+
+
+def realtime(rate_hz: float, substeps: int, seconds: float) -> None:
+    extra = ["--realtime", "--set", f"control.rate_hz={rate_hz}", "--set", f"sim.rate_hz={rate_hz}",
+             "--set", f"sim.substeps={substeps}"]
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d)
+        rc, wall, err = _hopper_run(out, "course0", extra, seconds)
+        s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+        lat = _latencies(out / "run.mcap") if (out / "run.mcap").exists() else {}
+    bridge = s.get("services", {}).get("motor_bridge", {})
+    print(f"real time {rate_hz:.0f} Hz ({wall:.0f} s wall, exit {rc}): bridge cycles {bridge.get('cycles', 0):.0f}, "
+          f"missed ticks {bridge.get('missed_ticks', float('nan')):.0f}, {len(s.get('jumps', []))} jumps")
+    for stage, values in lat.items():
+        p50, p99 = _pct(values)
+        print(f"  {stage:9s} p50 {p50:6.3f} ms  p99 {p99:6.3f} ms  (n {len(values)})")
+    if rc not in (0, 1):
+        print(f"  hopper run: {err}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--course", default="seed_parkour", help="lockstep course (default %(default)s)")
+    p.add_argument("--lockstep-timeout-s", type=float, default=240.0)
+    p.add_argument("--realtime-s", type=float, default=20.0, help="wall length of each real-time run")
+    p.add_argument("--skip-lockstep", action="store_true")
+    args = p.parse_args(argv)
+    if not args.skip_lockstep:
+        lockstep(args.course, args.lockstep_timeout_s)
+    realtime(500.0, 4, args.realtime_s)
+    realtime(1000.0, 2, args.realtime_s)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
