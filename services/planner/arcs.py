@@ -68,7 +68,7 @@ def _isq(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
     return sq_lo, sq_hi
 
 
-def _possible(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...], th0: FloatArray,
+def possible(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...], th0: FloatArray,
               th1: FloatArray) -> np.ndarray:
     """Necessary condition for a feasible jump with θ in ``[th0, th1]`` (arrays broadcast against arcs)."""
     c = 2.0 / jm.g
@@ -134,12 +134,12 @@ def theta_lower_bound(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...]) -> 
     """
     grid = np.linspace(jm.th_min, jm.th_max, COARSE + 1)
     col = ArcBoxes(*(f[:, None] for f in (box.p0, box.p1, box.zp, box.x0, box.x1, box.z)), box.cross)
-    ok = _possible(jm, col, edges, grid[:-1][None, :], grid[1:][None, :])
+    ok = possible(jm, col, edges, grid[:-1][None, :], grid[1:][None, :])
     feasible = ok.any(axis=1)
     a_hi = np.where(ok, _vmax_reach(jm, col, grid[:-1][None, :], grid[1:][None, :]), -np.inf).max(axis=1)
     lo = grid[np.argmax(ok, axis=1)]
     w = np.full(lo.shape, grid[1] - grid[0])
-    at_min = _possible(jm, box, edges, np.full(lo.shape, jm.th_min), np.full(lo.shape, jm.th_min))
+    at_min = possible(jm, box, edges, np.full(lo.shape, jm.th_min), np.full(lo.shape, jm.th_min))
     active = feasible & ~(at_min & (lo == jm.th_min))
     for _ in range(MAX_SCAN):
         if not active.any():
@@ -147,7 +147,7 @@ def theta_lower_bound(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...]) -> 
         idx = np.flatnonzero(active)
         sub = ArcBoxes(*(f[idx] for f in (box.p0, box.p1, box.zp, box.x0, box.x1, box.z)), box.cross[idx])
         hi = np.minimum(lo[idx] + w[idx], jm.th_max)
-        passed = _possible(jm, sub, edges, lo[idx], hi)
+        passed = possible(jm, sub, edges, lo[idx], hi)
         lo[idx] = np.where(passed, lo[idx], hi)
         w[idx] = np.where(passed, 0.5 * w[idx], w[idx])
         active[idx] = (w[idx] > THETA_TOL) & (lo[idx] < jm.th_max)
@@ -162,7 +162,7 @@ def _reach_above(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...], th_lb: F
     for s0, s1 in itertools.pairwise(steps):
         lo = np.minimum(th_lb + s0, jm.th_max)
         hi = np.minimum(th_lb + s1, jm.th_max) if s1 < jm.th_max else np.full(th_lb.shape, jm.th_max)
-        live = _possible(jm, box, edges, lo, hi) & (hi >= lo)
+        live = possible(jm, box, edges, lo, hi) & (hi >= lo)
         reach = np.where(live, np.maximum(reach, _vmax_reach(jm, box, lo, hi)), reach)
     return reach
 

@@ -1,15 +1,16 @@
 """Rigorous lower bound: branch-and-bound over landing cells with a Lagrangian-shifted min-plus DP.
 
 Each round bounds every arc (cell pair) rigorously, runs the DP, prunes arcs that cannot beat the incumbent and
-halves the cells whose best chain is still below the target ``ub·(1 - tol)``. The shift ``mu`` (the incumbent's
-marginal cost of each landing) telescopes out of the chain sum, so it changes no value, only how tight the
-per-arc bounds are near the incumbent.
+halves the cells whose best chain is still below the target ``ub·(1 - tol)`` and that touch an arc whose bound
+may still be loose. The shift ``mu`` (the incumbent's KKT multiplier of each landing) telescopes out of the
+chain sum, so it changes no value, only how tight the per-arc bounds are near the incumbent. Arcs on chains below
+the target also get the second-order Lagrangian bound of :mod:`services.planner.lagrange` (the better of the
+two is used; both are valid).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,9 +18,9 @@ import numpy as np
 from services.planner import cells
 from services.planner.course_model import CourseModel
 from services.planner.jump import FloatArray, JumpModel, flight
+from services.planner.lagrange import LagrangeCosts
 from services.planner.primal import Candidate, max_reach, min_angle
 
-FD_STEP_M = 1e-6
 MIN_CELL_M = 1e-7
 ROUND_GROWTH = 4.0
 
@@ -34,47 +35,14 @@ class BoundResult:
     rounds: int
 
 
-def _jump_time(cm: CourseModel, jm: JumpModel, start: tuple[float, float], end: tuple[float, float]) -> float:
-    """Cheapest flight time (s) from landing ``start`` to ``end`` (m), NaN if none is found."""
-    (xp, zp), (x, z) = start, end
-    th = min_angle(jm, np.array([xp]), np.array([zp]), np.array([x]), np.array([z]), edges=cm.crossed(xp, x))
-    if np.isnan(th[0]):
-        return np.nan
-    return float(flight(jm, xp, zp, x, z, theta=th)[0][0])
-
-
-def _derivative(f: Callable[[float], float], x: float) -> float:
-    """Central (else one-sided) finite difference of ``f`` at ``x``; NaN if undefined on both sides.
-
-    The jump time is a smooth function of the landing beyond the segment too, so no clipping is needed.
-    """
-    a, b = x - FD_STEP_M, x + FD_STEP_M
-    fa, fx, fb = f(a), f(x), f(b)
-    for (p, fp), (q, fq) in (((a, fa), (b, fb)), ((x, fx), (b, fb)), ((a, fa), (x, fx))):
-        if q > p and np.isfinite(fp) and np.isfinite(fq):
-            return (fq - fp) / (q - p)
-    return np.nan
-
-
-def marginal_costs(cm: CourseModel, jm: JumpModel, cand: Candidate) -> FloatArray:
-    """``mu[n] = -d t_n / d x_n`` (s/m) at the incumbent (else ``d t_{n+1} / d x_n``), 0 at start and goal."""
-    n = len(cand.segs)
-    mu = np.zeros(n + 1)
-    x, z = cand.x, cand.z
-    for k in range(1, n):
-        d_in = _derivative(lambda v, k=k: _jump_time(cm, jm, (x[k - 1], z[k - 1]), (v, z[k])), x[k])
-        d_out = _derivative(lambda v, k=k: _jump_time(cm, jm, (v, z[k]), (x[k + 1], z[k + 1])), x[k])
-        mu[k] = -d_in if np.isfinite(d_in) else (d_out if np.isfinite(d_out) else 0.0)
-    return mu
-
-
 def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, tol: float, cell_m: float,
                 budget_s: float, max_rounds: int | None = None) -> BoundResult:
     """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub``, the time budget
     (s) would be overrun by the next round, or ``max_rounds`` rounds ran."""
     t_end = time.perf_counter() + budget_s
     n = len(cand.segs)
-    mu = marginal_costs(cm, jm, cand)
+    lag = LagrangeCosts(cm, jm, cand)
+    mu = lag.mu
     reach = max_reach(jm, cm)
     cache = cells.BoundCache()
     layers = cells.initial_layers(cm, n, cell_m)
@@ -85,7 +53,7 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
         rounds += 1
         t_round = time.perf_counter()
         arcs = cells.build_arcs(cm, jm, layers, reach, cache)
-        costs = cells.shifted_costs(jm, layers, arcs, mu)
+        costs = _costs(cm, jm, layers, arcs, lag=lag, target=target)
         lb, through, _ = cells.dp_bound(layers, arcs, costs)
         best = max(best, lb)
         now = time.perf_counter()
@@ -94,12 +62,66 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
         if best >= target or out_of_rounds or now + ROUND_GROWTH * last > t_end:
             return BoundResult(best, layers, arcs, rounds)
         layers, arcs = cells.prune(layers, arcs, through, ub + 1e-9)
-        costs = cells.shifted_costs(jm, layers, arcs, mu)
-        _, _, cell_value = cells.dp_bound(layers, arcs, costs)
-        grown = [layers[0]]
-        for layer, value in zip(layers[1:-1], cell_value[1:-1]):
-            grown.append(cells.split(layer, (value < target) & (layer.hi - layer.lo > MIN_CELL_M)))
-        layers = [*grown, layers[-1]]
+        costs = _costs(cm, jm, layers, arcs, lag=lag, target=target)
+        _, through, cell_value = cells.dp_bound(layers, arcs, costs)
+        loose = _loose_cells(cm, jm, layers, arcs, costs=costs, through=through, mu=mu,
+                             limits=(target, tol * ub / (4 * n)))
+        want = [(v < target) & (layer.hi - layer.lo > MIN_CELL_M) for layer, v in zip(layers, cell_value)]
+        if any((w & lax).any() for w, lax in zip(want[1:-1], loose[1:-1])):
+            want = [w & lax for w, lax in zip(want, loose)]
+        layers = [layers[0], *(cells.split(la, w) for la, w in zip(layers[1:-1], want[1:-1])), layers[-1]]
+
+
+def _loose_cells(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,
+                 costs: list[FloatArray], through: list[FloatArray], mu: FloatArray,
+                 limits: tuple[float, float]) -> list[np.ndarray]:
+    """Per layer, the cells touching an arc whose chain is below ``target`` and whose bound may be more than
+    ``slack`` (s) below its true minimum: only these are worth splitting (an arc whose bound is nearly exact
+    cannot be tightened, wherever it lies in a flat valley of near-optimal chains). The true minimum is
+    estimated from above by the best feasible shifted time at the box centre and corners; refinement
+    choices only, so no validity rests on it."""
+    target, slack = limits
+    loose = [np.zeros(layer.size, dtype=bool) for layer in layers]
+    ex = np.array([e.x_m for e in cm.edges])
+    for k, (arc, cost, thr) in enumerate(zip(arcs, costs, through)):
+        sel = np.flatnonzero(thr < target)
+        if sel.size == 0:
+            continue
+        a, b = layers[k], layers[k + 1]
+        src, dst = arc.src[sel], arc.dst[sel]
+        p0, p1, x0, x1 = a.lo[src], a.hi[src], b.lo[dst], b.hi[dst]
+        cross = (p1[:, None] < ex[None, :]) & (ex[None, :] < x0[:, None])
+        best = np.full(sel.size, np.inf)
+        for fp, fx in ((0.5, 0.5), (0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)):
+            xp, x = p0 + fp * (p1 - p0), x0 + fx * (x1 - x0)
+            th = min_angle(jm, xp, a.z[src], x, b.z[dst], edges=cm.edges, cross=cross)
+            t, _ = flight(jm, xp, a.z[src], x, b.z[dst], theta=th)
+            best = np.fmin(best, t + mu[k + 1] * x - mu[k] * xp)
+        bad = sel[~(best - cost[sel] <= slack)]
+        loose[k][arc.src[bad]] = True
+        loose[k + 1][arc.dst[bad]] = True
+    return loose
+
+
+def _costs(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,
+           lag: LagrangeCosts, target: float) -> list[FloatArray]:
+    """Per arc the better of two valid bounds (s) on its shifted time: the cell bound and the Lagrangian's.
+
+    The Lagrangian's is computed only for arcs whose best chain under the cell bound is below ``target``: a
+    chain through any other arc already reaches ``target``, whichever valid costs the rest get.
+    """
+    shifted = cells.shifted_costs(jm, layers, arcs, lag.mu)
+    _, through, _ = cells.dp_bound(layers, arcs, shifted)
+    out = []
+    for k, (cost, arc, thr) in enumerate(zip(shifted, arcs, through)):
+        sel = np.flatnonzero(thr < target)
+        if sel.size:
+            box = cells.arc_boxes(cm, layers[k], layers[k + 1], arc)
+            sub = cells.ArcBoxes(*(getattr(box, f)[sel] for f in ("p0", "p1", "zp", "x0", "x1", "z", "cross")))
+            cost = cost.copy()
+            cost[sel] = np.maximum(cost[sel], lag.costs(k, sub, arc.bounds.theta_lb[sel]))
+        out.append(cost)
+    return out
 
 
 def proves_infeasible(cm: CourseModel, jm: JumpModel, n_jumps: int, *, cell_m: float) -> bool:

@@ -121,6 +121,14 @@ def build_arcs(cm: CourseModel, jm: JumpModel, layers: list[Layer], reach: float
     return out
 
 
+def arc_boxes(cm: CourseModel, a: Layer, b: Layer, arc: Arcs) -> ArcBoxes:
+    """The boxes of ``arc`` (cells of layers ``a`` → ``b``) with the edges each crosses."""
+    p0, p1, x0, x1 = a.lo[arc.src], a.hi[arc.src], b.lo[arc.dst], b.hi[arc.dst]
+    ex = np.array([e.x_m for e in cm.edges])
+    cross = (p1[:, None] < ex[None, :]) & (ex[None, :] < x0[:, None])
+    return ArcBoxes(p0, p1, a.z[arc.src], x0, x1, b.z[arc.dst], cross)
+
+
 def shifted_costs(jm: JumpModel, layers: list[Layer], arcs: list[Arcs], mu: FloatArray) -> list[FloatArray]:
     """Per arc, a lower bound (s) on ``t + mu[n]·x - mu[n-1]·xp`` over the arc's box.
 
