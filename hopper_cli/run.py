@@ -65,7 +65,6 @@ class Monitor:
     lines: list[str] = field(default_factory=list)
     _planned: dict[int, tuple[float, float]] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
-    backflip: bool = False
     surface_tol_m: float = SURFACE_TOL_M
 
     def on_plan(self, plan: m.Plan) -> None:
@@ -89,8 +88,9 @@ class Monitor:
                 self._planned[ev.jump] = (pj.x_land_m, pj.z_land_m)
             if ev.to_state == "TOUCHDOWN":
                 self._touchdown(ev.jump)
-            done_state = "REPOSITION" if self.backflip else "STAGING"
-            if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state == done_state:
+            # done once the last landing has settled (REPOSITION); the final alignment to the last staging
+            # angle moves no further along the course (and never ends after a backflip)
+            if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state in ("REPOSITION", "STAGING"):
                 self.finished.set()
 
     def _touchdown(self, jump: int) -> None:
@@ -163,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     say(f"hopper run: course {course.name} ({course_path}), robot {robot.name}, "
         f"{'real-time' if args.realtime else 'lockstep'}{', hardware' if args.hardware else ''}; output {out}/")
-    mon = Monitor(n_jumps=course.n_jumps or 0, backflip=robot.control.backflip,
+    mon = Monitor(n_jumps=course.n_jumps or 0,
                   surface_tol_m=0.0 if args.keep_going else SURFACE_TOL_M)
     services = ("planner", "estimator", "controller") if args.hardware else SERVICES_SIM
     t0 = time.monotonic()

@@ -138,7 +138,7 @@ def test_run_log_is_complete_and_gapless_when_it_fails(tmp_path: Path) -> None:
     assert not [tp.name for tp in PUBLISHED if tp.key() not in keys], sorted(keys)
     first = next(r.msg for r in read_log(tmp_path / "run.mcap", keys=[t.PLAN.key()]))
     assert isinstance(first, m.Plan) and first.status in ("optimal", "feasible")
-    assert rc == (0 if summary["reached_goal"] else 1)
+    assert rc == (1 if summary["failure"] else 0)
 
 
 # ---------------------------------------------------------------------------------------- the launch model
