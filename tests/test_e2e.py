@@ -30,7 +30,7 @@ from shared.mcap_io import read_log
 HOPPER = str(Path(sys.executable).parent / "hopper")
 RMS_MAX_M = 0.02
 ERROR_MAX_M = 0.04
-RUN_TIMEOUT_S = 150.0  # hopper run's own wall-clock limit; the test waits a little longer for its exit
+RUN_TIMEOUT_S = 90.0  # hopper run's own wall-clock limit (a course run takes ~30 s); the test waits a little longer
 # what every lockstep sim run publishes (replan requests only with control.feedback = "replan")
 PUBLISHED = (t.JOINT_STATE, t.JOINT_COMMAND, t.FOOT_STATE, t.SIM_TICK, t.SIM_TRUTH, t.BRIDGE_EVENTS,
              t.CONTROLLER_EVENTS, t.PLAN)
