@@ -141,10 +141,12 @@ class PlannerShell:
     def _solve(self, job: _Job) -> None:
         try:
             planner = self._planner_for(job.course)
-            if job.replan and job.course.n_jumps is not None:
+            if job.replan and job.course.n_jumps is not None and job.first_jump < job.course.n_jumps:
                 result = planner.replan(job.start or (0.0, 0.0), job.first_jump, PlanOptions(quick_bound=True))
             else:
-                opts = PlanOptions(n_jumps=job.n_jumps, quick_bound=job.replan)
+                # a replan past the course's jump count (an earlier replan added jumps): fewest jumps to the goal
+                n = None if job.replan and job.course.n_jumps is not None else job.n_jumps
+                opts = PlanOptions(n_jumps=n, quick_bound=job.replan)
                 result = planner.plan(job.start, opts)
         except HopperError as exc:
             self.svc.log.error("planning failed: %s", exc)
