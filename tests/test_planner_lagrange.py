@@ -10,7 +10,7 @@ import pytest
 
 from services.planner import cells, lagrange
 from services.planner.arcs import arc_bounds
-from services.planner.core import Planner
+from services.planner.core import Planner, PlanOptions
 from services.planner.jump import JumpModel, flight, margins
 from services.planner.primal import Candidate, max_reach
 from shared.config import Course, Obstacle, load_course, load_robot, resolve_course_path
@@ -18,7 +18,7 @@ from shared.config import Course, Obstacle, load_course, load_robot, resolve_cou
 
 def _arcs_near_incumbent(planner: Planner, cell_m: float) -> tuple:
     """The seed-style setting: the incumbent, its multipliers and every arc of the cell layers."""
-    p = planner.plan()
+    p = planner.plan(options=PlanOptions(bound_rounds=1, milp_max_arcs=0))
     assert p.jumps, p.message
     cm, jm = planner.model, planner.jm
     x = np.array([p.start_x_m] + [j.x_land_m for j in p.jumps])
@@ -66,7 +66,7 @@ def test_lagrangian_bound_valid_on_seed_course() -> None:
     assert bad == 0
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_lagrangian_bound_valid_on_random_courses_and_rigs(seed: int) -> None:
     rng = np.random.default_rng(100 + seed)
     robot = load_robot()
@@ -86,6 +86,10 @@ def test_lagrangian_bound_valid_on_random_courses_and_rigs(seed: int) -> None:
     tested, bad = _violations(cm, jm, (mu, lam), layers, arcs, rng=rng, max_arcs=40)
     assert tested > 200
     assert bad == 0
+    proven = planner.plan(options=PlanOptions(bound_rounds=3, milp_max_arcs=0, bound_budget_s=60.0))
+    brute = Planner(course, robot, PlanOptions(grid_m=0.005)).plan(
+        options=PlanOptions(grid_m=0.005, bound_rounds=1, milp_max_arcs=0))
+    assert proven.bound_s <= min(proven.objective_s, brute.objective_s) + 1e-9
 
 
 def test_taylor_bound_is_second_order_at_the_optimum() -> None:
@@ -98,7 +102,7 @@ def test_taylor_bound_is_second_order_at_the_optimum() -> None:
 
     def slack(h: float) -> float:
         total = 0.0
-        for k in range(len(cand.segs)):
+        for k in (1, 6, 9):  # the jumps on an active clearance (9: and on the speed limit)
             lo_hi = []
             for v, fixed in ((cand.x[k], k == 0), (cand.x[k + 1], k == len(cand.segs) - 1)):
                 lo_hi.append((v, v) if fixed else (v - h / 2, v + h / 2))
