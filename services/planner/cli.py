@@ -26,14 +26,19 @@ class _Parser(argparse.ArgumentParser):
         raise _ArgError(message)
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="hopper plan", description="Plan a course: certified minimum-time jumps.")
+def build_parser(p: argparse.ArgumentParser) -> None:
+    """The ``hopper plan`` arguments (used by the ``hopper`` dispatcher and :func:`run_cli`)."""
     p.add_argument("course", help="course TOML file or name under config/courses")
     p.add_argument("--robot", default=None, help="robot TOML file or name under config/robots")
     p.add_argument("--jumps", type=int, default=None, help="plan exactly N jumps (default: the course's)")
     p.add_argument("--plot", default=None, help="write a PNG of the course and the foot and knee arcs")
     p.add_argument("--json", action="store_true", help="print the plan as one JSON object")
     p.add_argument("--budget", type=float, default=10.0, help="wall-clock budget of the bound (s)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="hopper plan", description="Plan a course: certified minimum-time jumps.")
+    build_parser(p)
     return p
 
 
@@ -73,23 +78,21 @@ def _load(args: argparse.Namespace) -> tuple[Course, RobotConfig]:
     return course, robot
 
 
+def run(args: argparse.Namespace) -> int:
+    """Plan and print; 0 ok, 1 infeasible (config errors raise ConfigError: the dispatcher exits 2)."""
+    course, robot = _load(args)
+    result = plan(course, robot, options=PlanOptions(n_jumps=args.jumps, bound_budget_s=args.budget))
+    if args.plot and result.jumps:
+        from services.planner.plot import plot_plan
+        plot_plan(course, robot, result, args.plot)
+    print(as_json(result) if args.json else table(result))
+    return 1 if result.status == "infeasible" else 0
+
+
 def run_cli(argv: Sequence[str]) -> int:
     """Entry point of ``hopper plan``; returns the process exit code (0 ok, 1 infeasible, 2 usage/config)."""
     try:
-        args = _parser().parse_args(list(argv))
-        course, robot = _load(args)
-        result = plan(course, robot, options=PlanOptions(n_jumps=args.jumps, bound_budget_s=args.budget))
-        if args.plot and result.jumps:
-            from services.planner.plot import plot_plan
-            plot_plan(course, robot, result, args.plot)
-    except _ArgError as e:
+        return run(_parser().parse_args(list(argv)))
+    except (_ArgError, ConfigError, OSError, HopperError) as e:
         print(f"hopper plan: {e}", file=sys.stderr)
         return 2
-    except (ConfigError, OSError) as e:
-        print(f"hopper plan: {e}", file=sys.stderr)
-        return 2
-    except HopperError as e:
-        print(f"hopper plan: {e}", file=sys.stderr)
-        return 2
-    print(as_json(result) if args.json else table(result))
-    return 1 if result.status == "infeasible" else 0
