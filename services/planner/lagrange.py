@@ -269,6 +269,8 @@ def multipliers(cm: CourseModel, jm: JumpModel, cand: Candidate) -> tuple[FloatA
     lo = np.concatenate((np.zeros(len(cols)), lo))
     hi = np.concatenate((np.full(len(cols), np.inf), hi))
     lam = np.zeros((n, 4 + len(cm.edges)))
+    if not (np.all(np.isfinite(amat)) and np.all(np.isfinite(rhs))):
+        return np.zeros(n + 1), lam  # a degenerate incumbent: no shift is still a valid bound
     if amat.shape[1]:
         sol = lsq_linear(amat, rhs, bounds=(lo, hi)).x
         for c, (k, j) in enumerate(cols):
