@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import subprocess
 import sys
 import threading
 import time
@@ -199,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
                 elif time.monotonic() - t0 > args.timeout_s:
                     mon.fail(f"timed out after {args.timeout_s:.0f} s in state {mon.state}, "
                              f"jump {mon.jump}/{mon.n_jumps}")
+            _explain_death(mon, pg, out)
             _flush_lines(mon, printed, say)
             mon.finished.set()
             statuses = {st.service: st.info for st in query_status(svc.session, svc.ns)}
@@ -216,6 +218,21 @@ def run(args: argparse.Namespace) -> int:
     say(f"reached goal: {summary.reached_goal}; landing error RMS {100 * summary.rms_error_m:.1f} cm, "
         f"max {100 * summary.max_error_m:.1f} cm; wall {wall:.1f} s; summary {out / 'summary.json'}")
     return 0 if summary.reached_goal else 1
+
+
+def _explain_death(mon: Monitor, pg: ProcessGroup, out: Path, wait_s: float = 3.0) -> None:
+    """A liveliness token vanished: if that process has exited, say so with its exit code (the clearer message)."""
+    if "liveliness token is gone" not in mon.failure:
+        return
+    name = mon.failure.split()[1]
+    procs = [p for p in pg.procs if p.name == name]
+    if not procs:
+        return
+    try:
+        code = procs[0].popen.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        return  # still running: it hung or lost its session; the liveliness message stands
+    mon.failure = f"service {name} exited with code {code} (see {out / 'logs' / (name + '.log')})"
 
 
 def _flush_lines(mon: Monitor, printed: int, say: object) -> int:
