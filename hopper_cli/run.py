@@ -157,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
     course = load_course(course_path)
     if args.timeout_s <= 0:
         raise ConfigError("--timeout-s", "must be > 0", args.timeout_s, source="cli")
+    if args.hardware:
+        args.realtime = True  # real servos run on the wall clock; lockstep needs the sim's ticks
     out: Path = args.out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     port = args.port or _free_port()
