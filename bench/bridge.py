@@ -21,7 +21,6 @@ import argparse
 import asyncio
 import math
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -43,16 +42,12 @@ from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig, load_robot
 from shared.runtime import Service, query_status
-from shared.zenoh_config import ZenohSettings
+from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 BIN = Path(sys.executable).parent
 START_TIMEOUT_S = 60.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def percentiles_us(samples_ns: list[int]) -> tuple[float, float]:
@@ -253,7 +248,7 @@ class Bench:
 
     def __init__(self, robot: RobotConfig) -> None:
         self.robot = robot
-        self.port = free_port()
+        self.port = free_loopback_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.start("router", [str(BIN / "hopper-router"), "--listen", self.endpoint])

@@ -19,7 +19,6 @@ import dataclasses
 import math
 import queue
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -34,15 +33,11 @@ from shared.config import RobotConfig, load_robot
 from shared.kinematics import LegGeometry, leg_ik
 from shared.runtime import Service, wait_alive
 from shared.thesis_runs import course_for_run, load_plans, load_run, thesis_runs_dir
-from shared.zenoh_config import ZenohSettings
+from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 BIN = Path(sys.executable).parent
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def percentiles(samples: list[float]) -> tuple[float, float]:
@@ -129,7 +124,7 @@ def _foot(seq: int, q1: float, q2: float) -> m.FootState:
 
 
 def bench_latency(count: int, rate_hz: float) -> None:
-    port = free_port()
+    port = free_loopback_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     procs = [_spawn(str(BIN / "hopper-router"), "--listen", endpoint)]
     try:

@@ -17,7 +17,6 @@ import argparse
 import math
 import queue
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,16 +29,12 @@ from shared import topics
 from shared.config import load_robot
 from shared.runtime import Service, wait_alive
 from shared.thesis_runs import load_run, thesis_runs_dir
-from shared.zenoh_config import ZenohSettings
+from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 BIN = Path(sys.executable).parent
 DT_NS = 7_692_308
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def percentiles(samples: list[float]) -> tuple[float, float]:
@@ -90,7 +85,7 @@ def _spawn(*argv: str) -> subprocess.Popen[bytes]:
 
 
 def bench_latency(count: int, rate_hz: float) -> None:
-    port = free_port()
+    port = free_loopback_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     procs = [_spawn(str(BIN / "hopper-router"), "--listen", endpoint)]
     try:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import socket
 import subprocess
 import sys
 import time
@@ -24,6 +23,7 @@ import mujoco
 
 from services.sim.core import SimCore
 from shared.config import RobotConfig, load_course, load_robot
+from shared.zenoh_config import free_loopback_port
 
 ROBOT_TIME_S = 22.0
 BIN = Path(sys.executable).parent
@@ -74,15 +74,11 @@ def in_process() -> None:
     print(f"{ROBOT_TIME_S:.0f} s of robot time in-process ({ticks} ticks, 2 frames each): {wall:.2f} s wall")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def over_bus() -> None:
     robot = load_robot()
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     quiet = ["--log-level", "WARNING"]
     router = subprocess.Popen([str(BIN / "hopper-router"), "--listen", endpoint, *quiet])
     sim = subprocess.Popen([str(BIN / "hopper-sim"), "--connect", endpoint, *quiet])

@@ -31,17 +31,13 @@ from shared import topics as t
 from shared.errors import HopperError
 from shared.mcap_io import read_log
 from shared.runtime import Service, alive_services, query_status
-from shared.zenoh_config import ZenohSettings, open_session
+from shared.zenoh_config import ZenohSettings, free_loopback_port, open_session
 
 BIN = Path(sys.executable).parent
 UDP_SIZE = 64
 RAW_PING_KEY, RAW_PONG_KEY = "bench/raw/ping", "bench/raw/pong"  # outside hopper/**: not recorded
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def percentiles(samples_ns: list[int]) -> tuple[float, float]:
@@ -91,7 +87,7 @@ def _child(*args: str) -> subprocess.Popen[bytes]:
 
 
 def bench_udp(count: int, warmup: int) -> list[int]:
-    port = free_port()
+    port = free_loopback_port()
     child = _child("--role", "udp-echo", "--port", str(port), "--count", str(count + warmup))
     rtts = []
     try:
@@ -276,7 +272,7 @@ def main() -> int:
 
     print(f"bench/transport.py: {args.count} round trips after {args.warmup} warm-up; 127.0.0.1 only")
     udp = bench_udp(args.count, args.warmup)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     router = _start_router(endpoint)
     try:
         bus, size = bench_bus_rtt(endpoint, args.count, args.warmup)

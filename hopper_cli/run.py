@@ -28,7 +28,7 @@ from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log, repair
 from shared.runtime import Service, query_status, setup_logging, wait_alive
 from shared.service_cli import apply_overrides
-from shared.zenoh_config import ZenohSettings
+from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 SERVICES_SIM = ("sim", "planner", "estimator", "controller")
 SURFACE_TOL_M = 0.03  # a touchdown further than this from the planned surface height is a missed landing (m)
@@ -141,12 +141,6 @@ def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, ov
     return args
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -161,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         args.realtime = True  # real servos run on the wall clock; lockstep needs the sim's ticks
     out: Path = args.out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
-    port = args.port or _free_port()
+    port = args.port or free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     say(f"hopper run: course {course.name} ({course_path}), robot {robot.name}, "

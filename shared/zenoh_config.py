@@ -148,3 +148,12 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
         connect = [e for e in env.split(",") if e] if env else ([DEFAULT_ENDPOINT] if args.mode != "router" else [])
     listen = args.listen or ([DEFAULT_ENDPOINT] if args.mode == "router" else [])
     return ZenohSettings(mode=args.mode, connect=tuple(connect), listen=tuple(listen), namespace=args.namespace)
+
+
+def free_loopback_port() -> int:
+    """A TCP port that was free on 127.0.0.1 a moment ago (for tests, benchmarks and ``hopper run``)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

@@ -17,7 +17,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,18 +28,13 @@ import pytest
 
 from shared.errors import HopperError
 from shared.runtime import Service, alive_services
-from shared.zenoh_config import ZenohSettings, open_session
+from shared.zenoh_config import ZenohSettings, free_loopback_port, open_session
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = REPO_ROOT.parent / "shared"
 BIN_DIR = Path(sys.executable).parent
 
 
-def find_free_port() -> int:
-    """A TCP port that was free on 127.0.0.1 a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def poll_until(cond: Callable[[], Any], timeout: float = 10.0, interval: float = 0.01, what: str = "condition") -> Any:
@@ -60,13 +54,13 @@ def poll_until(cond: Callable[[], Any], timeout: float = 10.0, interval: float =
 
 @pytest.fixture
 def free_port() -> int:
-    return find_free_port()
+    return free_loopback_port()
 
 
 @pytest.fixture
 def router() -> Iterator[ZenohSettings]:
     """An in-process router on a free loopback port; yields client settings that reach it."""
-    port = find_free_port()
+    port = free_loopback_port()
     with Service("router", ZenohSettings.router(port)):
         yield ZenohSettings.client(port)
 
@@ -192,7 +186,7 @@ def _router_reachable(endpoint: str, proc: Proc) -> bool:
 @pytest.fixture
 def router_process(spawn: Spawner) -> str:
     """A ``hopper-router`` subprocess on a free loopback port, already accepting clients; yields its endpoint."""
-    endpoint = f"tcp/127.0.0.1:{find_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     proc = spawn("hopper-router", "--listen", endpoint, "--log-level", "WARNING")
     poll_until(lambda: _router_reachable(endpoint, proc), timeout=30.0, interval=0.05, what="hopper-router")
     return endpoint
