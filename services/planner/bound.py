@@ -1,11 +1,10 @@
 """Rigorous lower bound: branch-and-bound over landing cells with a Lagrangian-shifted min-plus DP.
 
 Each round bounds every arc (cell pair) rigorously, runs the DP, prunes arcs that cannot beat the incumbent and
-halves the cells whose best chain is still below the target ``ub·(1 - tol)`` and that touch an arc whose bound
-may still be loose. The shift ``mu`` (the incumbent's KKT multiplier of each landing) telescopes out of the
-chain sum, so it changes no value, only how tight the per-arc bounds are near the incumbent. Arcs on chains below
-the target also get the second-order Lagrangian bound of :mod:`services.planner.lagrange` (the better of the
-two is used; both are valid).
+halves the cells whose best chain is still below the target ``ub·(1 - tol)``. The shift ``mu`` (the incumbent's
+KKT multiplier of each landing) telescopes out of the chain sum, so it changes no value, only how tight the per-arc
+bounds are near the incumbent. Arcs on chains below the target also get the second-order Lagrangian bound of
+:mod:`services.planner.lagrange` (the better of the two is used; both are valid).
 """
 
 from __future__ import annotations
@@ -17,9 +16,9 @@ import numpy as np
 
 from services.planner import cells
 from services.planner.course_model import CourseModel
-from services.planner.jump import FloatArray, JumpModel, flight
+from services.planner.jump import FloatArray, JumpModel
 from services.planner.lagrange import LagrangeCosts
-from services.planner.primal import Candidate, max_reach, min_angle
+from services.planner.primal import Candidate, max_reach
 
 MIN_CELL_M = 1e-7
 ROUND_GROWTH = 4.0
@@ -42,7 +41,6 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
     t_end = time.perf_counter() + budget_s
     n = len(cand.segs)
     lag = LagrangeCosts(cm, jm, cand)
-    mu = lag.mu
     reach = max_reach(jm, cm)
     cache = cells.BoundCache()
     layers = cells.initial_layers(cm, n, cell_m)
@@ -63,44 +61,9 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
             return BoundResult(best, layers, arcs, rounds)
         layers, arcs = cells.prune(layers, arcs, through, ub + 1e-9)
         costs = _costs(cm, jm, layers, arcs, lag=lag, target=target)
-        _, through, cell_value = cells.dp_bound(layers, arcs, costs)
-        loose = _loose_cells(cm, jm, layers, arcs, costs=costs, through=through, mu=mu,
-                             limits=(target, tol * ub / (4 * n)))
+        _, _, cell_value = cells.dp_bound(layers, arcs, costs)
         want = [(v < target) & (layer.hi - layer.lo > MIN_CELL_M) for layer, v in zip(layers, cell_value)]
-        if any((w & lax).any() for w, lax in zip(want[1:-1], loose[1:-1])):
-            want = [w & lax for w, lax in zip(want, loose)]
         layers = [layers[0], *(cells.split(la, w) for la, w in zip(layers[1:-1], want[1:-1])), layers[-1]]
-
-
-def _loose_cells(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,
-                 costs: list[FloatArray], through: list[FloatArray], mu: FloatArray,
-                 limits: tuple[float, float]) -> list[np.ndarray]:
-    """Per layer, the cells touching an arc whose chain is below ``target`` and whose bound may be more than
-    ``slack`` (s) below its true minimum: only these are worth splitting (an arc whose bound is nearly exact
-    cannot be tightened, wherever it lies in a flat valley of near-optimal chains). The true minimum is
-    estimated from above by the best feasible shifted time at the box centre and corners; refinement
-    choices only, so no validity rests on it."""
-    target, slack = limits
-    loose = [np.zeros(layer.size, dtype=bool) for layer in layers]
-    ex = np.array([e.x_m for e in cm.edges])
-    for k, (arc, cost, thr) in enumerate(zip(arcs, costs, through)):
-        sel = np.flatnonzero(thr < target)
-        if sel.size == 0:
-            continue
-        a, b = layers[k], layers[k + 1]
-        src, dst = arc.src[sel], arc.dst[sel]
-        p0, p1, x0, x1 = a.lo[src], a.hi[src], b.lo[dst], b.hi[dst]
-        cross = (p1[:, None] < ex[None, :]) & (ex[None, :] < x0[:, None])
-        best = np.full(sel.size, np.inf)
-        for fp, fx in ((0.5, 0.5), (0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)):
-            xp, x = p0 + fp * (p1 - p0), x0 + fx * (x1 - x0)
-            th = min_angle(jm, xp, a.z[src], x, b.z[dst], edges=cm.edges, cross=cross)
-            t, _ = flight(jm, xp, a.z[src], x, b.z[dst], theta=th)
-            best = np.fmin(best, t + mu[k + 1] * x - mu[k] * xp)
-        bad = sel[~(best - cost[sel] <= slack)]
-        loose[k][arc.src[bad]] = True
-        loose[k + 1][arc.dst[bad]] = True
-    return loose
 
 
 def _costs(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,
