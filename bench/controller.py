@@ -31,8 +31,8 @@ from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig, load_robot
 from shared.kinematics import LegGeometry, leg_ik
+from shared.recorded_runs import course_for_run, load_plans, load_run, thesis_runs_dir
 from shared.runtime import Service, wait_alive
-from shared.thesis_runs import course_for_run, load_plans, load_run, thesis_runs_dir
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 BIN = Path(sys.executable).parent

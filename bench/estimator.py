@@ -27,8 +27,8 @@ from services.estimator.core import EstimatorCore
 from shared import messages as m
 from shared import topics
 from shared.config import load_robot
+from shared.recorded_runs import load_run, thesis_runs_dir
 from shared.runtime import Service, wait_alive
-from shared.thesis_runs import load_run, thesis_runs_dir
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 BIN = Path(sys.executable).parent

@@ -147,7 +147,7 @@ def test_bad_channel_and_dead_router_fail_to_open(free_port: int) -> None:
     with pytest.raises(can.CanInitializationError, match="cannot join"):
         can.Bus(interface="hopper_zenoh", channel="can0", zenoh_connect=f"tcp/127.0.0.1:{free_port}")
     with pytest.raises(can.CanInitializationError, match="cannot join"):
-        can.Bus(interface="hopper_zenoh", channel="can0", zenoh_connect="udp/224.0.0.1:7446")
+        can.Bus(interface="hopper_zenoh", channel="can0", zenoh_connect="udp/127.0.0.1:7446")
 
 
 def test_shutdown_is_idempotent_and_final(router_endpoint: str) -> None:

@@ -21,7 +21,7 @@ from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig, load_robot
 from shared.mcap_io import McapLogWriter
-from shared.thesis_runs import ThesisRun, course_for_run, load_plans, load_run
+from shared.recorded_runs import ThesisRun, course_for_run, load_plans, load_run
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 RUNS_DIR = SHARED / "data" / "thesis_runs"
@@ -183,5 +183,5 @@ def test_replay_of_hopper_import_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
     out = replay_json([str(log), "--json", "--backflip"], capsys)
     assert out["rows"] == 2858 and out["jumps"] == 12
     assert out["phase_mismatches"] == 0
-    # the importer chains the contact points at full precision (shared.thesis_runs.chain_contacts)
+    # the importer chains the contact points at full precision (shared.recorded_runs.chain_contacts)
     assert out["max_torque_error_nm"] <= 1e-6

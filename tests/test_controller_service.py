@@ -270,7 +270,7 @@ def test_console_script_serves_and_stops_on_sigint(router: ZenohSettings, spawn:
 
 
 @pytest.mark.parametrize("argv", [["--set", "control.rate_hz=-1"], ["--set", "nosuch.field=1"],
-                                  ["--robot", "/nonexistent/robot.toml"], ["--connect", "udp/224.0.0.1"]])
+                                  ["--robot", "/nonexistent/robot.toml"], ["--connect", "udp/127.0.0.1"]])
 def test_console_script_config_errors_exit_2_with_one_line(argv: list[str], spawn: Any) -> None:
     proc = spawn("hopper-controller", *argv)
     assert proc.wait(30.0) == 2

@@ -14,7 +14,7 @@ from services.estimator.import_csv import import_run
 from shared import topics
 from shared.mcap_io import read_messages
 from shared.messages import CourseSpec, JointCommand, JointState, Plan
-from shared.thesis_runs import load_plans, load_run
+from shared.recorded_runs import load_plans, load_run
 
 ENC_HEADER = "time,phase,pitch_pos,yaw_pos,Hip,Knee,pitch_vel,yaw_vel,Hip_vel,Knee_vel"
 REC_HEADER = ("t,Hip_pos_msr,Hip_vel_msr,Hip_tau_msr,Knee_pos_msr,Knee_vel_msr,Knee_tau_msr,Hip_pos_des,Hip_vel_des,"

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from shared.config import load_robot
 from shared.kinematics import LegGeometry, RigKinematics, leg_fk, leg_ik, leg_jacobian, leg_polar
-from shared.thesis_runs import load_encoder_csv
+from shared.recorded_runs import load_encoder_csv
 
 ROBOT = load_robot()
 KIN = RigKinematics.from_config(ROBOT.geometry)

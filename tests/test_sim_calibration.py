@@ -14,7 +14,7 @@ import pytest
 from services.sim import calibrate as cal
 from services.sim.replay import logged_flights, replay_jump
 from shared.config import load_course, load_robot
-from shared.thesis_runs import ThesisRun, load_run
+from shared.recorded_runs import ThesisRun, load_run
 
 ROBOT = load_robot()
 COURSE = load_course()  # full_run's course (ROBOT_FACTS §10, course 2)

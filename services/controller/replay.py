@@ -27,8 +27,8 @@ from shared import topics
 from shared.config import RobotConfig, load_robot, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log
+from shared.recorded_runs import chain_contacts
 from shared.service_cli import apply_overrides, run_main
-from shared.thesis_runs import chain_contacts
 
 MAX_LISTED_MISMATCHES = 100
 
@@ -64,7 +64,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def thesis_plan(course: dict[str, Any], robot: RobotConfig, plan_id: int = 1) -> m.Plan:
-    """A Plan from a plans.json course (``shared.thesis_runs.load_plans``), for replays and benchmarks.
+    """A Plan from a plans.json course (``shared.recorded_runs.load_plans``), for replays and benchmarks.
 
     The contact points are chained from the course's t, v and launch angles with the planner model of
     ``robot`` (ROBOT_FACTS §10a) at full precision: plans.json rounds them to 1e-6 m, which would move

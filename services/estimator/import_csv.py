@@ -31,7 +31,7 @@ from shared.config import RobotConfig, load_robot, resolve_robot_path
 from shared.errors import ConfigError
 from shared.mcap_io import McapLogWriter
 from shared.messages import CourseSpec, JointCommand, JointState, JointTarget, ObstacleSpec, Plan, PlanJump
-from shared.thesis_runs import EncoderLog, MotorRecord, chain_contacts, course_for_run, load_plans, load_run
+from shared.recorded_runs import EncoderLog, MotorRecord, chain_contacts, course_for_run, load_plans, load_run
 
 MODE_POSITION = 10  # moteus Mode.POSITION: the mode the servos run in (pure torque through kp = kd = 0)
 FLIGHT = "FLIGHT"

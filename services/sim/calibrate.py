@@ -41,8 +41,8 @@ from services.sim.replay import logged_flights, phase_starts, replay_torques
 from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.kinematics import LegGeometry, leg_fk, leg_ik
+from shared.recorded_runs import ThesisRun, load_run, thesis_runs_dir
 from shared.service_cli import apply_overrides, run_main
-from shared.thesis_runs import ThesisRun, load_run, thesis_runs_dir
 
 FLIGHT_RUNS = ("full_run", "nahaufnahmen", "nahaufnahmen_2", "self_short_v2", "self_middle_v7")
 TRIM_ROWS = 2  # samples dropped at each end of a flight (lift-off and impact transients)

@@ -30,8 +30,8 @@ from services.sim.core import SimCore
 from services.sim.model import pose_from_encoders
 from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError
+from shared.recorded_runs import EncoderLog, MotorRecord, ThesisRun, load_run, thesis_runs_dir
 from shared.service_cli import apply_overrides, run_main
-from shared.thesis_runs import EncoderLog, MotorRecord, ThesisRun, load_run, thesis_runs_dir
 
 MIN_FLIGHT_S = 0.1  # contact gaps shorter than this are bounces, not flights
 
