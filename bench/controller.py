@@ -18,13 +18,11 @@ import argparse
 import dataclasses
 import math
 import queue
-import signal
 import statistics
-import subprocess
 import sys
 import time
-from pathlib import Path
 
+from hopper_cli.procs import ProcessGroup, wait_router
 from services.controller.core import ControllerCore, Inputs
 from services.controller.replay import thesis_plan
 from shared import messages as m
@@ -34,10 +32,6 @@ from shared.kinematics import LegGeometry, leg_ik
 from shared.recorded_runs import course_for_run, load_plans, load_run, thesis_runs_dir
 from shared.runtime import Service, wait_alive
 from shared.zenoh_config import ZenohSettings, free_loopback_port
-
-BIN = Path(sys.executable).parent
-
-
 
 
 def percentiles(samples: list[float]) -> tuple[float, float]:
@@ -103,21 +97,6 @@ def bench_core(repeats: int) -> None:
     print(f"shell: build + encode JointCommand ({len(encode_us)}): median {med:.1f} us, p99 {p99:.1f} us")
 
 
-def _spawn(*argv: str) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(list(argv), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
-def _connect(settings: ZenohSettings, timeout: float) -> Service:
-    deadline = time.monotonic() + timeout
-    while True:  # the router may need a moment to listen
-        try:
-            return Service("bench", settings).__enter__()
-        except Exception:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)  # retry interval of a bounded connect loop
-
-
 def _foot(seq: int, q1: float, q2: float) -> m.FootState:
     return m.FootState(time.monotonic_ns(), seq, True, 0.0, 0.0, 0.0, 0.15, 0.0, 0.1, 0.0, 0.0, 0.0, 0.145, 2.0,
                        False, "torque", q1, q2, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -126,11 +105,12 @@ def _foot(seq: int, q1: float, q2: float) -> m.FootState:
 def bench_latency(count: int, rate_hz: float) -> None:
     port = free_loopback_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    procs = [_spawn(str(BIN / "hopper-router"), "--listen", endpoint)]
-    try:
-        with _connect(ZenohSettings.client(port), 20.0) as client:
-            procs.append(_spawn(str(BIN / "hopper-controller"), "--connect", endpoint, "--log-level", "WARNING",
-                                "--trigger", "estimate", "--rate-hz", str(rate_hz)))
+    with ProcessGroup() as pg:
+        pg.start("router", ["--listen", endpoint])
+        wait_router(port, pg)
+        with Service("bench", ZenohSettings.client(port)) as client:
+            pg.start("controller", ["--connect", endpoint, "--log-level", "WARNING",
+                                    "--trigger", "estimate", "--rate-hz", str(rate_hz)])
             if wait_alive(client.session, {"controller"}, timeout=30.0):
                 raise RuntimeError("hopper-controller did not come up")
             sent: dict[int, int] = {}
@@ -163,14 +143,6 @@ def bench_latency(count: int, rate_hz: float) -> None:
             med, p99 = percentiles(lat_us)
             print(f"end-to-end FootState -> JointCommand via router ({len(lat_us)}/{count} at {rate_hz:.0f} Hz): "
                   f"median {med:.0f} us, p99 {p99:.0f} us")
-    finally:
-        for p in reversed(procs):
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10.0)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5.0)
 
 
 def main() -> int:

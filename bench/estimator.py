@@ -16,13 +16,11 @@ from __future__ import annotations
 import argparse
 import math
 import queue
-import signal
 import statistics
-import subprocess
 import sys
 import time
-from pathlib import Path
 
+from hopper_cli.procs import ProcessGroup, wait_router
 from services.estimator.core import EstimatorCore
 from shared import messages as m
 from shared import topics
@@ -31,7 +29,6 @@ from shared.recorded_runs import load_run, thesis_runs_dir
 from shared.runtime import Service, wait_alive
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
-BIN = Path(sys.executable).parent
 DT_NS = 7_692_308
 
 
@@ -80,27 +77,14 @@ def bench_core(repeats: int) -> None:
           f"max {max(cost_us):.0f} us (target <= 20 us)")
 
 
-def _spawn(*argv: str) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(list(argv), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
 def bench_latency(count: int, rate_hz: float) -> None:
     port = free_loopback_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    procs = [_spawn(str(BIN / "hopper-router"), "--listen", endpoint)]
-    try:
-        settings = ZenohSettings.client(port)
-        deadline = time.monotonic() + 20.0
-        while True:  # the router may need a moment to listen
-            try:
-                client = Service("bench", settings).__enter__()
-                break
-            except Exception:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.05)  # retry interval of a bounded connect loop
-        with client:
-            procs.append(_spawn(str(BIN / "hopper-estimator"), "--connect", endpoint, "--log-level", "WARNING"))
+    with ProcessGroup() as pg:
+        pg.start("router", ["--listen", endpoint])
+        wait_router(port, pg)
+        with Service("bench", ZenohSettings.client(port)) as client:
+            pg.start("estimator", ["--connect", endpoint, "--log-level", "WARNING"])
             if wait_alive(client.session, {"estimator"}, timeout=30.0):
                 raise RuntimeError("hopper-estimator did not come up")
             got: queue.Queue[int] = queue.Queue()
@@ -128,14 +112,6 @@ def bench_latency(count: int, rate_hz: float) -> None:
             med, p99 = percentiles(lat_us)
             print(f"end-to-end JointState -> FootState via router ({len(lat_us)}/{count} at {rate_hz:.0f} Hz): "
                   f"median {med:.0f} us, p99 {p99:.0f} us")
-    finally:
-        for p in reversed(procs):
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10.0)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5.0)
 
 
 def main() -> int:

@@ -13,6 +13,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
+from shared.errors import HopperError
+from shared.runtime import Service
+from shared.zenoh_config import ZenohSettings
+
 log = logging.getLogger("hopper.procs")
 
 # service name -> console script (see [project.scripts] in pyproject.toml)
@@ -115,3 +119,17 @@ def wait_for(cond: object, timeout_s: float, interval_s: float = 0.05) -> bool:
             return True
         time.sleep(interval_s)
     return bool(cond())  # type: ignore[operator]
+
+
+def wait_router(port: int, pg: ProcessGroup, timeout_s: float = 20.0) -> None:
+    """Wait until the group's router accepts a client on ``tcp/127.0.0.1:port`` (raises HopperError)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(p.name == "router" for p in pg.dead()):
+            raise HopperError(f"the router exited at start-up (port {port} busy?)")
+        try:
+            with Service("probe", ZenohSettings.client(port)):
+                return
+        except HopperError:
+            time.sleep(0.05)  # poll interval while the router process starts
+    raise HopperError(f"the router did not come up on tcp/127.0.0.1:{port} within {timeout_s:.0f} s")

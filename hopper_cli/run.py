@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
-from hopper_cli.procs import ProcessGroup
+from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import RunSummary, summarize
 from shared import messages as m
 from shared import topics as t
@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
                                          overrides=args.overrides, realtime=args.realtime, out=out))
 
         start("router")
-        _wait_router(port, pg)
+        wait_router(port, pg)
         with Service("run", ZenohSettings.client(port)) as svc:
             svc.subscribe(t.PLAN, mon.on_plan)
             svc.subscribe(t.CONTROLLER_EVENTS, mon.on_event)
@@ -236,19 +236,6 @@ def _flush_lines(mon: Monitor, printed: int, say: object) -> int:
     for line in lines[printed:]:
         say(line)  # type: ignore[operator]
     return len(lines)
-
-
-def _wait_router(port: int, pg: ProcessGroup, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pg.dead():
-            raise HopperError(f"the router exited at start-up (port {port} busy?)")
-        try:
-            with Service("probe", ZenohSettings.client(port)):
-                return
-        except HopperError:
-            time.sleep(0.05)  # poll interval while the router process starts
-    raise HopperError(f"the router did not come up on tcp/127.0.0.1:{port} within {timeout_s:.0f} s")
 
 
 def _require_alive(svc: Service, pg: ProcessGroup, names: set[str], timeout_s: float) -> None:
