@@ -11,7 +11,7 @@ import pytest
 
 from services.planner import checker
 from services.planner.cli import run_cli
-from services.planner.core import Plan, PlanOptions, plan, replan
+from services.planner.core import Plan, PlanOptions, Planner, plan, replan
 from services.planner.course_model import build_course_model
 from shared.config import Course, Obstacle, RestrictedArea, load_course, load_robot, resolve_course_path
 from shared.errors import ConfigError
@@ -19,7 +19,8 @@ from shared.errors import ConfigError
 KNOWN = {"course0": 1.1718852, "course1": 1.1724241, "seed_parkour": 5.6516627}
 # Round limits keep the tests deterministic; the generous time budgets never bind on an idle machine.
 FAST = PlanOptions(bound_budget_s=60.0, bound_rounds=16, milp_max_arcs=0)
-SEED = PlanOptions(bound_budget_s=60.0, bound_rounds=4, milp_max_arcs=0)
+# The seed course certifies in 6 rounds (~6 s idle); the round limit keeps a loaded CI box deterministic.
+SEED = PlanOptions(bound_budget_s=300.0, bound_rounds=16, milp_max_arcs=0)
 
 
 @pytest.fixture(scope="module")
@@ -60,9 +61,10 @@ def test_short_courses_certified(plans, name):
     assert plans[name].gap <= 1e-4
 
 
-def test_seed_course_status_is_honest(plans):
+def test_seed_course_certified_from_a_cold_start(plans):
     p = plans["seed_parkour"]
-    assert p.status == ("optimal" if p.gap <= 1e-4 else "feasible")
+    assert p.status == "optimal" and p.gap <= 1e-4, p.message
+    assert p.bound_s >= KNOWN["seed_parkour"] * (1.0 - 1e-4)
     assert [j.surface for j in p.jumps] == [0, 1, 2, 3, 4, 4, 5, 6, 7, 8, 9, 9]
     assert p.jumps[9].theta_deg == pytest.approx(75.85068, abs=1e-4)
 
@@ -171,28 +173,29 @@ def test_choose_fewest_jumps(robot):
 
 
 # ----------------------------------------------------------------------------------------------- replanning
-def test_replan_from_perturbed_landings(plans, robot):
+def test_replan_from_every_perturbed_landing_certified(plans, robot):
+    """Issue 3: replanning from every landing of the seed plan, moved by ±5 cm, returns certified plans."""
     course = load_course(resolve_course_path("seed_parkour"))
     seed = plans["seed_parkour"]
-    opts = replace(SEED, bound_rounds=2)
+    planner = Planner(course, robot, SEED)
     for k, j in enumerate(seed.jumps[:-1], 1):
         for dx in (-0.05, 0.05):
-            r = replan(course, robot, (j.x_land_m + dx, j.z_land_m), k, opts)
-            assert r.status in ("optimal", "feasible"), r.message
+            r = planner.replan((j.x_land_m + dx, j.z_land_m), k)
+            where = f"landing {k} {dx:+.2f} m"
+            assert r.status == "optimal" and r.gap <= 1e-4, f"{where}: {r.message}"
             assert r.bound_s <= r.objective_s + 1e-12
             assert r.start_x_m == pytest.approx(j.x_land_m + dx)
-            assert _check(course, robot, r) == []
+            assert _check(course, robot, r) == [], where
             assert r.jumps[-1].x_land_m == pytest.approx(course.goal_x_m, abs=1e-9)
 
 
-def test_replan_late_landings_certified(plans, robot):
+def test_replan_module_function_matches_planner(plans, robot):
     course = load_course(resolve_course_path("seed_parkour"))
-    seed = plans["seed_parkour"]
-    for k in (10, 11):
-        j = seed.jumps[k - 1]
-        for dx in (-0.05, 0.05):
-            r = replan(course, robot, (j.x_land_m + dx, j.z_land_m), k, FAST)
-            assert r.status == "optimal" and r.gap <= 1e-4
+    j = plans["seed_parkour"].jumps[9]
+    a = replan(course, robot, (j.x_land_m + 0.05, j.z_land_m), 10, FAST)
+    b = Planner(course, robot, FAST).replan((j.x_land_m + 0.05, j.z_land_m), 10)
+    assert a.status == b.status == "optimal"
+    assert a.objective_s == pytest.approx(b.objective_s, abs=1e-12)
 
 
 # ----------------------------------------------------------------------------------------------- model / CLI

@@ -24,6 +24,7 @@ COARSE = 20
 REACH_STEPS = np.radians([1e-3, 1e-2, 0.1, 1.0])
 MAX_SCAN = 80
 THETA_TOL = 2e-6
+CORNER_TOL = 1e-12  # relative slack on the exact corner value (floating-point rounding)
 
 
 @dataclass(frozen=True)
@@ -120,8 +121,71 @@ def _clearance_possible(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...],
         d2 = _isq(*d)
         pd2 = _imul(*p, *d2)
         upper = term1 + term2 - 2.0 * pbd[0] - pd2[0]
+        upper = np.minimum(upper, _corner_clearance(jm, box, (xe, he), th))
         ok &= ~mask | (upper >= 0)
     return ok
+
+
+def _corner_clearance(jm: JumpModel, box: ArcBoxes, edge: tuple[float, float],
+                      th: tuple[FloatArray, FloatArray, FloatArray, FloatArray]) -> FloatArray:
+    """The exact maximum of the clearance polynomial ``G`` over the box and θ interval where ``G`` is provably
+    monotone in ``xp``, ``x`` and θ there (else ``+inf``, so the interval bound decides).
+
+    ``G = u·β·d·(β+d) − q·β² − 2p·β·d − p·d²`` with ``β = xe − xp − r cos θ + dx_foot``, ``d = x − xe``,
+    ``p = he − zp − r sin θ + dz_foot``, ``q = he − z``, ``u = tan θ``. Its partials, bounded by interval
+    arithmetic over the whole box, fix the sign of each: ``∂G/∂x = ∂G/∂d``, ``∂G/∂xp = −∂G/∂β`` and
+    ``∂G/∂θ = sec²θ·β·d·(β+d) + r sin θ·∂G/∂β + r cos θ·(2β·d + d²)``. Where all three signs are fixed the
+    maximum is at one corner, evaluated exactly: the interval bound's dependency over-estimate (it treats β, d
+    and β+d as independent) disappears, which keeps the clearance-limited θ lower bound tight on small cells.
+    """
+    th0, th1, u0, u1 = th
+    xe, he = edge
+    cos_lo, cos_hi = np.cos(th1), np.cos(th0)
+    sin_lo, sin_hi = np.sin(th0), np.sin(th1)
+    beta = (xe - box.p1 - jm.r * cos_hi + jm.dx_foot, xe - box.p0 - jm.r * cos_lo + jm.dx_foot)
+    d = (box.x0 - xe, box.x1 - xe)
+    p = (he - box.zp - jm.r * sin_hi + jm.dz_foot, he - box.zp - jm.r * sin_lo + jm.dz_foot)
+    q = he - box.z
+    u = (u0, u1)
+    two_d = (2.0 * d[0], 2.0 * d[1])
+    two_b = (2.0 * beta[0], 2.0 * beta[1])
+    # dG/dd = u·β·(β + 2d) − 2p·β − 2p·d = u·β·(β + 2d) − 2p·(β + d)
+    ub = _imul(*u, *beta)
+    g_d = _isub(_imul(*ub, beta[0] + two_d[0], beta[1] + two_d[1]), _imul(2.0 * p[0], 2.0 * p[1],
+                                                                         beta[0] + d[0], beta[1] + d[1]))
+    # dG/dβ = u·d·(2β + d) − 2q·β − 2p·d
+    ud = _imul(*u, *d)
+    g_b = _isub(_isub(_imul(*ud, two_b[0] + d[0], two_b[1] + d[1]), _iscale(2.0 * q, *beta)),
+                _imul(2.0 * p[0], 2.0 * p[1], *d))
+    # dG/dθ = sec²θ·β·d·(β + d) + r sinθ·dG/dβ + r cosθ·(2β·d + d²)
+    sec2 = (1.0 / cos_hi**2, 1.0 / cos_lo**2)
+    bd = _imul(*beta, *d)
+    bda = _imul(*bd, beta[0] + d[0], beta[1] + d[1])
+    d2 = _isq(*d)
+    g_t = _iadd(_iadd(_imul(*sec2, *bda), _imul(jm.r * sin_lo, jm.r * sin_hi, *g_b)),
+                _imul(jm.r * cos_lo, jm.r * cos_hi, 2.0 * bd[0] + d2[0], 2.0 * bd[1] + d2[1]))
+    known = ((g_d[0] >= 0) | (g_d[1] <= 0)) & ((g_b[0] >= 0) | (g_b[1] <= 0)) & ((g_t[0] >= 0) | (g_t[1] <= 0))
+    x_c = np.where(g_d[0] >= 0, box.x1, box.x0)
+    xp_c = np.where(g_b[0] >= 0, box.p0, box.p1)  # dG/dxp = −dG/dβ
+    th_c = np.where(g_t[0] >= 0, th1, th0)
+    b_c = xe - xp_c - jm.r * np.cos(th_c) + jm.dx_foot
+    d_c = x_c - xe
+    p_c = he - box.zp - jm.r * np.sin(th_c) + jm.dz_foot
+    g_c = np.tan(th_c) * b_c * d_c * (b_c + d_c) - q * b_c**2 - 2.0 * p_c * b_c * d_c - p_c * d_c**2
+    scale = np.abs(b_c) * np.abs(d_c) * (np.abs(b_c) + np.abs(d_c)) * np.tan(th_c) + 1.0
+    return np.where(known, g_c + CORNER_TOL * scale, np.inf)
+
+
+def _isub(a: tuple[FloatArray, FloatArray], b: tuple[FloatArray, FloatArray]) -> tuple[FloatArray, FloatArray]:
+    return a[0] - b[1], a[1] - b[0]
+
+
+def _iadd(a: tuple[FloatArray, FloatArray], b: tuple[FloatArray, FloatArray]) -> tuple[FloatArray, FloatArray]:
+    return a[0] + b[0], a[1] + b[1]
+
+
+def _iscale(k: FloatArray, lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
+    return np.minimum(k * lo, k * hi), np.maximum(k * lo, k * hi)
 
 
 def theta_lower_bound(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...]) -> tuple[np.ndarray, FloatArray,
