@@ -11,7 +11,7 @@ import pytest
 
 from services.planner import checker
 from services.planner.cli import run_cli
-from services.planner.core import Plan, PlanOptions, Planner, plan, replan
+from services.planner.core import Plan, Planner, PlanOptions, plan, replan
 from services.planner.course_model import build_course_model
 from shared.config import Course, Obstacle, RestrictedArea, load_course, load_robot, resolve_course_path
 from shared.errors import ConfigError
