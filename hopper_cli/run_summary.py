@@ -41,6 +41,7 @@ class RunSummary:
     plan_gap: float = math.nan
     n_planned: int = 0
     n_replans: int = 0
+    n_certified_replans: int = 0  # replans whose bound proved them optimal (quick, or republished certificate)
     rms_error_m: float = math.nan
     max_error_m: float = math.nan
     total_flight_time_s: float = math.nan
@@ -100,8 +101,11 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
             if plan is None:
                 s.solver_status, s.plan_objective_s = msg.status, msg.objective_s
                 s.plan_bound_s, s.plan_gap, s.n_planned = msg.bound_s, msg.gap, msg.first_jump + len(msg.jumps)
+            elif _same_jumps(msg, plan):
+                s.n_certified_replans += int(msg.status == "optimal" and plan.status != "optimal")
             else:
                 s.n_replans += 1
+                s.n_certified_replans += int(msg.status == "optimal")
                 s.n_planned = msg.first_jump + len(msg.jumps)  # a replan may change the number of jumps
             plan = msg
         elif isinstance(msg, m.FootState):
@@ -149,3 +153,9 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
         s.reached_goal = (len(s.jumps) == s.n_planned and math.isfinite(last.x_measured)
                           and abs(last.x_measured - goal_x_m) <= goal_tol_m)
     return s
+
+
+def _same_jumps(a: m.Plan, b: m.Plan) -> bool:
+    """``a`` republishes ``b``'s jumps (the planner's certificate for a quick replan)."""
+    return a.first_jump == b.first_jump and len(a.jumps) == len(b.jumps) and all(
+        x.x_land_m == y.x_land_m and x.v_mps == y.v_mps for x, y in zip(a.jumps, b.jumps))

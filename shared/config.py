@@ -246,6 +246,9 @@ class PlannerModel:
     v_max_mps: float = field(metadata=_pos("m/s"))
     theta_min_deg: float = field(metadata={"gt": 0.0, "max": 90.0})
     theta_max_deg: float = field(metadata={"gt": 0.0, "max": 90.0})
+    # planner service settings (issue 3); defaulted so older robot files load
+    bound_budget_s: float = field(default=10.0, metadata=_pos("s"))  # wall budget of a plan's lower bound
+    certify_replans: bool = True  # after a quick replan, prove its bound in the background and republish
 
     def validate(self) -> None:
         for lo, hi in (("t_min_s", "t_max_s"), ("v_min_mps", "v_max_mps"), ("theta_min_deg", "theta_max_deg")):

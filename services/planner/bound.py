@@ -10,6 +10,7 @@ bounds are near the incumbent. Arcs on chains below the target also get the seco
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +22,11 @@ from services.planner.lagrange import LagrangeCosts
 from services.planner.primal import Candidate, max_reach
 
 MIN_CELL_M = 1e-7
-ROUND_GROWTH = 4.0
+ROUND_GROWTH = 2.0  # the next round is predicted to take at most this many times the last
+
+
+class BoundCancelled(Exception):
+    """Raised by :func:`lower_bound` when its ``cancel`` callback turns true (newer work is waiting)."""
 
 
 @dataclass(frozen=True)
@@ -35,9 +40,13 @@ class BoundResult:
 
 
 def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, tol: float, cell_m: float,
-                budget_s: float, max_rounds: int | None = None) -> BoundResult:
+                budget_s: float, max_rounds: int | None = None,
+                cancel: Callable[[], bool] | None = None) -> BoundResult:
     """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub``, the time budget
-    (s) would be overrun by the next round, or ``max_rounds`` rounds ran."""
+    (s) would be overrun by the next round, or ``max_rounds`` rounds ran.
+
+    :raises BoundCancelled: as soon as ``cancel()`` is true (checked before every jump's arc bounds).
+    """
     t_end = time.perf_counter() + budget_s
     n = len(cand.segs)
     lag = LagrangeCosts(cm, jm, cand)
@@ -51,7 +60,7 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
         rounds += 1
         t_round = time.perf_counter()
         arcs = cells.build_arcs(cm, jm, layers, reach, cache)
-        costs = _costs(cm, jm, layers, arcs, lag=lag, target=target)
+        costs = _costs(cm, jm, layers, arcs, lag=lag, target=target, cancel=cancel)
         lb, through, _ = cells.dp_bound(layers, arcs, costs)
         best = max(best, lb)
         now = time.perf_counter()
@@ -60,14 +69,14 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
         if best >= target or out_of_rounds or now + ROUND_GROWTH * last > t_end:
             return BoundResult(best, layers, arcs, rounds)
         layers, arcs = cells.prune(layers, arcs, through, ub + 1e-9)
-        costs = _costs(cm, jm, layers, arcs, lag=lag, target=target)
+        costs = _costs(cm, jm, layers, arcs, lag=lag, target=target, cancel=cancel)
         _, _, cell_value = cells.dp_bound(layers, arcs, costs)
         want = [(v < target) & (layer.hi - layer.lo > MIN_CELL_M) for layer, v in zip(layers, cell_value)]
         layers = [layers[0], *(cells.split(la, w) for la, w in zip(layers[1:-1], want[1:-1])), layers[-1]]
 
 
 def _costs(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,
-           lag: LagrangeCosts, target: float) -> list[FloatArray]:
+           lag: LagrangeCosts, target: float, cancel: Callable[[], bool] | None = None) -> list[FloatArray]:
     """Per arc the better of two valid bounds (s) on its shifted time: the cell bound and the Lagrangian's.
 
     The Lagrangian's is computed only for arcs whose best chain under the cell bound is below ``target``: a
@@ -77,6 +86,8 @@ def _costs(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list
     _, through, _ = cells.dp_bound(layers, arcs, shifted)
     out = []
     for k, (cost, arc, thr) in enumerate(zip(shifted, arcs, through)):
+        if cancel is not None and cancel():
+            raise BoundCancelled
         sel = np.flatnonzero(thr < target)
         if sel.size:
             box = cells.arc_boxes(cm, layers[k], layers[k + 1], arc)

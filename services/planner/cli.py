@@ -33,7 +33,8 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jumps", type=int, default=None, help="plan exactly N jumps (default: the course's)")
     p.add_argument("--plot", default=None, help="write a PNG of the course and the foot and knee arcs")
     p.add_argument("--json", action="store_true", help="print the plan as one JSON object")
-    p.add_argument("--budget", type=float, default=10.0, help="wall-clock budget of the bound (s)")
+    p.add_argument("--budget", type=float, default=None,
+                   help="wall-clock budget of the bound (s; default: the robot's planner.bound_budget_s)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -73,6 +74,8 @@ def _load(args: argparse.Namespace) -> tuple[Course, RobotConfig]:
     course = load_course(resolve_course_path(args.course))
     if args.jumps is not None and args.jumps < 1:
         raise ConfigError("--jumps", "must be >= 1", args.jumps, source="cli")
+    if args.budget is None:
+        args.budget = robot.planner.bound_budget_s
     if args.budget <= 0:
         raise ConfigError("--budget", "must be > 0", args.budget, source="cli")
     return course, robot

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
@@ -50,6 +51,8 @@ class PlanOptions:
     :param milp_max_arcs: solve the cvxpy relaxation only when at most this many arcs survive.
     :param quick_bound: report only the planner's cached cell bound (a few ms, gap of a few %; for replanning
         within a control deadline) instead of the budgeted certificate.
+    :param cancel: polled during the bound; when it returns true the solve raises
+        :class:`~services.planner.bound.BoundCancelled` (a service's newer job is waiting).
     """
 
     n_jumps: int | None = None
@@ -62,6 +65,7 @@ class PlanOptions:
     bound_rounds: int | None = None
     milp_max_arcs: int = 600
     quick_bound: bool = False
+    cancel: Callable[[], bool] | None = None
 
 
 @dataclass(frozen=True)
@@ -273,7 +277,7 @@ def _bound(cm: CourseModel, jm: JumpModel, cand: primal.Candidate, opts: PlanOpt
     """A proven lower bound (s) on the N-jump optimum from the start of ``cm``, within the options' budget."""
     budget = max(opts.bound_budget_s - (time.perf_counter() - t0), 0.0)
     res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, budget_s=budget,
-                      max_rounds=opts.bound_rounds)
+                      max_rounds=opts.bound_rounds, cancel=opts.cancel)
     lb = res.lower_s
     left = opts.bound_budget_s - (time.perf_counter() - t0)
     n_arcs = sum(a.src.size for a in res.arcs)

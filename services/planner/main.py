@@ -10,7 +10,9 @@
 Solving happens on one worker thread; the newest course always wins over queued ones. One
 :class:`~services.planner.core.Planner` is kept for the active course (its grid tables are built once), so a
 replan after a landing takes milliseconds; replans report the planner's quick cell bound (status "feasible"
-with its gap unless that bound certifies them).
+with its gap unless that bound certifies them). With ``planner.certify_replans`` the worker then runs the full
+bound (``planner.bound_budget_s``) for the newest quick replan while no other job waits, and republishes the same
+jumps with the proven bound and status (a new ``plan_id``, same ``first_jump``).
 """
 
 from __future__ import annotations
@@ -21,11 +23,12 @@ import queue
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import zenoh
 
+from services.planner.bound import BoundCancelled
 from services.planner.core import Plan as CorePlan
 from services.planner.core import Planner, PlanOptions
 from shared import messages as m
@@ -62,6 +65,7 @@ class _Job:
     first_jump: int
     reply: queue.Queue[m.Plan] | None = None
     replan: bool = False
+    certify: m.Plan | None = None  # the quick replan (published) whose certificate this job computes
 
 
 class PlannerShell:
@@ -126,6 +130,9 @@ class PlannerShell:
                 continue
             if job.reply is None and job.first_jump == 0 and self._newer_course_queued():
                 continue
+            if job.certify is not None:
+                self._certify(job)
+                continue
             self._solve(job)
 
     def _newer_course_queued(self) -> bool:
@@ -146,7 +153,7 @@ class PlannerShell:
             else:
                 # a replan past the course's jump count (an earlier replan added jumps): fewest jumps to the goal
                 n = None if job.replan and job.course.n_jumps is not None else job.n_jumps
-                opts = PlanOptions(n_jumps=n, quick_bound=job.replan)
+                opts = PlanOptions(n_jumps=n, quick_bound=job.replan, bound_budget_s=self.robot.planner.bound_budget_s)
                 result = planner.plan(job.start, opts)
         except HopperError as exc:
             self.svc.log.error("planning failed: %s", exc)
@@ -168,6 +175,39 @@ class PlannerShell:
         if msg.status != "infeasible" and planner is not self._planner:
             self._planner = planner
             planner.prepare_replanning()
+        if job.replan and msg.status == "feasible" and self.robot.planner.certify_replans:
+            self._jobs.put(replace(job, certify=msg))
+
+    def _certify(self, job: _Job) -> None:
+        """The full bound for a published quick replan, when nothing newer waits: the same jumps are
+        republished with the proven bound (the controller ignores a plan for a jump it already has)."""
+        quick = job.certify
+        if quick is None or not self._jobs.empty() or self.active is not quick or self._planner is None:
+            return
+        try:
+            opts = PlanOptions(bound_budget_s=self.robot.planner.bound_budget_s,
+                               cancel=lambda: not self._jobs.empty() or self.svc.stop_event.is_set())
+            if job.course.n_jumps is not None and job.first_jump < job.course.n_jumps:
+                result = self._planner.replan(job.start or (0.0, 0.0), job.first_jump, opts)
+            else:
+                result = self._planner.plan(job.start, opts)
+        except BoundCancelled:
+            self.svc.log.info("certificate of plan %d dropped: newer work is waiting", quick.plan_id)
+            return
+        except HopperError as exc:
+            self.svc.log.error("certifying plan %d failed: %s", quick.plan_id, exc)
+            return
+        same = len(result.jumps) == len(quick.jumps) and all(
+            abs(a.x_land_m - b.x_land_m) <= 1e-9 for a, b in zip(result.jumps, quick.jumps))
+        if not same or self.active is not quick:
+            return
+        with self._lock:
+            self._ids += 1
+            msg = to_message(result, self._ids, job.first_jump, time.monotonic_ns())
+        self.svc.log.info("plan %d certifies plan %d: %s, bound %.6f s, gap %.2e, %.1f ms", msg.plan_id,
+                          quick.plan_id, msg.status, msg.bound_s, msg.gap, 1e3 * msg.solve_time_s)
+        self.active = msg
+        self._pub.put(msg)
 
     def info(self) -> dict[str, Any]:
         a = self.active
