@@ -201,6 +201,88 @@ def identify_launch(robot: RobotConfig, course: Course, thetas: list[float], for
     print(f"launch_table_theta_deg = {thetas}\nlaunch_table_force_n = {forces}\nlaunch_table_v_mps = {rows}")
 
 
+POSTURE_R_M = 0.012  # a FLIGHT sample is in the flight posture within these of states.flight.*
+POSTURE_DEG = 5.0
+TOUCHDOWN_WEIGHT = 10
+
+
+def launch_fit(robot: RobotConfig, course: Course, theta_deg: float,
+               force_n: float) -> tuple[float, float, float, float]:
+    """One flat launch staged at ``theta_deg`` with ``force_n``: the planner-model launch (speed m/s, angle deg)
+    whose foot arc from the contact point (the estimated foot on entry to EXERTION) best fits the estimated foot
+    in FLIGHT once the leg holds the flight posture (least squares over speed, angle and a lift-off time offset;
+    the touchdown point weighs most), the fit's RMS (m) and the stroke (m, takeoff_r - r at EXERTION entry)."""
+    import numpy as np
+    from scipy.optimize import least_squares
+
+    flat = replace(course, obstacles=[], restricted=[])
+    rig = override(robot, "sim.start_theta_deg", str(180.0 - theta_deg))
+    rig = replace(rig, control=replace(rig.control, launch_model="table", launch_table_theta_deg=(theta_deg,),
+                                       launch_table_force_n=(force_n, force_n + 1e-9),
+                                       launch_table_v_mps=((0.0, 100.0),)))
+    ticks: list[tuple[float, str, float, float, float, float]] = []
+    run_loop(rig, flat, 3.0, plan=_single_jump_plan(theta_deg),
+             on_tick=lambda fs, c: ticks.append((fs.stamp_ns * 1e-9, c.state, fs.foot_x_m, fs.foot_z_m,
+                                                 fs.r_m, math.degrees(fs.theta_rad))))
+    states = [t[1] for t in ticks]
+    if "EXERTION" not in states or "FLIGHT" not in states or "TOUCHDOWN" not in states:
+        return math.nan, math.nan, math.nan, math.nan
+    contact = ticks[states.index("EXERTION")][2:4]
+    stroke = robot.triggers.takeoff_r_m - ticks[states.index("EXERTION")][4]
+    i0, i1 = states.index("FLIGHT"), states.index("TOUCHDOWN")
+    fl_r, fl_th = robot.states.flight.r_m, robot.states.flight.theta_deg
+    assert fl_r is not None and fl_th is not None
+    held = [t for t in ticks[i0:i1] if abs(t[4] - fl_r) <= POSTURE_R_M and abs(t[5] - fl_th) <= POSTURE_DEG]
+    fl = held + [ticks[i1]] * TOUCHDOWN_WEIGHT  # the touchdown sample counts several times
+    if len(held) < 5:
+        return math.nan, math.nan, math.nan, math.nan
+    t = np.array([f[0] for f in fl]) - ticks[i0][0]
+    fx, fz = np.array([f[2] for f in fl]), np.array([f[3] for f in fl])
+    pm = robot.planner
+    g, r = pm.g_mps2, pm.takeoff_r_m
+    thf = math.radians(pm.flight_theta_deg)
+    ox, oz = pm.flight_r_m * math.cos(thf), pm.flight_r_m * math.sin(thf)
+
+    def resid(p: np.ndarray) -> np.ndarray:
+        v, a, d = p[0], math.radians(p[1]), p[2]
+        tau = t + d
+        return np.concatenate((contact[0] + r * math.cos(a) - ox + v * math.cos(a) * tau - fx,
+                               contact[1] + r * math.sin(a) - oz + v * math.sin(a) * tau - 0.5 * g * tau**2 - fz))
+
+    sol = least_squares(resid, np.array([1.5, theta_deg, 0.0]))
+    rms = float(np.sqrt(np.mean(sol.fun**2)))
+    return float(sol.x[0]), float(sol.x[1]), rms, stroke
+
+
+def identify_map(robot: RobotConfig, course: Course, thetas: list[float], forces: list[float]) -> None:
+    """Print the launch map (TOML, ``control.launch_map_*``) of single launches over ``thetas`` x ``forces``;
+    forces whose launch failed at some angle are left out, the reference stroke is the launches' mean."""
+    rows = []
+    for th in thetas:
+        row = [launch_fit(robot, course, th, f) for f in forces]
+        print(f"# staged {th:g} deg: " + ", ".join(f"F {f:g} -> v {v:.3f} at {a:.2f} deg (rms {1e3 * e:.1f} mm, "
+                                                  f"stroke {1e3 * d:.1f} mm)"
+                                                  for f, (v, a, e, d) in zip(forces, row, strict=True)), flush=True)
+        rows.append(row)
+    import numpy as np
+
+    keep = [j for j in range(len(forces)) if all(math.isfinite(r[j][0]) for r in rows)]
+    strokes = [r[j][3] for r in rows for j in keep]
+    ref = sum(strokes) / len(strokes)
+    grid = [forces[j] for j in keep]
+    vs, angs = [], []
+    for r in rows:  # each launch's force at the reference stroke (same work), resampled onto the force grid
+        f_ref = np.array([forces[j] * r[j][3] / ref for j in keep])
+        order = np.argsort(f_ref)
+        for out, col, digits in ((vs, 0, 4), (angs, 1, 3)):
+            y = np.array([r[j][col] for j in keep])[order]
+            out.append([round(float(x), digits) for x in np.interp(grid, f_ref[order], y)])
+    print(f"# stroke {1e3 * min(strokes):.2f}..{1e3 * max(strokes):.2f} mm")
+    print(f'launch_model = "map"\nlaunch_map_stroke_m = {ref:.5f}\n'
+          f"launch_map_theta_deg = {thetas}\nlaunch_map_force_n = {grid}\n"
+          f"launch_map_v_mps = {vs}\nlaunch_map_angle_deg = {angs}")
+
+
 def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--course", default="seed_parkour")
     p.add_argument("--robot", default="sim_tuned")
@@ -209,6 +291,8 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--transitions", action="store_true", help="print every transition")
     p.add_argument("--identify-launch", action="store_true",
                    help="identify control.launch_table_* from single flat launches instead of running the course")
+    p.add_argument("--identify-map", action="store_true",
+                   help="identify control.launch_map_* (planner-model speed and angle per staged angle and force)")
     p.add_argument("--thetas", type=float, nargs="+", default=[65.0, 75.0, 85.0], help="launch angles (deg)")
     p.add_argument("--forces", type=float, nargs="+", default=[10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0],
                    help="exertion forces (N)")
@@ -222,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
     course = load_course(resolve_course_path(args.course))
     if args.identify_launch:
         identify_launch(robot, course, args.thetas, args.forces)
+        return 0
+    if args.identify_map:
+        identify_map(robot, course, args.thetas, args.forces)
         return 0
     res = run_loop(robot, course, args.max_sim_s)
     if args.transitions:

@@ -198,12 +198,26 @@ class Control:
     # exertion force: "energy" = the thesis' F = m v^2 / (2 d) (masses.exertion_mass_kg); "table" = a launch
     # table identified on the rig or sim: per planned launch angle (launch_table_theta_deg, ascending) the
     # effective launch speed (m/s, ascending) that each force in launch_table_force_n (N, ascending) gives
-    launch_model: Literal["energy", "table"] = "energy"
+    # "map" = a launch map identified on the rig or sim: per staged leg angle (launch_map_theta_deg, ascending)
+    # and exertion force (launch_map_force_n, ascending) the planner-model launch (speed launch_map_v_mps and
+    # angle launch_map_angle_deg) whose ballistic arc from the contact point fits the measured flight.  The
+    # controller stages at the angle whose launch matches the plan's (v, theta) and, on entry to EXERTION, picks
+    # the force whose predicted arc lands on the planned landing from the measured contact point.
+    launch_model: Literal["energy", "table", "map"] = "energy"
     launch_table_theta_deg: tuple[float, ...] = ()
     launch_table_force_n: tuple[float, ...] = ()
     launch_table_v_mps: tuple[tuple[float, ...], ...] = ()
+    launch_map_theta_deg: tuple[float, ...] = ()
+    launch_map_force_n: tuple[float, ...] = ()
+    launch_map_v_mps: tuple[tuple[float, ...], ...] = ()
+    launch_map_angle_deg: tuple[tuple[float, ...], ...] = ()
+    # the stroke (m, takeoff_r - r at EXERTION entry) the map was identified at; the force is scaled by
+    # launch_map_stroke_m / stroke so a launch from a shallower crouch gets the same work (0: no scaling)
+    launch_map_stroke_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
 
     def validate(self) -> None:
+        if self.launch_model == "map":
+            self._validate_map()
         if self.launch_model != "table":
             return
         th, f, v = self.launch_table_theta_deg, self.launch_table_force_n, self.launch_table_v_mps
@@ -215,6 +229,20 @@ class Control:
                 (f"launch_table_v_mps[{i}]", row) for i, row in enumerate(v))):
             if any(b <= a for a, b in itertools.pairwise(seq)):
                 raise ConfigError(name, "must be strictly ascending", seq)
+
+    def _validate_map(self) -> None:
+        th, f = self.launch_map_theta_deg, self.launch_map_force_n
+        if len(th) < 2 or len(f) < 2:
+            raise ConfigError("launch_map_theta_deg", "the map needs >= 2 angles and >= 2 forces", th)
+        for name, seq in (("launch_map_theta_deg", th), ("launch_map_force_n", f)):
+            if any(b <= a for a, b in itertools.pairwise(seq)):
+                raise ConfigError(name, "must be strictly ascending", seq)
+        for name, rows in (("launch_map_v_mps", self.launch_map_v_mps),
+                           ("launch_map_angle_deg", self.launch_map_angle_deg)):
+            if len(rows) != len(th) or any(len(row) != len(f) for row in rows):
+                raise ConfigError(name, f"needs {len(th)} rows of {len(f)} values", rows)
+            if not all(math.isfinite(v) and v > 0.0 for row in rows for v in row):
+                raise ConfigError(name, "values must be finite and > 0", rows)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,9 @@ the robot config (``states.*``, ``triggers.*``, ``contact.*``, ``control.*``, ``
   threshold when it climbs more than ``contact.climb_height_m`` (strictly: the thesis' planner floats
   put its exact 0.2 m climbs a hair below 0.2 m, which the recorded phases confirm).
 - Exertion: force ``F = m v^2 / (2 d)`` (or, with ``control.launch_model = "table"``, from an identified
-  launch table, see :class:`LaunchTable`) frozen on entry along the leg, ``tau = J(q)^T F`` every tick.
+  launch table, see :class:`LaunchTable`; or, with ``"map"``, the force whose identified launch lands on the
+  planned landing from the measured contact, see :class:`LaunchMap`) frozen on entry along the leg,
+  ``tau = J(q)^T F`` every tick.
 
 Events (``Event.event``): ``transition`` (values: r, theta, foot speed, measured torques; on entry to
 EXERTION also v_des, v_real, force, stroke), ``hold``/``resume`` (safe posture on and off, values name the
@@ -34,6 +36,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from enum import Enum
+
+import numpy as np
 
 from shared.config import RobotConfig, StateGains
 from shared.errors import ConfigError
@@ -168,6 +172,7 @@ class _Jump:
     x_land_m: float
     dz_m: float
     contact_threshold_nm: float
+    z_land_m: float = 0.0
 
 
 def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
@@ -202,6 +207,87 @@ class LaunchTable:
         if len(per_angle) == 1:
             return per_angle[0]
         return _interp(launch_deg, self.theta_deg, per_angle)
+
+
+@dataclass(frozen=True)
+class LaunchMap:
+    """Identified launch map (``control.launch_model = "map"``): for a staged leg angle and an exertion force,
+    the launch of the planner's ballistic model (speed, angle) that fits the measured flight.
+
+    The planner's model (``planner.*``): from a contact point, the foot starts at contact + r·(cos θ, sin θ)
+    − r_f·(cos θ_f, sin θ_f) with velocity v·(cos θ, sin θ) and falls at g. Bilinear in (angle, force), held at
+    the grid's edges. Inversions work on a fine grid (once per plan and once per launch, not per tick).
+    """
+
+    theta_deg: np.ndarray
+    force_n: np.ndarray
+    v_mps: np.ndarray
+    angle_deg: np.ndarray
+    g: float
+    r: float
+    foot_dx: float
+    foot_dz: float
+
+    FINE = 201
+
+    @classmethod
+    def from_config(cls, robot: RobotConfig) -> LaunchMap:
+        c, pm = robot.control, robot.planner
+        thf = math.radians(pm.flight_theta_deg)
+        return cls(np.array(c.launch_map_theta_deg), np.array(c.launch_map_force_n), np.array(c.launch_map_v_mps),
+                   np.array(c.launch_map_angle_deg), pm.g_mps2, pm.takeoff_r_m, pm.flight_r_m * math.cos(thf),
+                   pm.flight_r_m * math.sin(thf))
+
+    def predict(self, theta_deg: np.ndarray | float, force_n: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """(speed m/s, angle deg) of the launch staged at ``theta_deg`` with ``force_n`` (broadcast)."""
+        th = np.clip(theta_deg, self.theta_deg[0], self.theta_deg[-1])
+        f = np.clip(force_n, self.force_n[0], self.force_n[-1])
+        i = np.clip(np.searchsorted(self.theta_deg, th, side="right") - 1, 0, self.theta_deg.size - 2)
+        j = np.clip(np.searchsorted(self.force_n, f, side="right") - 1, 0, self.force_n.size - 2)
+        wi = (th - self.theta_deg[i]) / (self.theta_deg[i + 1] - self.theta_deg[i])
+        wj = (f - self.force_n[j]) / (self.force_n[j + 1] - self.force_n[j])
+
+        def bil(tab: np.ndarray) -> np.ndarray:
+            return ((1 - wi) * (1 - wj) * tab[i, j] + wi * (1 - wj) * tab[i + 1, j]
+                    + (1 - wi) * wj * tab[i, j + 1] + wi * wj * tab[i + 1, j + 1])
+        return bil(self.v_mps), bil(self.angle_deg)
+
+    def landing_x(self, v: np.ndarray, angle_deg: np.ndarray, contact: tuple[float, float],
+                  z_land: float) -> np.ndarray:
+        """Foot landing x (m) at height ``z_land`` of the model's arc from ``contact`` (NaN: never that high)."""
+        a = np.radians(angle_deg)
+        x0 = contact[0] + self.r * np.cos(a) - self.foot_dx
+        z0 = contact[1] + self.r * np.sin(a) - self.foot_dz
+        vz = v * np.sin(a)
+        disc = vz * vz + 2.0 * self.g * (z0 - z_land)
+        with np.errstate(invalid="ignore"):
+            t = (vz + np.sqrt(disc)) / self.g
+        return np.where(disc >= 0.0, x0 + v * np.cos(a) * t, np.nan)
+
+    def staging_for(self, v_mps: float, launch_deg: float) -> float:
+        """The staged leg angle (deg) whose launch, at the force giving ``v_mps``, leaves at ``launch_deg``."""
+        th = np.linspace(self.theta_deg[0], self.theta_deg[-1], self.FINE)
+        f = np.linspace(self.force_n[0], self.force_n[-1], self.FINE)
+        v, ang = self.predict(th[:, None], f[None, :])
+        # per staged angle: the force whose speed is closest to v_mps, and the launch angle it gives
+        col = np.argmin(np.abs(v - v_mps), axis=1)
+        err = np.abs(ang[np.arange(th.size), col] - launch_deg) + 10.0 * np.abs(v[np.arange(th.size), col] - v_mps)
+        return float(th[int(np.argmin(err))])
+
+    def force_for_landing(self, theta_deg: float, contact: tuple[float, float], target: tuple[float, float]) -> float:
+        """The force (N) whose predicted arc from ``contact`` lands nearest ``target = (x, z)`` at the staged
+        angle ``theta_deg`` (the lowest such force; the strongest if the target is out of reach)."""
+        f = np.linspace(self.force_n[0], self.force_n[-1], 4 * self.FINE)
+        v, ang = self.predict(theta_deg, f)
+        x = self.landing_x(v, ang, contact, target[1])
+        miss = np.where(np.isfinite(x), np.abs(x - target[0]), np.inf)
+        k = int(np.argmin(miss))
+        if 0 < k < f.size - 1 and np.isfinite(x[k - 1]) and np.isfinite(x[k + 1]):
+            lo, hi = (k - 1, k) if (x[k] - target[0]) * (x[k - 1] - target[0]) <= 0 else (k, k + 1)
+            dx = x[hi] - x[lo]
+            if dx != 0.0:
+                return float(f[lo] + (target[0] - x[lo]) / dx * (f[hi] - f[lo]))
+        return float(f[k])
 
 
 def _checked_targets(robot: RobotConfig, leg: LegGeometry) -> tuple[dict[State, float], float]:
@@ -251,6 +337,7 @@ class ControllerCore:
         self._radius, self._flight_theta_deg = _checked_targets(robot, self._leg)
         self._limit = robot.servos.torque_limit_nm
         self._table = LaunchTable.from_config(robot) if robot.control.launch_model == "table" else None
+        self._map = LaunchMap.from_config(robot) if robot.control.launch_model == "map" else None
         self.state = State.STAGING
         self.k = 0
         self.plan_id = -1
@@ -335,8 +422,11 @@ class ControllerCore:
         for pj in plan.jumps:
             dz = pj.z_land_m - pj.z_takeoff_m
             thr = c.climb_threshold_nm if dz > c.climb_height_m else c.threshold_nm
-            jumps.append(_Jump(pj.v_mps, pj.staging_theta_deg, math.radians(pj.staging_theta_deg), theta_f,
-                               pj.x_land_m, dz, thr))
+            theta_s = pj.staging_theta_deg
+            if self._map is not None:  # stage where the identified launch leaves at the planned angle
+                theta_s = 180.0 - self._map.staging_for(pj.v_mps, pj.theta_deg)
+            jumps.append(_Jump(pj.v_mps, theta_s, math.radians(theta_s), theta_f, pj.x_land_m, dz, thr,
+                               pj.z_land_m))
         self._final_theta_s_deg = self.robot.states.final_staging_theta_deg
         if self.robot.control.backflip:  # the last flight and the final staging turn a full circle
             jumps[-1] = dataclasses.replace(jumps[-1], theta_f_rad=jumps[-1].theta_f_rad - TWO_PI)
@@ -486,7 +576,14 @@ class ControllerCore:
         ratio = math.sin(2.0 * j.theta_s_rad) / math.sin(2.0 * leg.theta_rad)
         v_real = v_des * math.sqrt(ratio) if ratio > 0.0 else v_des
         stroke = self._tr.takeoff_r_m - leg.r_m
-        if self._table is not None:
+        if self._map is not None and _finite(inp.foot_x_m, inp.foot_z_m):
+            # land the identified arc from the measured contact on the planned landing, at the angle staged
+            force = self._map.force_for_landing(180.0 - math.degrees(leg.theta_rad), (inp.foot_x_m, inp.foot_z_m),
+                                                (j.x_land_m, j.z_land_m))
+            ref = self.robot.control.launch_map_stroke_m
+            if ref > 0.0 and stroke > 0.0:  # same work as at the identified stroke
+                force *= ref / stroke
+        elif self._table is not None:
             force = self._table.force_for(v_real, 180.0 - j.theta_s_deg)
         else:
             force = self.robot.masses.exertion_mass_kg * v_real * v_real / (2.0 * stroke)
