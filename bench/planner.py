@@ -71,7 +71,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--budget", type=float, default=10.0, help="bound budget per cold solve (s)")
-    ap.add_argument("--replan-budget", type=float, default=0.5, help="bound budget per replan (s)")
+    ap.add_argument("--replan-budget", type=float, default=30.0, help="bound budget per certified replan (s)")
+    ap.add_argument("--courses", type=int, default=6, help="how many of the cold-start courses to run (the seed "
+                    "course, third, is always solved for the replans)")
     args = ap.parse_args()
     robot = load_robot()
     opts = PlanOptions(bound_budget_s=args.budget)
@@ -80,7 +82,9 @@ def main() -> None:
     courses += [random_course(rng, robot, n, k) for n, k in ((12, 6), (20, 10), (30, 15))]
     print(f"{'course':<16} {'N':>3} {'K':>3} {'median s':>9} {'objective':>11} {'bound':>11} {'gap':>9}  status")
     seed_plan = None
-    for c in courses:
+    for i, c in enumerate(courses):
+        if i >= args.courses and c.name != "seed_parkour":
+            continue
         med, p = cold(c, robot, opts, args.repeats)
         seed_plan = p if c.name == "seed_parkour" else seed_plan
         print(f"{c.name:<16} {p.n_jumps:>3} {len(c.obstacles):>3} {med:9.3f} {p.objective_s:11.7f} "

@@ -189,6 +189,17 @@ def test_replan_from_every_perturbed_landing_certified(plans, robot):
             assert r.jumps[-1].x_land_m == pytest.approx(course.goal_x_m, abs=1e-9)
 
 
+def test_replan_whose_grid_chain_stalls_the_polish_is_certified(plans, robot):
+    """Landing 5 moved by +2.5 cm: SLSQP from the exact grid chain ends infeasible; the nudged restart finds the
+    optimum (a finer grid agrees) and the bound certifies it (it stalled at a 0.8 % gap with the grid chain)."""
+    course = load_course(resolve_course_path("seed_parkour"))
+    j = plans["seed_parkour"].jumps[4]
+    r = Planner(course, robot, SEED).replan((j.x_land_m + 0.025, j.z_land_m), 5)
+    assert r.status == "optimal", r.message
+    assert r.objective_s == pytest.approx(3.3113454, abs=1e-6)
+    assert _check(course, robot, r) == []
+
+
 def test_replan_module_function_matches_planner(plans, robot):
     course = load_course(resolve_course_path("seed_parkour"))
     j = plans["seed_parkour"].jumps[9]

@@ -33,6 +33,8 @@ from shared.errors import PlanningError
 Status = Literal["optimal", "feasible", "infeasible"]
 LOOSEN = (0.05, 0.01)
 """Speed limits widened (m/s) and clearances lowered (m) for the grid that only picks a sequence to polish."""
+NUDGES = ((2e-3, 0.0), (0.0, 0.02), (1e-2, 0.1))
+"""Restarts of a failed polish: (angle raise in rad, fraction of the way to the segment's middle)."""
 
 
 @dataclass(frozen=True)
@@ -297,10 +299,31 @@ def _infeasible_plan(cm: CourseModel, jm: JumpModel, n: int, opts: PlanOptions, 
 
 def _best_primal(cm: CourseModel, jm: JumpModel, robot: RobotConfig, cand: primal.Candidate, *,
                  polished_only: bool = False) -> primal.Candidate | None:
-    """The polished chain if the checker accepts it, else the grid chain if allowed and accepted, else None."""
-    for c in (polish(cm, jm, cand), None if polished_only else cand):
+    """The polished chain if the checker accepts it, else the grid chain if allowed and accepted, else None.
+
+    SLSQP started exactly on a grid chain can stall on an active-set corner and end infeasible (seen on a seed
+    replan: the grid chain, 0.7 % worse, came back); it is then restarted from slightly nudged starts.
+    """
+    for c in (_polish_restarts(cm, jm, cand), None if polished_only else cand):
         if c is not None and not _violations(cm, jm, robot, c):
             return c
+    return None
+
+
+def _polish_restarts(cm: CourseModel, jm: JumpModel, cand: primal.Candidate) -> primal.Candidate | None:
+    """:func:`polish` from the grid chain, else from each of ``NUDGES`` (angles raised by a few mrad, inner
+    landings moved a little toward their segment's middle); the first that succeeds."""
+    out = polish(cm, jm, cand)
+    if out is not None:
+        return out
+    mids = np.array([0.5 * (cm.segments[s].lo_m + cm.segments[s].hi_m) for s in cand.segs[:-1]])
+    for dth, w in NUDGES:
+        x = cand.x.copy()
+        x[1:-1] = (1.0 - w) * x[1:-1] + w * mids
+        nudged = replace(cand, x=x, theta=np.clip(cand.theta + dth, jm.th_min, jm.th_max))
+        out = polish(cm, jm, nudged)
+        if out is not None:
+            return out
     return None
 
 
