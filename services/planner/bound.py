@@ -20,9 +20,11 @@ from services.planner.course_model import CourseModel
 from services.planner.jump import FloatArray, JumpModel
 from services.planner.lagrange import LagrangeCosts
 from services.planner.primal import Candidate, max_reach
+from services.planner.relaxation import milp_bound
 
 MIN_CELL_M = 1e-7
-ROUND_GROWTH = 2.0  # the next round is predicted to take at most this many times the last
+ROUND_GROWTH = 1.0  # stop when one more round as long as the last would overrun the budget
+MILP_MIN_S = 1.0  # the final MILP gets at least this long (s), even past the budget
 
 
 class BoundCancelled(Exception):
@@ -41,9 +43,15 @@ class BoundResult:
 
 def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, tol: float, cell_m: float,
                 budget_s: float, max_rounds: int | None = None,
-                cancel: Callable[[], bool] | None = None) -> BoundResult:
+                cancel: Callable[[], bool] | None = None, milp_max_arcs: int = 0) -> BoundResult:
     """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub``, the time budget
     (s) would be overrun by the next round, or ``max_rounds`` rounds ran.
+
+    When the rounds stop short of the target and at most ``milp_max_arcs`` arcs lie on chains below it, those
+    arcs go to the cvxpy mixed-integer relaxation (:mod:`services.planner.relaxation`) with the last round's
+    shifted cuts: every chain through another arc already reaches the target, so ``min(MILP, target)`` is a
+    valid bound, and the MILP's exact landing coupling makes it at least as tight as the DP on those arcs.
+    (Run every round it never changed a result on the seed course's replans but doubled their time.)
 
     :raises BoundCancelled: as soon as ``cancel()`` is true (checked before every jump's arc bounds).
     """
@@ -67,12 +75,34 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
         last = now - t_round
         out_of_rounds = max_rounds is not None and rounds >= max_rounds
         if best >= target or out_of_rounds or now + ROUND_GROWTH * last > t_end:
+            if best < target and milp_max_arcs > 0:  # the last chance: exact landing coupling on few arcs
+                best = max(best, _milp_below_target(cm, jm, layers, arcs, costs=costs, through=through, mu=lag.mu,
+                                                    target=target, max_arcs=milp_max_arcs,
+                                                    time_limit_s=max(t_end - now, MILP_MIN_S)))
             return BoundResult(best, layers, arcs, rounds)
         layers, arcs = cells.prune(layers, arcs, through, ub + 1e-9)
         costs = _costs(cm, jm, layers, arcs, lag=lag, target=target, cancel=cancel)
         _, _, cell_value = cells.dp_bound(layers, arcs, costs)
         want = [(v < target) & (layer.hi - layer.lo > MIN_CELL_M) for layer, v in zip(layers, cell_value)]
         layers = [layers[0], *(cells.split(la, w) for la, w in zip(layers[1:-1], want[1:-1])), layers[-1]]
+
+
+def _milp_below_target(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,
+                       costs: list[FloatArray], through: list[FloatArray], mu: FloatArray, target: float,
+                       max_arcs: int, time_limit_s: float) -> float:
+    """``min(MILP, target)`` (s) over the arcs whose best chain is below ``target``; ``-inf`` when they are too
+    many (more than ``max_arcs``) or no time is left."""
+    below = [t < target for t in through]
+    count = sum(int(b.sum()) for b in below)
+    if count > max_arcs or time_limit_s <= 0.0:
+        return -np.inf
+    if count == 0:
+        return target
+    sub_layers, sub_arcs = cells.prune(layers, arcs, [np.where(b, t, np.inf) for b, t in zip(below, through)],
+                                       target)
+    sub_costs = [c[b] for c, b in zip(costs, below)]
+    value = milp_bound(cm, jm, sub_layers, sub_arcs, time_limit_s=time_limit_s, shifted=(sub_costs, mu))
+    return min(value, target)
 
 
 def _costs(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,

@@ -26,7 +26,6 @@ from services.planner.course_model import CourseModel, build_course_model
 from services.planner.diagnose import diagnose
 from services.planner.jump import JumpModel, flight
 from services.planner.polish import polish
-from services.planner.relaxation import milp_bound
 from shared.config import Course, RobotConfig
 from shared.errors import PlanningError
 
@@ -50,7 +49,8 @@ class PlanOptions:
     :param gap_tol: relative gap at which the plan is reported optimal.
     :param bound_budget_s: wall-clock budget of the bound (s); the gap reached is reported either way.
     :param bound_rounds: also stop the bound after this many refinement rounds (deterministic runs).
-    :param milp_max_arcs: solve the cvxpy relaxation only when at most this many arcs survive.
+    :param milp_max_arcs: each bound round, solve the cvxpy relaxation over the arcs on chains below the target
+        when there are at most this many (0: never).
     :param quick_bound: report only the planner's cached cell bound (a few ms, gap of a few %; for replanning
         within a control deadline) instead of the budgeted certificate.
     :param cancel: polled during the bound; when it returns true the solve raises
@@ -279,13 +279,8 @@ def _bound(cm: CourseModel, jm: JumpModel, cand: primal.Candidate, opts: PlanOpt
     """A proven lower bound (s) on the N-jump optimum from the start of ``cm``, within the options' budget."""
     budget = max(opts.bound_budget_s - (time.perf_counter() - t0), 0.0)
     res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, budget_s=budget,
-                      max_rounds=opts.bound_rounds, cancel=opts.cancel)
-    lb = res.lower_s
-    left = opts.bound_budget_s - (time.perf_counter() - t0)
-    n_arcs = sum(a.src.size for a in res.arcs)
-    if (cand.total_s - lb) > opts.gap_tol * cand.total_s and n_arcs <= opts.milp_max_arcs and left > 0:
-        lb = max(lb, milp_bound(cm, jm, res.layers, res.arcs, time_limit_s=left))
-    return min(lb, cand.total_s)
+                      max_rounds=opts.bound_rounds, cancel=opts.cancel, milp_max_arcs=opts.milp_max_arcs)
+    return min(res.lower_s, cand.total_s)
 
 
 def _infeasible_plan(cm: CourseModel, jm: JumpModel, n: int, opts: PlanOptions, t0: float) -> Plan:

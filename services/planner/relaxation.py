@@ -36,8 +36,16 @@ def _incidence(arcs: list[Arcs], layers: list[Layer], offsets: list[int], n_arcs
     return into, out
 
 
-def build_problem(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs]) -> cp.Problem:
-    """The mixed-integer relaxation; its optimal value is a lower bound on the N-jump optimum (s)."""
+def build_problem(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs], *,
+                  shifted: tuple[list[np.ndarray], np.ndarray] | None = None) -> cp.Problem:
+    """The mixed-integer relaxation; its optimal value is a lower bound on the N-jump optimum (s).
+
+    ``shifted = (costs, mu)`` adds the cell bound's Lagrangian cuts: per arc ``e`` of jump ``n``, ``costs[n][e]``
+    is a valid lower bound of ``t + mu[n+1]·x - mu[n]·xp`` over the arc's box, so ``t_e >= costs·y_e -
+    mu[n+1]·x_e + mu[n]·xp_e`` (the disaggregated ``x_e``, ``xp_e`` vanish with ``y_e``). Summed over a chain the
+    ``mu`` terms cancel exactly (consecutive jumps share their landing), so the relaxation is at least as tight as
+    the shifted cell DP, without its freedom to move a landing within a cell between two jumps.
+    """
     sizes = [a.src.size for a in arcs]
     offsets = [0, *np.cumsum(sizes).tolist()]
     m = offsets[-1]
@@ -54,6 +62,15 @@ def build_problem(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: lis
             t >= cp.multiply(b["t_lb"], y),
             t >= cp.multiply(b["t0"] - b["slope"] * b["a0"], y) + cp.multiply(b["slope"], a),
             cp.sum(y[offsets[0]:offsets[1]]) == 1]
+    if shifted is not None:
+        costs, mu = shifted
+        lag = np.concatenate(costs)
+        m0 = np.concatenate([np.full(a.src.size, mu[k]) for k, a in enumerate(arcs)])
+        m1 = np.concatenate([np.full(a.src.size, mu[k + 1]) for k, a in enumerate(arcs)])
+        finite = np.isfinite(lag)
+        cons.append(t >= cp.multiply(np.where(finite, lag, 0.0), y) - cp.multiply(m1, x) + cp.multiply(m0, xp))
+        if not finite.all():
+            cons.append(y[np.flatnonzero(~finite)] == 0)
     for k in range(1, len(layers) - 1):
         into, out = _incidence(arcs, layers, offsets, m, k)
         cons += [into @ y == out @ y, into @ x == out @ xp]
@@ -76,15 +93,17 @@ def _quiet_stdout() -> Iterator[None]:
 
 
 def milp_bound(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs], *,
-               time_limit_s: float) -> float:
+               time_limit_s: float, shifted: tuple[list[np.ndarray], np.ndarray] | None = None) -> float:
     """Solve the relaxation with HiGHS; returns its proven dual bound (s), ``-inf`` if none was proven."""
-    prob = build_problem(cm, jm, layers, arcs)
+    prob = build_problem(cm, jm, layers, arcs, shifted=shifted)
     try:
         with _quiet_stdout(), warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9, time_limit=max(time_limit_s, 0.01))
     except cp.SolverError:
         return -np.inf
+    if prob.status == cp.INFEASIBLE:  # no chain of these arcs at all
+        return np.inf
     extra = prob.solver_stats.extra_stats if prob.solver_stats is not None else None
     dual = getattr(extra, "mip_dual_bound", None)
     if dual is not None and np.isfinite(dual):
