@@ -9,7 +9,7 @@ import time
 from services.planner.core import Planner
 from shared import messages as m
 from shared import topics
-from shared.config import load_course, load_robot, resolve_course_path
+from shared.config import course_to_spec, load_course, load_robot, resolve_course_path
 from shared.runtime import Service
 from shared.zenoh_config import ZenohSettings
 from tests.conftest import poll_until
@@ -53,3 +53,28 @@ def test_replan_is_published_quick_then_certified(spawn, router_process):
         ref = Planner(load_course(course_path), load_robot()).replan((req.x_m, req.z_m), 3)
         assert cert.objective_s == ref.objective_s
     assert proc.poll() is None, proc.stderr()[-2000:]
+
+
+def test_worker_survives_a_failing_solve(router, monkeypatch):
+    """A bug in the core (any exception) is logged and counted; the next job is still planned."""
+    from services.planner import main as pm
+
+    course = load_course(resolve_course_path("course0"))
+    with Service("planner", router) as svc:
+        shell = pm.PlannerShell(svc, load_robot(), course)
+        real = shell._solve
+        calls = {"n": 0}
+
+        def flaky(job):
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise ValueError("need at least one array to concatenate")
+            real(job)
+
+        monkeypatch.setattr(shell, "_solve", flaky)
+        shell.start()  # the start-up plan fails ...
+        poll_until(lambda: svc.counters.dropped_bad == 1, timeout=30.0, what="the failed job counted")
+        assert "ValueError" in svc.counters.last_error
+        shell.on_course(course_to_spec(course))  # ... a new course still plans
+        poll_until(lambda: shell.active is not None, timeout=60.0, what="a plan after the failed job")
+        assert shell.active.status == "optimal"

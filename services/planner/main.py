@@ -130,10 +130,14 @@ class PlannerShell:
                 continue
             if job.reply is None and job.first_jump == 0 and self._newer_course_queued():
                 continue
-            if job.certify is not None:
-                self._certify(job)
-                continue
-            self._solve(job)
+            try:
+                if job.certify is not None:
+                    self._certify(job)
+                else:
+                    self._solve(job)
+            except Exception as exc:  # a solver bug must not stop the planner answering
+                self.svc.log.exception("planning job from jump %d failed", job.first_jump)
+                self.svc.counters.bad(f"planning failed: {type(exc).__name__}: {exc}")
 
     def _newer_course_queued(self) -> bool:
         with self._jobs.mutex:
