@@ -58,9 +58,12 @@ class ArcBounds:
     slope: FloatArray
 
 
-def _imul(alo: FloatArray, ahi: FloatArray, blo: FloatArray, bhi: FloatArray) -> tuple[FloatArray, FloatArray]:
-    c = np.stack(np.broadcast_arrays(alo * blo, alo * bhi, ahi * blo, ahi * bhi))
-    return c.min(axis=0), c.max(axis=0)
+def interval_mul(alo: FloatArray, ahi: FloatArray, blo: FloatArray,
+                 bhi: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Interval product ``[alo, ahi]·[blo, bhi]`` (elementwise, broadcasting)."""
+    p, q, r, s = alo * blo, alo * bhi, ahi * blo, ahi * bhi
+    return np.minimum(np.minimum(p, q), np.minimum(r, s)), np.maximum(np.maximum(p, q), np.maximum(r, s))
+
 
 
 def _isq(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -112,14 +115,14 @@ def _clearance_possible(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...],
         alpha = (box.x0 - box.p1 + jm.dx_foot - rc_hi, box.x1 - box.p0 + jm.dx_foot - rc_lo)
         p = (he - box.zp - rs_hi + jm.dz_foot, he - box.zp - rs_lo + jm.dz_foot)
         q = he - box.z
-        bd = _imul(*beta, *d)
-        bda = _imul(*bd, *alpha)
+        bd = interval_mul(*beta, *d)
+        bda = interval_mul(*bd, *alpha)
         term1 = np.maximum(u0 * bda[1], u1 * bda[1])
         b2 = _isq(*beta)
         term2 = np.where(q >= 0, -q * b2[0], -q * b2[1])
-        pbd = _imul(*p, *bd)
+        pbd = interval_mul(*p, *bd)
         d2 = _isq(*d)
-        pd2 = _imul(*p, *d2)
+        pd2 = interval_mul(*p, *d2)
         upper = term1 + term2 - 2.0 * pbd[0] - pd2[0]
         upper = np.minimum(upper, _corner_clearance(jm, box, (xe, he), th))
         ok &= ~mask | (upper >= 0)
@@ -150,20 +153,20 @@ def _corner_clearance(jm: JumpModel, box: ArcBoxes, edge: tuple[float, float],
     two_d = (2.0 * d[0], 2.0 * d[1])
     two_b = (2.0 * beta[0], 2.0 * beta[1])
     # dG/dd = u·β·(β + 2d) − 2p·β − 2p·d = u·β·(β + 2d) − 2p·(β + d)
-    ub = _imul(*u, *beta)
-    g_d = _isub(_imul(*ub, beta[0] + two_d[0], beta[1] + two_d[1]), _imul(2.0 * p[0], 2.0 * p[1],
+    ub = interval_mul(*u, *beta)
+    g_d = _isub(interval_mul(*ub, beta[0] + two_d[0], beta[1] + two_d[1]), interval_mul(2.0 * p[0], 2.0 * p[1],
                                                                          beta[0] + d[0], beta[1] + d[1]))
     # dG/dβ = u·d·(2β + d) − 2q·β − 2p·d
-    ud = _imul(*u, *d)
-    g_b = _isub(_isub(_imul(*ud, two_b[0] + d[0], two_b[1] + d[1]), _iscale(2.0 * q, *beta)),
-                _imul(2.0 * p[0], 2.0 * p[1], *d))
+    ud = interval_mul(*u, *d)
+    g_b = _isub(_isub(interval_mul(*ud, two_b[0] + d[0], two_b[1] + d[1]), _iscale(2.0 * q, *beta)),
+                interval_mul(2.0 * p[0], 2.0 * p[1], *d))
     # dG/dθ = sec²θ·β·d·(β + d) + r sinθ·dG/dβ + r cosθ·(2β·d + d²)
     sec2 = (1.0 / cos_hi**2, 1.0 / cos_lo**2)
-    bd = _imul(*beta, *d)
-    bda = _imul(*bd, beta[0] + d[0], beta[1] + d[1])
+    bd = interval_mul(*beta, *d)
+    bda = interval_mul(*bd, beta[0] + d[0], beta[1] + d[1])
     d2 = _isq(*d)
-    g_t = _iadd(_iadd(_imul(*sec2, *bda), _imul(jm.r * sin_lo, jm.r * sin_hi, *g_b)),
-                _imul(jm.r * cos_lo, jm.r * cos_hi, 2.0 * bd[0] + d2[0], 2.0 * bd[1] + d2[1]))
+    g_t = _iadd(_iadd(interval_mul(*sec2, *bda), interval_mul(jm.r * sin_lo, jm.r * sin_hi, *g_b)),
+                interval_mul(jm.r * cos_lo, jm.r * cos_hi, 2.0 * bd[0] + d2[0], 2.0 * bd[1] + d2[1]))
     known = ((g_d[0] >= 0) | (g_d[1] <= 0)) & ((g_b[0] >= 0) | (g_b[1] <= 0)) & ((g_t[0] >= 0) | (g_t[1] <= 0))
     x_c = np.where(g_d[0] >= 0, box.x1, box.x0)
     xp_c = np.where(g_b[0] >= 0, box.p0, box.p1)  # dG/dxp = −dG/dβ

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.optimize import lsq_linear
 
 from services.planner.arcs import ArcBoxes, possible
+from services.planner.arcs import interval_mul as _imul
 from services.planner.course_model import CourseModel
 from services.planner.jump import Edge, FloatArray, JumpModel
 from services.planner.primal import Candidate
@@ -100,12 +101,6 @@ class D:
         lo = np.where((self.lo <= 0) & (self.hi >= 0), 0.0, np.minimum(self.lo**2, self.hi**2))
         two = np.full(self.lo.shape, 2.0)
         return self.apply((lo, np.maximum(self.lo**2, self.hi**2)), (2 * self.lo, 2 * self.hi), (two, two))
-
-
-def _imul(alo: FloatArray, ahi: FloatArray, blo: FloatArray, bhi: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Interval product (``a`` broadcasts against ``b``'s leading gradient/Hessian axes)."""
-    p, q, r, s = alo * blo, alo * bhi, ahi * blo, ahi * bhi
-    return np.minimum(np.minimum(p, q), np.minimum(r, s)), np.maximum(np.maximum(p, q), np.maximum(r, s))
 
 
 def _outer(a: D, b: D) -> tuple[FloatArray, FloatArray]:
