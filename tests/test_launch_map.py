@@ -29,7 +29,7 @@ def map_robot():
 
 
 def test_predict_is_exact_on_the_grid_and_bilinear_between():
-    lm = LaunchMap.from_config(map_robot())
+    lm = LaunchMap(map_robot())
     for i, th in enumerate(THETAS):
         for j, f in enumerate(FORCES):
             v, a = lm.predict(th, f)
@@ -39,7 +39,7 @@ def test_predict_is_exact_on_the_grid_and_bilinear_between():
 
 
 def test_staging_inverts_the_launch_angle():
-    lm = LaunchMap.from_config(map_robot())
+    lm = LaunchMap(map_robot())
     f = 30.0
     v_want, a_want = 0.8 + 0.015 * f - 0.001 * (72.0 - 60.0), 72.0 + 1.0 + 0.015 * f
     th = lm.staging_for(v_want, a_want)
@@ -47,7 +47,7 @@ def test_staging_inverts_the_launch_angle():
 
 
 def test_force_lands_the_predicted_arc_on_the_target():
-    lm = LaunchMap.from_config(map_robot())
+    lm = LaunchMap(map_robot())
     contact = (1.0, 0.1)
     v, a = lm.predict(70.0, 37.0)
     target_x = float(lm.landing_x(v, a, contact, 0.2))
@@ -61,7 +61,7 @@ def test_force_lands_the_predicted_arc_on_the_target():
 
 def test_core_stages_at_the_inverted_angle_and_freezes_the_landing_force():
     robot = map_robot()
-    lm = LaunchMap.from_config(robot)
+    lm = LaunchMap(robot)
     plan = make_plan(theta_s=180.0 - 74.0, v=1.3)
     core = ControllerCore(robot, plan)
     theta_s = 180.0 - lm.staging_for(1.3, 74.0)
@@ -90,7 +90,7 @@ def test_bad_maps_name_the_field(change, field):
 
 
 def test_map_arrays_are_numpy():
-    lm = LaunchMap.from_config(map_robot())
+    lm = LaunchMap(map_robot())
     assert isinstance(lm.v_mps, np.ndarray) and lm.v_mps.shape == (3, 3)
 
 
@@ -99,7 +99,7 @@ def test_force_is_scaled_to_the_identified_stroke():
     robot = robot_with(map_robot(), control={**{f.name: getattr(map_robot().control, f.name)
                                                 for f in dataclasses.fields(map_robot().control)},
                                              "launch_map_stroke_m": ref})
-    lm = LaunchMap.from_config(robot)
+    lm = LaunchMap(robot)
     plan = make_plan(theta_s=180.0 - 74.0, v=1.3)
     core = ControllerCore(robot, plan)
     theta_s = core._theta_s_deg(0)

@@ -172,7 +172,7 @@ class _Jump:
     x_land_m: float
     dz_m: float
     contact_threshold_nm: float
-    z_land_m: float = 0.0
+    z_land_m: float
 
 
 def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
@@ -209,34 +209,31 @@ class LaunchTable:
         return _interp(launch_deg, self.theta_deg, per_angle)
 
 
-@dataclass(frozen=True)
 class LaunchMap:
     """Identified launch map (``control.launch_model = "map"``): for a staged leg angle and an exertion force,
     the launch of the planner's ballistic model (speed, angle) that fits the measured flight.
 
     The planner's model (``planner.*``): from a contact point, the foot starts at contact + r·(cos θ, sin θ)
     − r_f·(cos θ_f, sin θ_f) with velocity v·(cos θ, sin θ) and falls at g. Bilinear in (angle, force), held at
-    the grid's edges. Inversions work on a fine grid (once per plan and once per launch, not per tick).
+    the grid's edges. The inversions search a fine grid built once here, so a plan adoption (every jump's staging
+    angle) and a launch (one force) cost argmins on the tick, not a rebuilt grid.
     """
-
-    theta_deg: np.ndarray
-    force_n: np.ndarray
-    v_mps: np.ndarray
-    angle_deg: np.ndarray
-    g: float
-    r: float
-    foot_dx: float
-    foot_dz: float
 
     FINE = 201
 
-    @classmethod
-    def from_config(cls, robot: RobotConfig) -> LaunchMap:
+    def __init__(self, robot: RobotConfig) -> None:
         c, pm = robot.control, robot.planner
+        self.theta_deg = np.array(c.launch_map_theta_deg)
+        self.force_n = np.array(c.launch_map_force_n)
+        self.v_mps = np.array(c.launch_map_v_mps)
+        self.angle_deg = np.array(c.launch_map_angle_deg)
         thf = math.radians(pm.flight_theta_deg)
-        return cls(np.array(c.launch_map_theta_deg), np.array(c.launch_map_force_n), np.array(c.launch_map_v_mps),
-                   np.array(c.launch_map_angle_deg), pm.g_mps2, pm.takeoff_r_m, pm.flight_r_m * math.cos(thf),
-                   pm.flight_r_m * math.sin(thf))
+        self.g, self.r = pm.g_mps2, pm.takeoff_r_m
+        self.foot_dx, self.foot_dz = pm.flight_r_m * math.cos(thf), pm.flight_r_m * math.sin(thf)
+        self._fine_theta = np.linspace(self.theta_deg[0], self.theta_deg[-1], self.FINE)
+        self._fine_force = np.linspace(self.force_n[0], self.force_n[-1], 4 * self.FINE)  # the launch's search
+        grid_force = np.linspace(self.force_n[0], self.force_n[-1], self.FINE)
+        self._fine_v, self._fine_angle = self.predict(self._fine_theta[:, None], grid_force[None, :])
 
     def predict(self, theta_deg: np.ndarray | float, force_n: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """(speed m/s, angle deg) of the launch staged at ``theta_deg`` with ``force_n`` (broadcast)."""
@@ -266,18 +263,17 @@ class LaunchMap:
 
     def staging_for(self, v_mps: float, launch_deg: float) -> float:
         """The staged leg angle (deg) whose launch, at the force giving ``v_mps``, leaves at ``launch_deg``."""
-        th = np.linspace(self.theta_deg[0], self.theta_deg[-1], self.FINE)
-        f = np.linspace(self.force_n[0], self.force_n[-1], self.FINE)
-        v, ang = self.predict(th[:, None], f[None, :])
+        v, ang = self._fine_v, self._fine_angle
+        rows = np.arange(self._fine_theta.size)
         # per staged angle: the force whose speed is closest to v_mps, and the launch angle it gives
         col = np.argmin(np.abs(v - v_mps), axis=1)
-        err = np.abs(ang[np.arange(th.size), col] - launch_deg) + 10.0 * np.abs(v[np.arange(th.size), col] - v_mps)
-        return float(th[int(np.argmin(err))])
+        err = np.abs(ang[rows, col] - launch_deg) + 10.0 * np.abs(v[rows, col] - v_mps)
+        return float(self._fine_theta[int(np.argmin(err))])
 
     def force_for_landing(self, theta_deg: float, contact: tuple[float, float], target: tuple[float, float]) -> float:
         """The force (N) whose predicted arc from ``contact`` lands nearest ``target = (x, z)`` at the staged
         angle ``theta_deg`` (the lowest such force; the strongest if the target is out of reach)."""
-        f = np.linspace(self.force_n[0], self.force_n[-1], 4 * self.FINE)
+        f = self._fine_force
         v, ang = self.predict(theta_deg, f)
         x = self.landing_x(v, ang, contact, target[1])
         miss = np.where(np.isfinite(x), np.abs(x - target[0]), np.inf)
@@ -337,7 +333,7 @@ class ControllerCore:
         self._radius, self._flight_theta_deg = _checked_targets(robot, self._leg)
         self._limit = robot.servos.torque_limit_nm
         self._table = LaunchTable.from_config(robot) if robot.control.launch_model == "table" else None
-        self._map = LaunchMap.from_config(robot) if robot.control.launch_model == "map" else None
+        self._map = LaunchMap(robot) if robot.control.launch_model == "map" else None
         self.state = State.STAGING
         self.k = 0
         self.plan_id = -1
