@@ -68,6 +68,15 @@ class _Job:
     certify: m.Plan | None = None  # the quick replan (published) whose certificate this job computes
 
 
+def _run_core(planner: Planner, job: _Job, opts: PlanOptions) -> CorePlan:
+    """The pure core for a job: a replan keeps the course's jump count; past it (an earlier replan added jumps)
+    the fewest jumps to the goal; a course plan uses the job's count."""
+    if job.replan and job.course.n_jumps is not None and job.first_jump < job.course.n_jumps:
+        return planner.replan(job.start or (0.0, 0.0), job.first_jump, opts)
+    n = None if job.replan and job.course.n_jumps is not None else job.n_jumps
+    return planner.plan(job.start, replace(opts, n_jumps=n))
+
+
 class PlannerShell:
     """Owns the active course and plan; runs the pure core on a worker thread."""
 
@@ -152,20 +161,13 @@ class PlannerShell:
     def _solve(self, job: _Job) -> None:
         try:
             planner = self._planner_for(job.course)
-            if job.replan and job.course.n_jumps is not None and job.first_jump < job.course.n_jumps:
-                result = planner.replan(job.start or (0.0, 0.0), job.first_jump, PlanOptions(quick_bound=True))
-            else:
-                # a replan past the course's jump count (an earlier replan added jumps): fewest jumps to the goal
-                n = None if job.replan and job.course.n_jumps is not None else job.n_jumps
-                opts = PlanOptions(n_jumps=n, quick_bound=job.replan, bound_budget_s=self.robot.planner.bound_budget_s)
-                result = planner.plan(job.start, opts)
+            opts = PlanOptions(quick_bound=job.replan, bound_budget_s=self.robot.planner.bound_budget_s)
+            result = _run_core(planner, job, opts)
         except HopperError as exc:
             self.svc.log.error("planning failed: %s", exc)
             self.svc.counters.bad(str(exc))
             return
-        with self._lock:
-            self._ids += 1
-            msg = to_message(result, self._ids, job.first_jump, time.monotonic_ns())
+        msg = self._message(result, job.first_jump)
         self.svc.log.info("plan %d: %s, %d jumps from jump %d, objective %.6f s, gap %.2e, %.1f ms",
                           msg.plan_id, msg.status, len(msg.jumps), job.first_jump, msg.objective_s, msg.gap,
                           1e3 * msg.solve_time_s)
@@ -191,10 +193,7 @@ class PlannerShell:
         try:
             opts = PlanOptions(bound_budget_s=self.robot.planner.bound_budget_s,
                                cancel=lambda: not self._jobs.empty() or self.svc.stop_event.is_set())
-            if job.course.n_jumps is not None and job.first_jump < job.course.n_jumps:
-                result = self._planner.replan(job.start or (0.0, 0.0), job.first_jump, opts)
-            else:
-                result = self._planner.plan(job.start, opts)
+            result = _run_core(self._planner, job, opts)
         except BoundCancelled:
             self.svc.log.info("certificate of plan %d dropped: newer work is waiting", quick.plan_id)
             return
@@ -205,13 +204,17 @@ class PlannerShell:
             abs(a.x_land_m - b.x_land_m) <= 1e-9 for a, b in zip(result.jumps, quick.jumps))
         if not same or self.active is not quick:
             return
-        with self._lock:
-            self._ids += 1
-            msg = to_message(result, self._ids, job.first_jump, time.monotonic_ns())
+        msg = self._message(result, job.first_jump)
         self.svc.log.info("plan %d certifies plan %d: %s, bound %.6f s, gap %.2e, %.1f ms", msg.plan_id,
                           quick.plan_id, msg.status, msg.bound_s, msg.gap, 1e3 * msg.solve_time_s)
         self.active = msg
         self._pub.put(msg)
+
+    def _message(self, result: CorePlan, first_jump: int) -> m.Plan:
+        """The bus message of a core result, with the next plan id."""
+        with self._lock:
+            self._ids += 1
+            return to_message(result, self._ids, first_jump, time.monotonic_ns())
 
     def info(self) -> dict[str, Any]:
         a = self.active
