@@ -170,6 +170,17 @@ def _single_jump_plan(theta_deg: float) -> m.Plan:
                   gap=0.0, solve_time_s=0.0, start_x_m=0.0, start_z_m=0.0, first_jump=0, jumps=(pj,), message="")
 
 
+def _forced_launch(robot: RobotConfig, course: Course, theta_deg: float,
+                   force_n: float) -> tuple[RobotConfig, Course]:
+    """The rig started crouched at the staging angle of a ``theta_deg`` launch, whose every launch uses exactly
+    ``force_n`` (a one-row table that maps any speed to it), and the course without obstacles."""
+    rig = override(robot, "sim.start_theta_deg", str(180.0 - theta_deg))
+    rig = replace(rig, control=replace(rig.control, launch_model="table", launch_table_theta_deg=(theta_deg,),
+                                       launch_table_force_n=(force_n, force_n + 1e-9),
+                                       launch_table_v_mps=((0.0, 100.0),)))
+    return rig, replace(course, obstacles=[], restricted=[])
+
+
 def launch_speed(robot: RobotConfig, course: Course, theta_deg: float, force_n: float) -> tuple[float, float]:
     """One flat-ground launch at ``theta_deg`` with exertion force ``force_n``: (effective launch speed in m/s,
     touchdown foot x in m).
@@ -177,12 +188,7 @@ def launch_speed(robot: RobotConfig, course: Course, theta_deg: float, force_n: 
     The effective speed is the one for which the planner's ballistic model (planner.* of ``robot``) lands
     where the estimator saw the touchdown: it folds the launch-angle error into the speed.
     """
-    flat = replace(course, obstacles=[], restricted=[])
-    rig = override(robot, "sim.start_theta_deg", str(180.0 - theta_deg))
-    rig = replace(rig, control=replace(rig.control, launch_model="table", launch_table_theta_deg=(theta_deg,),
-                                       launch_table_force_n=(force_n, force_n + 1e-9),
-                                       launch_table_v_mps=((0.0, 100.0),)))
-    res = run_loop(rig, flat, 3.0, plan=_single_jump_plan(theta_deg))
+    res = run_loop(*_forced_launch(robot, course, theta_deg, force_n), 3.0, plan=_single_jump_plan(theta_deg))
     if not res.landings:
         return math.nan, math.nan
     x = res.landings[0].x
@@ -215,13 +221,8 @@ def launch_fit(robot: RobotConfig, course: Course, theta_deg: float,
     import numpy as np
     from scipy.optimize import least_squares
 
-    flat = replace(course, obstacles=[], restricted=[])
-    rig = override(robot, "sim.start_theta_deg", str(180.0 - theta_deg))
-    rig = replace(rig, control=replace(rig.control, launch_model="table", launch_table_theta_deg=(theta_deg,),
-                                       launch_table_force_n=(force_n, force_n + 1e-9),
-                                       launch_table_v_mps=((0.0, 100.0),)))
     ticks: list[tuple[float, str, float, float, float, float]] = []
-    run_loop(rig, flat, 3.0, plan=_single_jump_plan(theta_deg),
+    run_loop(*_forced_launch(robot, course, theta_deg, force_n), 3.0, plan=_single_jump_plan(theta_deg),
              on_tick=lambda fs, c: ticks.append((fs.stamp_ns * 1e-9, c.state, fs.foot_x_m, fs.foot_z_m,
                                                  fs.r_m, math.degrees(fs.theta_rad))))
     states = [t[1] for t in ticks]
