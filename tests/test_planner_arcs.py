@@ -36,6 +36,17 @@ def _boxes_around_edge(rng: np.random.Generator, n: int, edge_x: float) -> tuple
     return box, th0, th1
 
 
+def _samples(rng: np.random.Generator, box: ArcBoxes, th0: np.ndarray, th1: np.ndarray,
+             per_box: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``per_box`` uniform points (take-off x, landing x, θ) in every box and θ interval, with their box index."""
+    i = np.repeat(np.arange(th0.size), per_box)
+    u = rng.random((3, i.size))
+    xp = box.p0[i] + u[0] * (box.p1[i] - box.p0[i])
+    x = box.x0[i] + u[1] * (box.x1[i] - box.x0[i])
+    th = th0[i] + u[2] * (th1[i] - th0[i])
+    return i, xp, x, th
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_possible_never_rules_out_a_feasible_jump(seed: int) -> None:
     rng = np.random.default_rng(7 + seed)
@@ -43,12 +54,7 @@ def test_possible_never_rules_out_a_feasible_jump(seed: int) -> None:
     edge = Edge(x_m=1.0, height_m=float(rng.uniform(0.1, 0.45)), is_front=bool(seed % 2), obstacle=0)
     box, th0, th1 = _boxes_around_edge(rng, 4000, edge.x_m)
     ok = possible(jm, box, (edge,), th0, th1)
-    m = 64
-    i = np.repeat(np.arange(th0.size), m)
-    u = rng.random((3, i.size))
-    xp = box.p0[i] + u[0] * (box.p1[i] - box.p0[i])
-    x = box.x0[i] + u[1] * (box.x1[i] - box.x0[i])
-    th = th0[i] + u[2] * (th1[i] - th0[i])
+    i, xp, x, th = _samples(rng, box, th0, th1)
     mg = margins(jm, xp, box.zp[i], x, box.z[i], theta=th, edges=(edge,))
     feasible = np.all(mg >= 0, axis=1)
     assert feasible.sum() > 500, "the sample must hold feasible jumps to test anything"
@@ -64,12 +70,7 @@ def test_corner_clearance_is_the_maximum_over_the_box(seed: int) -> None:
     corner = _corner_clearance(jm, box, (xe, he), (th0, th1, np.tan(th0), np.tan(th1)))
     known = np.isfinite(corner)
     assert known.mean() > 0.5, "the monotone case should be the common one on small boxes"
-    m = 64
-    i = np.repeat(np.arange(th0.size), m)
-    u = rng.random((3, i.size))
-    xp = box.p0[i] + u[0] * (box.p1[i] - box.p0[i])
-    x = box.x0[i] + u[1] * (box.x1[i] - box.x0[i])
-    th = th0[i] + u[2] * (th1[i] - th0[i])
+    i, xp, x, th = _samples(rng, box, th0, th1)
     beta = xe - xp - jm.r * np.cos(th) + jm.dx_foot
     d = x - xe
     p = he - box.zp[i] - jm.r * np.sin(th) + jm.dz_foot
