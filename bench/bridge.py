@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
-import signal
 import statistics
 import subprocess
 import sys
@@ -34,6 +33,7 @@ import moteus
 from moteus.protocol import Register, parse_registers
 from moteus.transport_device import Frame, TransportDevice
 
+from hopper_cli.procs import terminate
 from services.motor_bridge.core import SERVO_NAMES, AuxEncoderSource, BridgeCore, ServoReply
 from services.motor_bridge.main import make_controllers
 from services.sim.model import default_start_pose
@@ -277,13 +277,8 @@ class Bench:
 
     def stop(self, name: str) -> None:
         proc = self.procs.pop(name, None)
-        if proc is not None and proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5.0)
+        if proc is not None:
+            terminate(proc, 10.0, name)
 
     def close(self) -> None:
         for name in reversed(list(self.procs)):

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import queue
-import signal
 import socket
 import statistics
 import subprocess
@@ -26,6 +25,7 @@ from typing import Any
 
 import zenoh
 
+from hopper_cli.procs import terminate
 from shared import messages as m
 from shared import topics as t
 from shared.errors import HopperError
@@ -133,13 +133,7 @@ def _start_router(endpoint: str) -> subprocess.Popen[bytes]:
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5.0)
+    terminate(proc, 10.0)
 
 
 def bench_bus_rtt(endpoint: str, count: int, warmup: int) -> tuple[list[int], int]:

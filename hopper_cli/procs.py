@@ -37,6 +37,21 @@ def script_path(script: str) -> str:
     return str(cand) if cand.exists() else script
 
 
+def terminate(popen: subprocess.Popen[bytes], grace_s: float = 5.0, name: str = "") -> int | None:
+    """Stop a process: SIGTERM, then SIGKILL if it is still running after ``grace_s``; its exit code."""
+    if popen.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            popen.send_signal(signal.SIGTERM)
+        try:
+            popen.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop within %.1f s; killing it", name or popen.args, grace_s)
+            with contextlib.suppress(ProcessLookupError):
+                popen.kill()
+            popen.wait(5.0)
+    return popen.returncode
+
+
 @dataclass
 class Proc:
     name: str
@@ -83,16 +98,7 @@ class ProcessGroup:
 
     def _stop(self, p: Proc, grace_s: float) -> int | None:
         p.stopped = True
-        if p.alive():
-            with contextlib.suppress(ProcessLookupError):
-                p.popen.send_signal(signal.SIGTERM)
-            try:
-                p.popen.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within %.1f s; killing it", p.name, grace_s)
-                with contextlib.suppress(ProcessLookupError):
-                    p.popen.kill()
-                p.popen.wait(5.0)
+        terminate(p.popen, grace_s, p.name)
         if p.log_file is not None and not p.log_file.closed:
             p.log_file.close()
         return p.popen.returncode
