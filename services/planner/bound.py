@@ -91,10 +91,10 @@ def _milp_below_target(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer]
                        costs: list[FloatArray], through: list[FloatArray], mu: FloatArray, target: float,
                        max_arcs: int, time_limit_s: float) -> float:
     """``min(MILP, target)`` (s) over the arcs whose best chain is below ``target``; ``-inf`` when they are too
-    many (more than ``max_arcs``) or no time is left."""
+    many (more than ``max_arcs``)."""
     below = [t < target for t in through]
     count = sum(int(b.sum()) for b in below)
-    if count > max_arcs or time_limit_s <= 0.0:
+    if count > max_arcs:
         return -np.inf
     if count == 0:
         return target
