@@ -16,6 +16,18 @@ loop (:mod:`services.sim.replay`, from each EXERTION start to the logged touchdo
 hip height best (RMS).  The statics of quiet STAGING samples give a third, independent estimate of the
 counterbalance, reported for comparison (joint friction makes it only good to ~10 %).
 
+Two more values come from the motor logs (``record.csv``) alone, without the simulator:
+
+* ``servo_stall_torque_nm`` / ``servo_no_load_speed_rps`` -- the servos' torque-speed line (servo side).
+  A driving sample whose measured torque stays below the torque commanded one row earlier (ROBOT_FACTS §5:
+  the measured torque trails the command by a row) is *saturated*: it lies on the motor's envelope.  The line
+  is the least-squares fit to the saturated samples faster than ``ENVELOPE_MIN_RPS``, constrained to lie on or
+  above every torque a servo actually delivered at its speed (an envelope cannot be below a measured torque).
+* the *lift-off radius* -- the leg length at the last sample before the foot rises (foot height from the
+  encoders and the leg kinematics).  The thesis' 130 Hz loop with its one-row command delay keeps pushing
+  after its 0.20 m trigger, so the real stroke ends later; it is reported (median over the launches) as the
+  reference for ``triggers.takeoff_r_m`` of a faster loop.  Not written: the trigger is a controller value.
+
 Run ``python -m services.sim.calibrate`` for the report (about 10 s), ``--write`` to put the values into
 the robot TOML.
 """
@@ -30,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cvxpy as cp
 import mujoco
 import numpy as np
 from moteus.protocol import Mode, Register
@@ -40,8 +53,8 @@ from services.sim.model import Pose, pitch_for_foot_height, pose_from_encoders, 
 from services.sim.replay import logged_flights, phase_starts, replay_torques
 from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
-from shared.kinematics import LegGeometry, leg_fk, leg_ik
-from shared.recorded_runs import ThesisRun, load_run, thesis_runs_dir
+from shared.kinematics import LegGeometry, RigKinematics, leg_fk, leg_ik, leg_polar
+from shared.recorded_runs import EncoderLog, ThesisRun, load_run, thesis_runs_dir
 from shared.service_cli import apply_overrides, run_main
 
 FLIGHT_RUNS = ("full_run", "nahaufnahmen", "nahaufnahmen_2", "self_short_v2", "self_middle_v7")
@@ -57,6 +70,14 @@ COUNTERBALANCE_MARGIN_NM = 0.05  # ...and starts this far below it (the inertia 
 COUNTERBALANCE_XTOL_NM = 0.05
 COUNTERBALANCE_MAX_NM = 1000.0
 REPLAY_JUMPS = tuple(range(1, 12))  # full_run's jumps without the backflip (jump 12)
+MOTOR_RUNS = ("full_run", "self_short_v2", "self_middle_v7", "prelim_one_hurdle_wide_2023.08.07_18.39.54",
+              "prelim_one_hurdle_wide_2023.08.07_18.47.31", "prelim_one_hurdle_wide_2023.08.07_18.50.51")
+ENVELOPE_MIN_COMMAND_NM = 1.0  # servo side: smaller commands never reach the envelope
+ENVELOPE_SAT_MARGIN_NM = 0.25  # servo side: measured this far below the command = saturated
+ENVELOPE_MIN_SPEED_RPS = 0.3  # the delivered-torque constraints start here (servo side)
+ENVELOPE_MIN_RPS = 3.0  # the fit uses saturated samples faster than this (servo side; knee ~9.4 rad/s)
+LIFTOFF_RISE_M = 0.01  # the foot has left the ground once it is this far above its height at EXERTION start
+LIFTOFF_MAX_ROWS = 40
 
 
 # ------------------------------------------------------------------------------------------- data
@@ -97,6 +118,85 @@ def flight_fits(robot: RobotConfig, runs: Sequence[ThesisRun]) -> list[FlightFit
             sel = seg[TRIM_ROWS:-TRIM_ROWS]
             accel, v0 = fit_parabola(log.time[sel], z[sel])
             out.append(FlightFit(run.name, float(log.time[seg[0]]), accel, v0))
+    return out
+
+
+# ------------------------------------------------------------------------------------------- motor envelope
+@dataclass(frozen=True)
+class TorqueSpeedLine:
+    """The servos' torque-speed line, servo side: ``stall * (1 - speed / no_load)``."""
+
+    stall_torque_nm: float
+    no_load_speed_rps: float
+    fitted: int  # saturated samples in the fit
+    constraints: int  # delivered-torque samples it stays above
+    rms_nm: float
+
+    def torque_nm(self, speed_rps: np.ndarray | float) -> np.ndarray | float:
+        return self.stall_torque_nm * (1.0 - np.abs(speed_rps) / self.no_load_speed_rps)
+
+
+def driving_samples(robot: RobotConfig, runs: Sequence[ThesisRun]) -> tuple[np.ndarray, np.ndarray]:
+    """Servo-side (speed rev/s, measured torque Nm, torque commanded a row earlier Nm) of every sample of both
+    joints whose command drives the motion (command and speed of one sign, command >= ENVELOPE_MIN_COMMAND_NM);
+    returned as (saturated, unsaturated) arrays of shape (n, 3)."""
+    rows = []
+    for run in runs:
+        rec = run.record
+        if rec is None:
+            continue
+        for servo, vel, tau, cmd in ((robot.servos.hip, rec.hip_vel, rec.hip_tau, rec.hip_tau_des),
+                                     (robot.servos.knee, rec.knee_vel, rec.knee_tau, rec.knee_tau_des)):
+            g = servo.gear_ratio
+            v, t, c = vel[2:] * g / (2.0 * math.pi), tau[2:] / g, cmd[1:-1] / g  # row 0's command is not real
+            drive = (np.sign(c) == np.sign(v)) & (np.abs(c) >= ENVELOPE_MIN_COMMAND_NM) & (np.sign(t) == np.sign(c))
+            rows.append(np.column_stack([np.abs(v), np.abs(t), np.abs(c)])[drive])
+    a = np.concatenate(rows) if rows else np.zeros((0, 3))
+    sat = a[:, 1] < a[:, 2] - ENVELOPE_SAT_MARGIN_NM
+    return a[sat], a[~sat]
+
+
+def fit_torque_speed(saturated: np.ndarray, delivered: np.ndarray) -> TorqueSpeedLine:
+    """The torque-speed line through the saturated (speed, torque) samples faster than ENVELOPE_MIN_RPS, on or
+    above every delivered sample faster than ENVELOPE_MIN_SPEED_RPS (least squares under linear constraints).
+
+    :raises HopperError: too few saturated samples, or no line with a positive stall torque and speed.
+    """
+    fit = saturated[saturated[:, 0] > ENVELOPE_MIN_RPS]
+    above = delivered[delivered[:, 0] > ENVELOPE_MIN_SPEED_RPS]
+    if len(fit) < 5:
+        raise HopperError(f"only {len(fit)} saturated samples faster than {ENVELOPE_MIN_RPS} rev/s: no envelope fit")
+    stall, slope = cp.Variable(), cp.Variable()
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(stall + slope * fit[:, 0] - fit[:, 1])),
+                         [stall + slope * above[:, 0] >= above[:, 1], slope <= 0.0])
+    problem.solve(solver=cp.CLARABEL)
+    if problem.status != cp.OPTIMAL or stall.value is None or slope.value is None or float(slope.value) >= 0.0:
+        raise HopperError(f"the torque-speed fit failed ({problem.status})")
+    s0, k = float(stall.value), float(slope.value)
+    rms = float(np.sqrt(np.mean((s0 + k * fit[:, 0] - fit[:, 1]) ** 2)))
+    return TorqueSpeedLine(s0, -s0 / k, len(fit), len(above), rms)
+
+
+def liftoff_radii(robot: RobotConfig, runs: Sequence[ThesisRun]) -> list[float]:
+    """The leg length (m) at the last sample before the foot rises ``LIFTOFF_RISE_M`` above its height at the
+    start of EXERTION, for every launch of ``runs`` (encoder logs)."""
+    kin = RigKinematics.from_config(robot.geometry)
+    leg = kin.leg
+    out = []
+    for run in runs:
+        log = run.encoder
+        if log is None:
+            continue
+
+        def foot_z(i: int, log: EncoderLog = log) -> float:
+            return kin.cylinder_pose(float(log.pitch_pos[i]), float(log.yaw_pos[i]), float(log.hip[i]),
+                                     float(log.knee[i])).foot_z_m
+        for row in phase_starts(log, "EXERTION"):
+            z0 = foot_z(row)
+            for i in range(row + 1, min(row + LIFTOFF_MAX_ROWS, len(log.time))):
+                if foot_z(i) > z0 + LIFTOFF_RISE_M:
+                    out.append(leg_polar(float(log.hip[i - 1]), float(log.knee[i - 1]), leg)[0])
+                    break
     return out
 
 
@@ -287,10 +387,10 @@ def calibrate(robot: RobotConfig, runs: Sequence[ThesisRun], fit_run: ThesisRun,
                        simulated_deceleration(with_boom(robot, cb, ib), v0))
 
 
-def write_values(path: Path, cal: Calibration) -> None:
-    """Replace the two identified ``[sim]`` values in a robot TOML, keeping its layout and comments."""
+def write_values(path: Path, values: dict[str, float]) -> None:
+    """Replace identified ``[sim]`` values (key -> value) in a robot TOML, keeping its layout and comments."""
     text = path.read_text()
-    for key, value in (("boom_inertia_kgm2", cal.boom_inertia_kgm2), ("counterbalance_nm", cal.counterbalance_nm)):
+    for key, value in values.items():
         def sub(mt: re.Match[str], value: float = value) -> str:
             number = f"{value:.4g}"
             return mt.group(1) + number + " " * max(1, len(mt.group(2)) + len(mt.group(3)) - len(number))
@@ -313,6 +413,8 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="thesis_leg_v2", help="robot config name or TOML path")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides")
     parser.add_argument("--runs", default=",".join(FLIGHT_RUNS), help="thesis runs whose flights and statics count")
+    parser.add_argument("--motor-runs", default=",".join(MOTOR_RUNS),
+                        help="thesis runs whose motor records give the torque-speed line")
     parser.add_argument("--fit-run", default="full_run", help="thesis run whose launches are replayed")
     parser.add_argument("--course", default="seed_parkour", help="the course --fit-run was recorded on")
     parser.add_argument("--write", action="store_true", help="write the identified values into the robot TOML")
@@ -321,9 +423,20 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     path = resolve_robot_path(args.robot)
     robot = apply_overrides(load_robot(path), args.overrides)
+    line = fit_torque_speed(*driving_samples(robot, load_runs([r for r in args.motor_runs.split(",") if r])))
+    print(f"servo_stall_torque_nm = {line.stall_torque_nm:.4g}   # torque-speed line: {line.fitted} saturated "
+          f"samples, RMS {line.rms_nm:.2f} Nm, above {line.constraints} delivered torques")
+    print(f"servo_no_load_speed_rps = {line.no_load_speed_rps:.4g}")
+    robot = dataclasses.replace(robot, sim=dataclasses.replace(robot.sim, servo_stall_torque_nm=line.stall_torque_nm,
+                                                               servo_no_load_speed_rps=line.no_load_speed_rps))
+    runs = load_runs([r for r in args.runs.split(",") if r])
+    radii = liftoff_radii(robot, runs)
+    if radii:
+        q = np.percentile(radii, [10, 50, 90])
+        print(f"lift-off radius of {len(radii)} real launches: median {q[1]:.3f} m (10-90 % {q[0]:.3f}-{q[2]:.3f}); "
+              f"the thesis trigger is {robot.triggers.takeoff_r_m} m")
     (fit_run,) = load_runs([args.fit_run])
-    cal = calibrate(robot, load_runs([r for r in args.runs.split(",") if r]), fit_run,
-                    load_course(resolve_course_path(args.course)), REPLAY_JUMPS)
+    cal = calibrate(robot, runs, fit_run, load_course(resolve_course_path(args.course)), REPLAY_JUMPS)
     net = robot.sim.gravity_mps2 * robot.masses.boom_mass_kg * robot.sim.boom_com_m - cal.counterbalance_nm
     print(f"measured hip deceleration in flight: {-cal.measured_accel_mps2:.3f} m/s^2 "
           f"(sd {cal.measured_accel_sd:.3f}, {cal.flights} flights; mean launch {cal.launch_v0_mps:.2f} m/s)")
@@ -334,7 +447,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"  boom net moment at level {net:+.2f} Nm (boom_com_m = {robot.sim.boom_com_m} assumed); statics of "
           f"{cal.static_samples} quiet STAGING samples say counterbalance {cal.static_counterbalance_nm:.2f} Nm")
     if args.write:
-        write_values(path, cal)
+        write_values(path, {"servo_stall_torque_nm": line.stall_torque_nm,
+                            "servo_no_load_speed_rps": line.no_load_speed_rps,
+                            "boom_inertia_kgm2": cal.boom_inertia_kgm2, "counterbalance_nm": cal.counterbalance_nm})
         print(f"written to {path}")
     return 0
 
