@@ -164,7 +164,9 @@ def test_launch_table_config_is_checked() -> None:
 
     robot = load_robot(resolve_robot_path("sim_tuned"))
     assert robot.control.launch_model == "table"
+    forces = list(robot.control.launch_table_force_n)
+    forces[0], forces[1] = forces[1], forces[0]  # same length, no longer ascending
     with pytest.raises(ConfigError, match="ascending"):
-        override(robot, "control.launch_table_force_n", "[15.0, 5.0, 35.0, 45.0, 55.0]")
+        override(robot, "control.launch_table_force_n", str(forces))
     with pytest.raises(ConfigError, match="rows"):
         override(robot, "control.launch_table_theta_deg", "[65.0, 70.0]")
