@@ -12,7 +12,7 @@ import pytest
 from services.planner import checker
 from services.planner.cli import run_cli
 from services.planner.core import Plan, Planner, PlanOptions, plan, replan
-from services.planner.course_model import build_course_model
+from services.planner.course_model import build_course_model, snap_start
 from shared.config import Course, Obstacle, RestrictedArea, load_course, load_robot, resolve_course_path
 from shared.errors import ConfigError
 
@@ -184,7 +184,8 @@ def test_replan_from_every_perturbed_landing_certified(plans, robot):
             where = f"landing {k} {dx:+.2f} m"
             assert r.status == "optimal" and r.gap <= 1e-4, f"{where}: {r.message}"
             assert r.bound_s <= r.objective_s + 1e-12
-            assert r.start_x_m == pytest.approx(j.x_land_m + dx)
+            # a start at box height just past the box's edge is planned from the edge (snap_start)
+            assert r.start_x_m == pytest.approx(snap_start(course, j.x_land_m + dx, j.z_land_m))
             assert _check(course, robot, r) == [], where
             assert r.jumps[-1].x_land_m == pytest.approx(course.goal_x_m, abs=1e-9)
 
@@ -222,6 +223,17 @@ def test_course_model_rejects_bad_start():
         build_course_model(load_course(resolve_course_path("course0")), start=(2.0, 0.0))
     with pytest.raises(ConfigError):
         build_course_model(load_course(resolve_course_path("course0")), start=(math.nan, 0.0))
+
+
+def test_a_start_on_a_box_edge_is_planned_from_the_box_top():
+    course = load_course(resolve_course_path("course0"))  # box 0.65-0.75 m, 0.2 m high
+    edge = build_course_model(course, start=(0.642, 0.197))  # foot resting on the front edge, from the box
+    assert edge.start_x_m == pytest.approx(0.65)
+    assert build_course_model(course, start=(0.642, 0.0)).start_x_m == pytest.approx(0.642)  # on the floor
+    assert build_course_model(course, start=(0.61, 0.197)).start_x_m == pytest.approx(0.61)  # beyond the margin
+    assert build_course_model(course, start=(0.70, 0.2)).start_x_m == pytest.approx(0.70)  # on top: unchanged
+    p = replan(course, load_robot(), (0.642, 0.197), 2, options=FAST)
+    assert p.status == "optimal" and p.jumps[0].x_takeoff_m == pytest.approx(0.65)
 
 
 def test_cli_json(capsys):

@@ -6,6 +6,11 @@ start that must be finite and before the goal, this module derives:
 * **segments**: closed x intervals (m) where a landing is allowed, each on one surface (floor or a box top),
   at least ``edge_margin_m`` from every edge and outside every restricted area;
 * **edges**: every front edge (foot must clear it at H + Mv) and back edge (knee must clear it at H + Mv).
+
+A measured start that stands on a box (its height nearer the box top than the floor) but lies just off the box's
+top in x -- the foot sphere resting on the box's edge, or an estimate a little off -- is taken as the nearest
+point of that top, when it is no more than ``edge_margin_m`` outside it (:func:`snap_start`): otherwise the
+planner would see a start in front of the box that has to clear it from box height.
 """
 
 from __future__ import annotations
@@ -74,6 +79,15 @@ def _subtract(lo: float, hi: float, holes: list[tuple[float, float]]) -> list[tu
     return [(p, q) for p, q in parts if q >= p]
 
 
+def snap_start(course: Course, x_m: float, z_m: float) -> float:
+    """The start x (m) on the box top a measured start ``(x_m, z_m)`` stands on, if it lies at most
+    ``course.edge_margin_m`` outside that top; else ``x_m`` unchanged."""
+    for o in course.obstacles:
+        if z_m > o.height_m / 2.0 and o.front_m - course.edge_margin_m <= x_m <= o.back_m + course.edge_margin_m:
+            return min(max(x_m, o.front_m), o.back_m)
+    return x_m
+
+
 def build_course_model(course: Course, start: tuple[float, float] | None = None) -> CourseModel:
     """Derive segments and edges; ``start`` is a measured landing ``(x, z)`` (m), default the course start.
 
@@ -88,6 +102,7 @@ def build_course_model(course: Course, start: tuple[float, float] | None = None)
         sx, sz = float(start[0]), float(start[1])
         if not (math.isfinite(sx) and math.isfinite(sz)):
             raise ConfigError("start", "must be finite", start)
+        sx = snap_start(course, sx, sz)
     if sx >= course.goal_x_m:
         raise ConfigError("start", f"must lie before the goal ({course.goal_x_m} m)", sx)
     holes = [(r.x_m - r.half_width_m, r.x_m + r.half_width_m) for r in course.restricted]
