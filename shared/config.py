@@ -171,6 +171,10 @@ class Triggers:
     landed_r_max_m: float = field(metadata=_pos("m"))
     align_speed_max_mps: float = field(metadata={"min": 0.0})
     align_theta_tol_deg: float = field(metadata={"min": 0.0})
+    # REPOSITION -> STAGING also when the leg has been settled (foot speed < align_speed_max_mps) this long
+    # outside the angle window: friction can hold the soft REPOSITION PD short of it for ever, while the
+    # stiffer STAGING PD closes the gap.  0 = never (the thesis rule)
+    align_timeout_s: float = field(default=0.0, metadata={"min": 0.0, "unit": "s"})
 
     def validate(self) -> None:
         if self.launch_r_min_m > self.launch_r_max_m:
@@ -195,6 +199,11 @@ class Control:
     input_staleness_s: float = field(metadata=_pos("s"))
     replan_timeout_s: float = field(metadata=_pos("s"))
     g_feedback_mps2: float = field(metadata=_pos("m/s^2"))
+    # replan mode: before a launch, the foot must still be within this distance (m) of the plan's take-off point;
+    # a foot that slid further (a landing that settles, a foot that slips off a box) asks for a new plan from
+    # where it is, at most replan_drift_max times per jump.  0 disables the check
+    replan_drift_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
+    replan_drift_max: int = field(default=2, metadata={"min": 0})
     # exertion force: "energy" = the thesis' F = m v^2 / (2 d) (masses.exertion_mass_kg); "table" = a launch
     # table identified on the rig or sim: per planned launch angle (launch_table_theta_deg, ascending) the
     # effective launch speed (m/s, ascending) that each force in launch_table_force_n (N, ascending) gives

@@ -464,6 +464,65 @@ def test_replan_needs_the_estimators_foot_position() -> None:
     assert core.step(LAUNCH)[0].state == State.EXERTION.value
 
 
+def _replanned_to(core: ControllerCore, x_m: float, t_s: float) -> None:
+    """Answer the core's pending replan with jump 1 taking off at ``x_m``."""
+    answer = make_plan(1, plan_id=core.plan_id + 1, first_jump=1)
+    answer = dataclasses.replace(answer, jumps=(dataclasses.replace(answer.jumps[0], x_takeoff_m=x_m),))
+    _, events = core.step(dataclasses.replace(pose(0.14, 100.0), t_s=t_s, plan=answer))
+    assert "plan_adopted" in [e.event for e in events]
+
+
+def test_a_foot_that_slid_off_the_takeoff_point_asks_for_a_new_plan_before_launching() -> None:
+    robot = robot_with(control={"feedback": "replan", "replan_drift_m": 0.01, "replan_drift_max": 2})
+    core = core_in(State.REPOSITION, robot)
+    cmd, _ = core.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.5, foot_z_m=0.0))
+    assert cmd.replan is not None
+    _replanned_to(core, 0.5, 10.01)
+    # the plan takes off at x = 0.5; the settled foot is 0.5 + 0.02: no launch, a new request from there
+    cmd, events = core.step(dataclasses.replace(LAUNCH, t_s=10.02, foot_x_m=0.52, foot_z_m=0.0))
+    assert cmd.state == State.STAGING.value and cmd.replan is not None and cmd.replan.x_m == 0.52
+    (drift,) = [e for e in events if e.event == "takeoff_drift"]
+    assert drift.values["drift_m"] == pytest.approx(0.02)
+    _replanned_to(core, 0.52, 10.03)
+    cmd, _ = core.step(dataclasses.replace(LAUNCH, t_s=10.04, foot_x_m=0.525, foot_z_m=0.0))  # within 1 cm
+    assert cmd.state == State.EXERTION.value and cmd.replan is None
+
+
+def test_drift_replans_are_bounded_per_jump_and_off_by_default() -> None:
+    robot = robot_with(control={"feedback": "replan", "replan_drift_m": 0.01, "replan_drift_max": 1})
+    core = core_in(State.REPOSITION, robot)
+    core.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.5, foot_z_m=0.0))
+    _replanned_to(core, 0.5, 10.01)
+    assert core.step(dataclasses.replace(LAUNCH, t_s=10.02, foot_x_m=0.6, foot_z_m=0.0))[0].replan is not None
+    _replanned_to(core, 0.5, 10.03)  # an answer that still misses the foot: the one allowed drift replan is spent
+    cmd, _ = core.step(dataclasses.replace(LAUNCH, t_s=10.04, foot_x_m=0.6, foot_z_m=0.0))
+    assert cmd.state == State.EXERTION.value and cmd.replan is None
+    assert ROBOT.control.replan_drift_m == 0.0  # the thesis config: no drift check
+    plain = core_in(State.REPOSITION, robot_with(control={"feedback": "replan"}))
+    plain.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.5, foot_z_m=0.0))
+    _replanned_to(plain, 0.5, 10.01)
+    assert plain.step(dataclasses.replace(LAUNCH, t_s=10.02, foot_x_m=0.7, foot_z_m=0.0))[0].state == "EXERTION"
+
+
+def test_a_settled_leg_outside_the_angle_window_goes_to_staging_after_the_align_timeout() -> None:
+    off = pose(0.14, TH_S - 8.0)  # settled, 8 deg outside the 5 deg window
+    thesis = core_in(State.REPOSITION)
+    for i in range(100):
+        thesis.step(dataclasses.replace(off, t_s=10.0 + 0.1 * i))
+    assert thesis.state is State.REPOSITION  # the thesis rule waits for ever
+    robot = robot_with(triggers={"align_timeout_s": 0.5})
+    core = core_in(State.REPOSITION, robot)
+    core.step(dataclasses.replace(off, t_s=10.0))
+    core.step(dataclasses.replace(off, t_s=10.4))
+    moving = pose(0.14, TH_S - 8.0, speed=0.5)
+    core.step(dataclasses.replace(moving, t_s=10.45))  # moving again: the settled stretch starts over
+    core.step(dataclasses.replace(off, t_s=10.6))
+    core.step(dataclasses.replace(off, t_s=11.0))
+    assert core.state is State.REPOSITION
+    core.step(dataclasses.replace(off, t_s=11.1))
+    assert core.state is State.STAGING
+
+
 # ------------------------------------------------------------------------------------- backflip
 def test_backflip_turns_the_last_flight_and_final_staging_by_a_full_circle() -> None:
     robot = robot_with(control={"backflip": True})

@@ -23,7 +23,8 @@ the robot config (``states.*``, ``triggers.*``, ``contact.*``, ``control.*``, ``
 Events (``Event.event``): ``transition`` (values: r, theta, foot speed, measured torques; on entry to
 EXERTION also v_des, v_real, force, stroke), ``hold``/``resume`` (safe posture on and off, values name the
 reason), ``stop``, ``torque_clip`` (first tick of each clipping episode), ``plan_adopted``,
-``plan_ignored``, ``plan_rejected``, ``replan_request``, ``replan_timeout``.  An event's ``jump`` is k
+``plan_ignored``, ``plan_rejected``, ``replan_request``, ``replan_timeout``, ``takeoff_drift`` (the foot
+slid off the plan's take-off point before the launch; a replan request follows).  An event's ``jump`` is k
 after it (the FLIGHT entry already counts the jump it starts), like the command's.
 
 Torques are in Nm, angles in rad unless a name says ``_deg``, lengths in m, speeds in m/s, times in s.
@@ -173,6 +174,8 @@ class _Jump:
     dz_m: float
     contact_threshold_nm: float
     z_land_m: float
+    x_takeoff_m: float = math.nan  # the plan's take-off point (parkour frame, m)
+    z_takeoff_m: float = math.nan
 
 
 def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
@@ -344,6 +347,9 @@ class ControllerCore:
         self._force = (0.0, 0.0)
         self._feedback: tuple[int, float, float] | None = None
         self._pending: tuple[int, int, float] | None = None  # (request id, jump, deadline s)
+        self._settled_since: float | None = None  # REPOSITION: first tick of the current settled stretch (s)
+        self._drift_asks: dict[int, int] = {}
+        self._drift_ask = False  # jump -> replans asked for because the foot drifted before launch
         self._next_request = 0
         self._stopped = False
         self._hold_reason = ""
@@ -397,7 +403,8 @@ class ControllerCore:
         cmd = self._command(inp, leg)
         if not _finite(cmd.tau_hip_nm, cmd.tau_knee_nm):  # a degenerate pose: never send a non-finite command
             return self._hold("numeric", inp), events
-        if entered is State.STAGING and self.robot.control.feedback == "replan":
+        drift_ask, self._drift_ask = self._drift_ask, False
+        if self.robot.control.feedback == "replan" and (entered is State.STAGING or drift_ask):
             ask = self._replan_ask(inp)
             if ask is not None:
                 cmd = dataclasses.replace(cmd, replan=ask)
@@ -422,7 +429,7 @@ class ControllerCore:
             if self._map is not None:  # stage where the identified launch leaves at the planned angle
                 theta_s = 180.0 - self._map.staging_for(pj.v_mps, pj.theta_deg)
             jumps.append(_Jump(pj.v_mps, theta_s, math.radians(theta_s), theta_f, pj.x_land_m, dz, thr,
-                               pj.z_land_m))
+                               pj.z_land_m, pj.x_takeoff_m, pj.z_takeoff_m))
         self._final_theta_s_deg = self.robot.states.final_staging_theta_deg
         if self.robot.control.backflip:  # the last flight and the final staging turn a full circle
             jumps[-1] = dataclasses.replace(jumps[-1], theta_f_rad=jumps[-1].theta_f_rad - TWO_PI)
@@ -452,6 +459,22 @@ class ControllerCore:
         if self.state is not State.EXERTION and self.state is not State.FLIGHT:
             self._set_target(self.state)
         self._event("plan_adopted", here, {**values, "n_jumps": float(len(self._jumps)), "t_s": t_s})
+
+    def _drifted(self, inp: Inputs) -> bool:
+        """Ready to launch (called from the STAGING trigger) but the foot is more than
+        ``control.replan_drift_m`` from the take-off point of the plan it would launch: replan from here
+        (at most ``control.replan_drift_max`` times per jump)."""
+        c = self.robot.control
+        if c.replan_drift_m <= 0.0 or not 0 < self.k < len(self._jumps) or not _finite(inp.foot_x_m, inp.foot_z_m):
+            return False
+        j = self._jumps[self.k]
+        drift = math.hypot(inp.foot_x_m - j.x_takeoff_m, inp.foot_z_m - j.z_takeoff_m)
+        if not drift > c.replan_drift_m or self._drift_asks.get(self.k, 0) >= c.replan_drift_max:
+            return False
+        self._drift_asks[self.k] = self._drift_asks.get(self.k, 0) + 1
+        self._event("takeoff_drift", State.STAGING.value, {"drift_m": drift, "x_m": inp.foot_x_m,
+                                                          "x_takeoff_m": j.x_takeoff_m})
+        return True
 
     def _replan_ask(self, inp: Inputs) -> ReplanAsk | None:
         """On entry to STAGING after a landing: ask for the rest of the course from the estimated foot."""
@@ -505,6 +528,7 @@ class ControllerCore:
                                              "speed_mps": leg.speed_mps, "hip_tau_nm": inp.hip_tau_nm,
                                              "knee_tau_nm": inp.knee_tau_nm, **extra})
         self.state = to
+        self._settled_since = None
         return to
 
     def _transition(self, inp: Inputs, leg: LegSample) -> State | None:
@@ -516,6 +540,9 @@ class ControllerCore:
             if (leg.speed_mps < tr.launch_speed_max_mps and tr.launch_r_min_m <= r <= tr.launch_r_max_m
                     and abs(math.degrees(leg.theta_rad) - self._theta_s_deg(self.k)) <= tr.launch_theta_tol_deg
                     and self.k < len(self._jumps) and self._pending is None):
+                if self.robot.control.feedback == "replan" and self._drifted(inp):
+                    self._drift_ask = True  # step() sends the request; the launch waits for its answer
+                    return None
                 return self._enter_exertion(leg, inp)
         elif st is State.EXERTION:
             if r >= tr.takeoff_r_m:
@@ -531,12 +558,23 @@ class ControllerCore:
             if r <= tr.landed_r_max_m and leg.speed_mps < tr.landed_speed_max_mps:
                 self._set_target(State.REPOSITION)
                 return self._go(State.REPOSITION, leg, inp)
-        elif (leg.speed_mps < tr.align_speed_max_mps
-              and abs(math.degrees(leg.theta_rad) - self._theta_s_deg(self.k)) <= tr.align_theta_tol_deg):
+        elif leg.speed_mps >= tr.align_speed_max_mps:  # REPOSITION, still moving
+            self._settled_since = None
+        elif (abs(math.degrees(leg.theta_rad) - self._theta_s_deg(self.k)) <= tr.align_theta_tol_deg
+              or self._settled_too_long(inp.t_s)):
             self._set_target(State.STAGING)
             self._thesis_feedback(leg, inp)
             return self._go(State.STAGING, leg, inp)
         return None
+
+    def _settled_too_long(self, t_s: float) -> bool:
+        """REPOSITION has had a settled leg for ``triggers.align_timeout_s`` (call only while it is settled)."""
+        timeout = self._tr.align_timeout_s
+        if timeout <= 0.0:
+            return False
+        if self._settled_since is None:
+            self._settled_since = t_s
+        return t_s - self._settled_since >= timeout
 
     def _thesis_feedback(self, leg: LegSample, inp: Inputs) -> None:
         """On entry to STAGING (ROBOT_FACTS §9): the remaining step from x_now = yaw arc - r cos(theta)."""
