@@ -13,6 +13,7 @@ from services.planner import checker
 from services.planner.bound import CellToGo
 from services.planner.cli import as_json
 from services.planner.core import Planner, PlanOptions, plan
+from services.planner.course_model import snap_start
 from services.planner.jump import JumpModel, point_height
 from services.planner.main import to_message
 from services.planner.polish import _EdgeRows, _terms
@@ -72,7 +73,7 @@ def test_quick_replans_are_valid_and_honest(planner, seed_plan, seed_course, rob
         start = (j.x_land_m + dx, j.z_land_m)
         r = planner.replan(start, k, QUICK)
         assert r.status in ("optimal", "feasible"), r.message
-        assert r.start_x_m == pytest.approx(start[0])
+        assert r.start_x_m == pytest.approx(snap_start(seed_course, *start))  # off a box edge: from the edge
         assert _check(seed_course, robot, r) == []
         assert r.jumps[-1].x_land_m == pytest.approx(seed_course.goal_x_m, abs=1e-9)
         assert 0.0 < r.bound_s <= r.objective_s
