@@ -175,6 +175,10 @@ class Triggers:
     # outside the angle window: friction can hold the soft REPOSITION PD short of it for ever, while the
     # stiffer STAGING PD closes the gap.  0 = never (the thesis rule)
     align_timeout_s: float = field(default=0.0, metadata={"min": 0.0, "unit": "s"})
+    # FLIGHT -> TOUCHDOWN also when the leg is compressed to r <= this (m) and the foot is still (foot speed <
+    # landed_speed_max_mps): a soft landing whose load torque stays under contact.threshold_nm, e.g. on a box,
+    # otherwise never ends FLIGHT (a flying leg holds its flight radius).  0 = off (the thesis rule)
+    settled_touchdown_r_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
 
     def validate(self) -> None:
         if self.launch_r_min_m > self.launch_r_max_m:

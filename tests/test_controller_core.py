@@ -523,6 +523,22 @@ def test_a_settled_leg_outside_the_angle_window_goes_to_staging_after_the_align_
     assert core.state is State.STAGING
 
 
+def test_a_soft_landing_under_the_torque_threshold_ends_flight_once_the_leg_is_compressed_and_still() -> None:
+    soft = pose(0.14, 95.0, speed=0.0, tau=(0.0, 0.9))  # landed on a box: load torque 0.9 Nm < 1 Nm
+    thesis = core_in(State.FLIGHT)
+    thesis.step(soft)
+    assert thesis.state is State.FLIGHT  # the thesis rule waits for torque
+    robot = robot_with(triggers={"settled_touchdown_r_m": 0.16})
+    core = core_in(State.FLIGHT, robot)
+    core.step(pose(0.19, 95.0, speed=0.0))  # flying at the flight radius: still in the air
+    assert core.state is State.FLIGHT
+    core.step(pose(0.14, 95.0, speed=0.5, tau=(0.0, 0.9)))  # compressing, not yet still
+    assert core.state is State.FLIGHT
+    _, events = core.step(soft)
+    assert core.state is State.TOUCHDOWN
+    assert [e.values["settled"] for e in events if e.event == "transition"] == [1.0]
+
+
 # ------------------------------------------------------------------------------------- backflip
 def test_backflip_turns_the_last_flight_and_final_staging_by_a_full_circle() -> None:
     robot = robot_with(control={"backflip": True})

@@ -551,9 +551,11 @@ class ControllerCore:
                 return self._go(State.FLIGHT, leg, inp)
         elif st is State.FLIGHT:
             thr = self._jumps[self.k - 1].contact_threshold_nm
-            if (abs(inp.hip_tau_nm) > thr or abs(inp.knee_tau_nm) > thr) and r <= tr.touchdown_r_max_m:
+            torque = (abs(inp.hip_tau_nm) > thr or abs(inp.knee_tau_nm) > thr) and r <= tr.touchdown_r_max_m
+            settled = r <= tr.settled_touchdown_r_m and leg.speed_mps < tr.landed_speed_max_mps
+            if torque or settled:
                 self._set_target(State.TOUCHDOWN)
-                return self._go(State.TOUCHDOWN, leg, inp, threshold_nm=thr)
+                return self._go(State.TOUCHDOWN, leg, inp, threshold_nm=thr, settled=float(settled and not torque))
         elif st is State.TOUCHDOWN:
             if r <= tr.landed_r_max_m and leg.speed_mps < tr.landed_speed_max_mps:
                 self._set_target(State.REPOSITION)
