@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from hopper_cli.procs import ProcessGroup, wait_router
-from hopper_cli.run_summary import RunSummary, summarize
+from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, summarize
 from shared import messages as m
 from shared import topics as t
 from shared.config import RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
@@ -31,7 +31,6 @@ from shared.service_cli import apply_overrides
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 SERVICES_SIM = ("sim", "planner", "estimator", "controller")
-SURFACE_TOL_M = 0.03  # a touchdown further than this from the planned surface height is a missed landing (m)
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:

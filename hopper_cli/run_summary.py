@@ -14,6 +14,11 @@ from shared import messages as m
 from shared import topics as t
 from shared.mcap_io import LogRecord
 
+# a touchdown further than this from the planned surface height is off the planned surface (m): half the smallest
+# height step of the courses (0.1 m), so a landing on the wrong surface is always caught, while the foot's sink
+# into the floor at impact is not (real runs: -0.026...-0.005 m, ROBOT_FACTS §11; the sim's soft contact: to -0.035)
+SURFACE_TOL_M = 0.05
+
 
 @dataclass
 class JumpSummary:
@@ -74,7 +79,7 @@ def _command_torque(cmd: m.JointCommand, q: tuple[float, float], qd: tuple[float
 
 
 def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_tol_m: float = 0.05,
-              surface_tol_m: float = 0.03) -> RunSummary:
+              surface_tol_m: float = SURFACE_TOL_M) -> RunSummary:
     """Build the summary from a log's records (in log-time order)."""
     s = RunSummary()
     plan: m.Plan | None = None
