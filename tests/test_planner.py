@@ -236,6 +236,13 @@ def test_a_start_on_a_box_edge_is_planned_from_the_box_top():
     assert p.status == "optimal" and p.jumps[0].x_takeoff_m == pytest.approx(0.65)
 
 
+def test_replan_after_the_courses_jump_count_still_plans_to_the_goal():
+    course = load_course(resolve_course_path("course0"))  # 3 jumps
+    r = replan(course, load_robot(), (0.30, 0.0), 3, options=FAST)  # a recovery hop used the third jump
+    assert r.status == "optimal" and r.jumps[-1].x_land_m == pytest.approx(course.goal_x_m, abs=1e-9)
+    assert _check(course, load_robot(), r) == []
+
+
 def test_cli_json(capsys):
     assert run_cli(["course0", "--json", "--budget", "30"]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -158,18 +158,16 @@ class Planner:
     def replan(self, landing: tuple[float, float], jumps_done: int, options: PlanOptions | None = None) -> Plan:
         """Plan the rest of the course from a measured landing ``(x, z)`` (m) after ``jumps_done`` jumps.
 
-        With a course ``n_jumps`` the rest first gets exactly the remaining count; if that cannot reach the goal
-        (or the course has no count) N is chosen as in :meth:`plan` (fewest jumps by default).
+        With a course ``n_jumps`` the rest first gets exactly the remaining count; if that cannot reach the goal,
+        the course has no count, or the robot already used the count (a recovery hop after a missed landing)
+        N is chosen as in :meth:`plan` (fewest jumps by default): the goal still has to be reached.
 
-        :raises PlanningError: if ``jumps_done`` leaves no jump of the course's count.
         :raises ConfigError: if the landing is invalid (not finite, or not before the goal).
         """
         t0 = time.perf_counter()
         opts = options or self.options
-        if opts.n_jumps is None and self.course.n_jumps is not None:
-            remaining = self.course.n_jumps - jumps_done
-            if remaining < 1:
-                raise PlanningError(f"{jumps_done} jumps done; the course has only {self.course.n_jumps}")
+        remaining = self.course.n_jumps - jumps_done if self.course.n_jumps is not None else 0
+        if opts.n_jumps is None and remaining >= 1:
             result = self._solve(build_course_model(self.course, landing), remaining, opts, t0)
             if isinstance(result, Plan):
                 return result
