@@ -103,10 +103,11 @@ def test_replan_matches_a_fresh_plan(planner, seed_course, robot):
     assert cached.objective_s == pytest.approx(fresh.objective_s, abs=1e-9)
 
 
-def test_replan_past_the_course_count_is_an_error(planner):
-    from shared.errors import PlanningError
-    with pytest.raises(PlanningError):
-        planner.replan((7.0, 0.0), 12, QUICK)
+def test_replan_past_the_course_count_still_plans_to_the_goal(planner, seed_course, robot):
+    r = planner.replan((7.0, 0.0), 12, QUICK)  # recovery hops used the course's 12 jumps: the goal is still ahead
+    assert r.status in ("optimal", "feasible"), r.message
+    assert r.jumps[-1].x_land_m == pytest.approx(seed_course.goal_x_m, abs=1e-9)
+    assert _check(seed_course, robot, r) == []
 
 
 def test_cell_bound_is_below_every_checked_rest(planner, seed_plan):
