@@ -205,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
     summary.services = statuses
     (out / "summary.json").write_text(json.dumps(summary.to_json(), indent=2))
     if not args.no_plots:
-        _plots(log_path, out, course_path, say)
+        _plots(log_path, out, course_path, robot, say)
     wall = time.monotonic() - t0
     if summary.failure:
         print(f"hopper run: FAILED: {summary.failure} (log: {log_path}, {wall:.1f} s)", file=sys.stderr)
@@ -267,15 +267,19 @@ def _summarize(log_path: Path, goal_x_m: float, mon: Monitor, codes: dict[str, i
     return summary
 
 
-def _plots(log_path: Path, out: Path, course_path: Path, say: object) -> None:
+def _plots(log_path: Path, out: Path, course_path: Path, robot: RobotConfig, say: object) -> None:
+    """The figures, drawn with the run's robot (its planner model draws the planned arcs)."""
     try:
         from hopper_cli import plot
     except ImportError:
         return
     try:
-        files = plot.make_plots(log_path, out, course_path=course_path)
+        result = plot.plot_log(log_path, out, load_course(course_path), robot)
     except HopperError as exc:
         say(f"plots skipped: {exc}")  # type: ignore[operator]
         return
+    for w in result.warnings:
+        say(f"plot warning: {w}")  # type: ignore[operator]
+    files = result.files
     for f in files:
         say(f"figure: {f}")  # type: ignore[operator]

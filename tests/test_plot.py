@@ -339,6 +339,18 @@ def test_a_robot_config_that_does_not_match_the_plan_is_flagged(full_log: Path, 
     assert len(warnings) == 1 and "planned jump 1" in warnings[0] and "g = 4.5" in warnings[0]
 
 
+def test_hopper_run_draws_with_its_own_robot_and_reports_a_mismatch(full_log: Path, tmp_path: Path) -> None:
+    from hopper_cli.run import _plots
+
+    course = Path(plot.__file__).resolve().parents[1] / "config" / "courses" / "seed_parkour.toml"
+    said: list[str] = []
+    _plots(full_log, tmp_path / "same", course, ROBOT, said.append)  # the log's plans came from ROBOT's model
+    assert [s for s in said if s.startswith("figure:")] and not [s for s in said if "warning" in s]
+    said.clear()
+    _plots(full_log, tmp_path / "other", course, override(ROBOT, "planner.g_mps2", "4.5"), said.append)
+    assert any(s.startswith("plot warning: planned jump 1") for s in said), said
+
+
 def test_make_plots_takes_a_course_by_name(full_log: Path, tmp_path: Path) -> None:
     files = plot.make_plots(full_log, tmp_path / "run", course_path="seed_parkour")
     assert [f.name for f in files] == list(plot.FIGURES) and all(f.is_file() for f in files)
