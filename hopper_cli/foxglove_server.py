@@ -178,8 +178,9 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("foxglove", args.log_level)
     scene = None if args.no_scene else SceneBuilder(load_robot(resolve_robot_path(args.robot)).geometry,
                                                     args.scene_rate)
-    with FoxgloveServer(settings_from_args(args), args.host, args.port, scene) as server:
-        server.service.install_signal_handlers()
+    server = FoxgloveServer(settings_from_args(args), args.host, args.port, scene)
+    server.service.install_signal_handlers()  # before the server answers: a SIGTERM right after start is clean too
+    with server:
         log.info("serving the bus to Foxglove on ws://%s:%d", args.host, server.port)
         server.service.wait()
     return 0
