@@ -590,10 +590,11 @@ def plot_log(path: str | Path, out_dir: str | Path | None = None, course: Course
 
 
 def make_plots(log: str | Path, out_dir: str | Path, *, course_path: str | Path | None = None,
-               robot: RobotConfig | None = None) -> list[Path]:
-    """The figures of a run (what ``hopper run`` calls): ``course_path`` is a course name or TOML path."""
+               robot: RobotConfig | None = None) -> PlotResult:
+    """The figures of a run (what ``hopper run`` calls, with its robot): ``course_path`` is a course name or TOML
+    path."""
     course = load_course(resolve_course_path(course_path)) if course_path is not None else None
-    return plot_log(log, out_dir, course, robot).files
+    return plot_log(log, out_dir, course, robot)
 
 
 # ----------------------------------------------------------------------------------- CLI

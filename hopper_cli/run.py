@@ -274,12 +274,11 @@ def _plots(log_path: Path, out: Path, course_path: Path, robot: RobotConfig, say
     except ImportError:
         return
     try:
-        result = plot.plot_log(log_path, out, load_course(course_path), robot)
+        result = plot.make_plots(log_path, out, course_path=course_path, robot=robot)
     except HopperError as exc:
         say(f"plots skipped: {exc}")  # type: ignore[operator]
         return
     for w in result.warnings:
         say(f"plot warning: {w}")  # type: ignore[operator]
-    files = result.files
-    for f in files:
+    for f in result.files:
         say(f"figure: {f}")  # type: ignore[operator]

@@ -352,7 +352,7 @@ def test_hopper_run_draws_with_its_own_robot_and_reports_a_mismatch(full_log: Pa
 
 
 def test_make_plots_takes_a_course_by_name(full_log: Path, tmp_path: Path) -> None:
-    files = plot.make_plots(full_log, tmp_path / "run", course_path="seed_parkour")
+    files = plot.make_plots(full_log, tmp_path / "run", course_path="seed_parkour").files
     assert [f.name for f in files] == list(plot.FIGURES) and all(f.is_file() for f in files)
 
 

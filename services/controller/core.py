@@ -174,8 +174,8 @@ class _Jump:
     dz_m: float
     contact_threshold_nm: float
     z_land_m: float
-    x_takeoff_m: float = math.nan  # the plan's take-off point (parkour frame, m)
-    z_takeoff_m: float = math.nan
+    x_takeoff_m: float  # the plan's take-off point (parkour frame, m)
+    z_takeoff_m: float
 
 
 def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
@@ -348,8 +348,8 @@ class ControllerCore:
         self._feedback: tuple[int, float, float] | None = None
         self._pending: tuple[int, int, float] | None = None  # (request id, jump, deadline s)
         self._settled_since: float | None = None  # REPOSITION: first tick of the current settled stretch (s)
-        self._drift_asks: dict[int, int] = {}
-        self._drift_ask = False  # jump -> replans asked for because the foot drifted before launch
+        self._drift_asks: dict[int, int] = {}  # jump -> replans asked for because the foot drifted before launch
+        self._drift_ask = False  # the STAGING trigger found a drift this tick: step() sends the request
         self._next_request = 0
         self._stopped = False
         self._hold_reason = ""
