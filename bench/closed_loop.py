@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
-from services.controller.core import Command, ControllerCore, Inputs
+from services.controller.core import Command, ControllerCore, inputs_from_estimate
 from services.estimator.core import EstimatorCore
 from services.motor_bridge.core import SERVO_NAMES, BridgeCore, ServoCommand, ServoReply, make_encoder_source
 from services.planner.core import PlanOptions
@@ -119,9 +119,7 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
         if js is None:
             continue
         fs = est.step(js)
-        inp = Inputs(fs.stamp_ns * 1e-9, fs.hip_pos_rad, fs.knee_pos_rad, fs.hip_vel_radps, fs.knee_vel_radps,
-                     fs.hip_tau_nm, fs.knee_tau_nm, fs.yaw_pos_rad, foot_x_m=fs.foot_x_m, foot_z_m=fs.foot_z_m,
-                     valid=fs.valid, plan=pending)
+        inp = inputs_from_estimate(fs, fs.stamp_ns * 1e-9, plan=pending)
         pending = None
         cmd, events = ctrl.step(inp)
         if on_tick is not None:

@@ -179,6 +179,10 @@ class Triggers:
     # landed_speed_max_mps): a soft landing whose load torque stays under contact.threshold_nm, e.g. on a box,
     # otherwise never ends FLIGHT (a flying leg holds its flight radius).  0 = off (the thesis rule)
     settled_touchdown_r_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
+    # STAGING -> EXERTION also needs the estimator's foot velocity in the parkour frame below this (m/s): the
+    # leg's own speed is ~0 as well when a staged foot has slid off a box and falls, and a launch then kicks the
+    # air.  0 = off (the thesis rule; also skipped when the input carries no foot velocity)
+    launch_foot_speed_max_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
 
     def validate(self) -> None:
         if self.launch_r_min_m > self.launch_r_max_m:
@@ -227,6 +231,19 @@ class Control:
     # the stroke (m, takeoff_r - r at EXERTION entry) the map was identified at; the force is scaled by
     # launch_map_stroke_m / stroke so a launch from a shallower crouch gets the same work (0: no scaling)
     launch_map_stroke_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
+    # flight foot placement (off by default, the thesis has none): in FLIGHT the hip's ballistic arc (at
+    # planner.g_mps2) is fitted to the last placement_window_s of estimated hip positions, and the flight leg angle
+    # within +-placement_max_deg of states.flight.theta_deg whose foot meets the planned landing height at the
+    # planned landing x becomes the target, slewed at <= placement_rate_degps.  It starts placement_start_s after
+    # lift-off and freezes placement_freeze_s before the predicted touchdown
+    flight_placement: bool = False
+    placement_max_deg: float = field(default=15.0, metadata={"min": 0.0, "max": 45.0, "unit": "deg"})
+    placement_rate_degps: float = field(default=100.0, metadata=_pos("deg/s"))
+    placement_start_s: float = field(default=0.04, metadata={"min": 0.0, "unit": "s"})
+    placement_window_s: float = field(default=0.04, metadata=_pos("s"))
+    placement_freeze_s: float = field(default=0.03, metadata={"min": 0.0, "unit": "s"})
+    placement_settle_deg: float = field(default=5.0, metadata=_pos("deg"))  # the fit waits for the leg to be this close
+    placement_after_apex: bool = True  # move the leg only once the hip falls
 
     def validate(self) -> None:
         if self.launch_model == "map":

@@ -43,7 +43,7 @@ import numpy as np
 from shared.config import RobotConfig, StateGains
 from shared.errors import ConfigError
 from shared.kinematics import LegGeometry, leg_ik
-from shared.messages import JointTarget, Plan
+from shared.messages import FootState, JointTarget, Plan
 
 NAN = float("nan")
 TWO_PI = 2.0 * math.pi
@@ -69,6 +69,9 @@ class Inputs:
     :param t_s: time of this tick in s (monotonic or log time); only used for the replan deadline.
     :param hip_pos_rad: joint angles (joint side), velocities (rad/s), measured torques (Nm), boom yaw (rad).
     :param foot_x_m: the estimator's foot x/z in the parkour frame (m), used by the ``replan`` mode.
+    :param hip_x_m: the estimator's hip x/z in the parkour frame (m), used by the flight foot placement.
+    :param foot_vx_mps: the estimator's foot velocity in the parkour frame (m/s), used by the launch's
+        standing check (``triggers.launch_foot_speed_max_mps``).
     :param valid: False when the estimator marked the sample invalid.
     :param age_s: age of the sample when this tick runs, measured by the shell (s).
     :param stop: a stop request arrived (latched by the core).
@@ -85,10 +88,23 @@ class Inputs:
     yaw_pos_rad: float
     foot_x_m: float = NAN
     foot_z_m: float = NAN
+    hip_x_m: float = NAN
+    hip_z_m: float = NAN
+    foot_vx_mps: float = NAN
+    foot_vz_mps: float = NAN
     valid: bool = True
     age_s: float = 0.0
     stop: bool = False
     plan: Plan | None = None
+
+
+def inputs_from_estimate(fs: FootState, t_s: float, *, age_s: float = 0.0, stop: bool = False,
+                         plan: Plan | None = None) -> Inputs:
+    """The core's tick input from one estimator output ``fs``, at time ``t_s`` (s)."""
+    return Inputs(t_s, fs.hip_pos_rad, fs.knee_pos_rad, fs.hip_vel_radps, fs.knee_vel_radps, fs.hip_tau_nm,
+                  fs.knee_tau_nm, fs.yaw_pos_rad, foot_x_m=fs.foot_x_m, foot_z_m=fs.foot_z_m, hip_x_m=fs.hip_x_m,
+                  hip_z_m=fs.hip_z_m, foot_vx_mps=fs.vx_mps, foot_vz_mps=fs.vz_mps, valid=fs.valid, age_s=age_s,
+                  stop=stop, plan=plan)
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,6 +305,108 @@ class LaunchMap:
         return float(f[k])
 
 
+class FootPlacement:
+    """Flight foot placement of one flight (``control.flight_placement``): pure, fed one estimate per tick.
+
+    The hip flies a parabola at ``planner.g_mps2`` (the boom's effective gravity).  Each tick fits that arc to
+    the hip positions of the last ``placement_window_s`` (least squares, curvature fixed), predicts for each
+    flight leg angle within +-``placement_max_deg`` of the nominal where the foot meets the landing height, and
+    slews the commanded angle at <= ``placement_rate_degps`` towards the one that meets it at the landing x.
+    The fit starts once the leg is within ``placement_settle_deg`` of its flight angle (its swing from the
+    staging angle pushes the hip off the arc); with ``placement_after_apex`` the leg only moves once the hip
+    falls (a foot swung back while rising can catch the edge it took off from).  The
+    foot's offset from the hip is the measured one, moved from the measured leg angle to the candidate at the
+    measured radius (a soft flight PD leaves the leg off its target radius).  Frozen ``placement_freeze_s``
+    before the predicted touchdown.
+    """
+
+    GRID_STEP_DEG = 0.25
+
+    def __init__(self, robot: RobotConfig, t0_s: float, theta_rad: float, landing: tuple[float, float]) -> None:
+        c = robot.control
+        self._g = robot.planner.g_mps2
+        self._window_s, self._start_s, self._freeze_s = c.placement_window_s, c.placement_start_s, c.placement_freeze_s
+        self._rate = math.radians(c.placement_rate_degps)
+        self._t0, self._last_t = t0_s, t0_s
+        self._x_land, self._z_land = landing
+        self.nominal_rad = theta_rad
+        self.theta_rad = theta_rad
+        self.frozen = False
+        self._settle_rad = math.radians(c.placement_settle_deg)
+        self._settled = False
+        self._after_apex = c.placement_after_apex
+        n = round(c.placement_max_deg / self.GRID_STEP_DEG)
+        self._grid = theta_rad + np.radians(np.arange(-n, n + 1) * self.GRID_STEP_DEG)
+        self._grid_cos = np.cos(self._grid)
+        self._grid_sin = np.sin(self._grid)
+        self._t: list[float] = []
+        self._x: list[float] = []
+        self._z: list[float] = []
+
+    @property
+    def offset_deg(self) -> float:
+        """The commanded angle minus the nominal one (deg)."""
+        return math.degrees(self.theta_rad - self.nominal_rad)
+
+    def _hip_arc(self) -> tuple[float, float, float, float] | None:
+        """(x, z, vx, vz) of the hip at the newest sample from the fitted arc, or None with < 3 samples."""
+        t = np.asarray(self._t)
+        if t.size < 3:
+            return None
+        tau = t - t[-1]
+        zc = np.asarray(self._z) + 0.5 * self._g * tau * tau  # = z0 + vz tau on the arc
+        a = np.vstack((np.ones_like(tau), tau)).T
+        (x0, vx), *_ = np.linalg.lstsq(a, np.asarray(self._x), rcond=None)
+        (z0, vz), *_ = np.linalg.lstsq(a, zc, rcond=None)
+        return float(x0), float(z0), float(vx), float(vz)
+
+    def step(self, t_s: float, hip: tuple[float, float], foot: tuple[float, float], leg: tuple[float, float]) -> float:
+        """Feed one estimate (parkour-frame hip and foot, m; measured polar leg r m, theta rad); returns the
+        commanded flight angle (rad)."""
+        dt, self._last_t = t_s - self._last_t, t_s
+        if not _finite(*hip, *foot):
+            return self.theta_rad
+        self._t.append(t_s)
+        self._x.append(hip[0])
+        self._z.append(hip[1])
+        while self._t[0] < t_s - self._window_s:
+            del self._t[0], self._x[0], self._z[0]
+        if self.frozen or t_s - self._t0 < self._start_s:
+            return self.theta_rad
+        if not self._settled:  # the leg still swings into its flight posture: the hip is not on its arc yet
+            self._settled = abs(leg[1] - self.theta_rad) <= self._settle_rad
+            if not self._settled:
+                self._t, self._x, self._z = self._t[-1:], self._x[-1:], self._z[-1:]
+                return self.theta_rad
+        arc = self._hip_arc()
+        if arc is None:
+            return self.theta_rad
+        x0, z0, vx, vz = arc
+        if vz > 0.0 and self._after_apex:  # rising: the foot may still pass the edge it took off from
+            return self.theta_rad
+        th = self.theta_rad
+        r_now, th_now = leg
+        rel_x = foot[0] - hip[0] - r_now * math.cos(th_now)  # the measured offset less the measured leg's
+        rel_z = foot[1] - hip[1] + r_now * math.sin(th_now)
+        height = z0 + rel_z - r_now * self._grid_sin - self._z_land  # foot over the landing height, per angle (m)
+        disc = vz * vz + 2.0 * self._g * height
+        ok = disc >= 0.0
+        if not ok.any():
+            return self.theta_rad
+        tau = (vz + np.sqrt(np.where(ok, disc, 0.0))) / self._g  # time to reach it (s)
+        miss = np.where(ok & (tau > 0.0), x0 + vx * tau + rel_x + r_now * self._grid_cos - self._x_land, np.inf)
+        i_now = int(np.argmin(np.abs(self._grid - th)))
+        if not ok[i_now]:  # this arc does not reach the landing height (yet): nothing to aim at
+            return self.theta_rad
+        if vz < 0.0 and tau[i_now] < self._freeze_s:
+            self.frozen = True
+            return self.theta_rad
+        best = float(self._grid[int(np.argmin(np.abs(miss)))])
+        step = self._rate * max(dt, 0.0)
+        self.theta_rad += min(step, max(-step, best - th))
+        return self.theta_rad
+
+
 def _checked_targets(robot: RobotConfig, leg: LegGeometry) -> tuple[dict[State, float], float]:
     """Target radius of every PD state (m) and the flight angle (deg); ConfigError when unusable."""
     lo, hi = abs(leg.l1_m - leg.l2_m), leg.l1_m + leg.l2_m
@@ -348,6 +466,7 @@ class ControllerCore:
         self._feedback: tuple[int, float, float] | None = None
         self._pending: tuple[int, int, float] | None = None  # (request id, jump, deadline s)
         self._settled_since: float | None = None  # REPOSITION: first tick of the current settled stretch (s)
+        self._placement: FootPlacement | None = None  # FLIGHT with control.flight_placement
         self._drift_asks: dict[int, int] = {}  # jump -> replans asked for because the foot drifted before launch
         self._drift_ask = False  # the STAGING trigger found a drift this tick: step() sends the request
         self._next_request = 0
@@ -539,14 +658,17 @@ class ControllerCore:
         if st is State.STAGING:
             if (leg.speed_mps < tr.launch_speed_max_mps and tr.launch_r_min_m <= r <= tr.launch_r_max_m
                     and abs(math.degrees(leg.theta_rad) - self._theta_s_deg(self.k)) <= tr.launch_theta_tol_deg
-                    and self.k < len(self._jumps) and self._pending is None):
+                    and self.k < len(self._jumps) and self._pending is None and self._standing(inp)):
                 if self.robot.control.feedback == "replan" and self._drifted(inp):
                     self._drift_ask = True  # step() sends the request; the launch waits for its answer
                     return None
                 return self._enter_exertion(leg, inp)
         elif st is State.EXERTION:
             if r >= tr.takeoff_r_m:
-                self._target = leg_ik(self._radius[State.FLIGHT], self._jumps[self.k].theta_f_rad, self._leg)
+                j = self._jumps[self.k]
+                self._target = leg_ik(self._radius[State.FLIGHT], j.theta_f_rad, self._leg)
+                if self.robot.control.flight_placement:
+                    self._placement = FootPlacement(self.robot, inp.t_s, j.theta_f_rad, (j.x_land_m, j.z_land_m))
                 self.k += 1
                 return self._go(State.FLIGHT, leg, inp)
         elif st is State.FLIGHT:
@@ -555,7 +677,10 @@ class ControllerCore:
             settled = r <= tr.settled_touchdown_r_m and leg.speed_mps < tr.landed_speed_max_mps
             if torque or settled:
                 self._set_target(State.TOUCHDOWN)
-                return self._go(State.TOUCHDOWN, leg, inp, threshold_nm=thr, settled=float(settled and not torque))
+                place, self._placement = self._placement, None
+                extra = {} if place is None else {"placement_deg": place.offset_deg}
+                return self._go(State.TOUCHDOWN, leg, inp, threshold_nm=thr, settled=float(settled and not torque),
+                                **extra)
         elif st is State.TOUCHDOWN:
             if r <= tr.landed_r_max_m and leg.speed_mps < tr.landed_speed_max_mps:
                 self._set_target(State.REPOSITION)
@@ -568,6 +693,13 @@ class ControllerCore:
             self._thesis_feedback(leg, inp)
             return self._go(State.STAGING, leg, inp)
         return None
+
+    def _standing(self, inp: Inputs) -> bool:
+        """The foot is still in the parkour frame (``triggers.launch_foot_speed_max_mps``; True when off or unknown)."""
+        limit = self._tr.launch_foot_speed_max_mps
+        if limit <= 0.0 or not _finite(inp.foot_vx_mps, inp.foot_vz_mps):
+            return True
+        return math.hypot(inp.foot_vx_mps, inp.foot_vz_mps) < limit
 
     def _settled_too_long(self, t_s: float) -> bool:
         """REPOSITION has had a settled leg for ``triggers.align_timeout_s`` (call only while it is settled)."""
@@ -635,6 +767,10 @@ class ControllerCore:
             fa, fb = self._force
             tau_ff = (leg.j00 * fa + leg.j10 * fb, leg.j01 * fa + leg.j11 * fb)
             return self._finish(st.value, (inp.hip_pos_rad, inp.knee_pos_rad), tau_ff, inp, kp=g.kp, kd=g.kd)
+        if st is State.FLIGHT and self._placement is not None:
+            theta = self._placement.step(inp.t_s, (inp.hip_x_m, inp.hip_z_m), (inp.foot_x_m, inp.foot_z_m),
+                                         (leg.r_m, leg.theta_rad))
+            self._target = leg_ik(self._radius[State.FLIGHT], theta, self._leg)
         assert self._target is not None  # set when the plan is adopted and on every state entry
         return self._finish(st.value, self._target, (0.0, 0.0), inp, kp=g.kp, kd=g.kd)
 

@@ -22,7 +22,7 @@ import time
 
 import zenoh
 
-from services.controller.core import HOLD_LABEL, Command, ControllerCore, Event, Inputs
+from services.controller.core import HOLD_LABEL, Command, ControllerCore, Event, inputs_from_estimate
 from services.controller.settings import add_mode_args, apply_modes
 from shared import messages as m
 from shared import topics
@@ -191,9 +191,7 @@ class ControllerService:
         now = fs.stamp_ns + (round(age_s * 1e9) if fs.seq == self._last_seq else 0)
         self._last_seq = fs.seq
         plan = self._plans.popleft() if self._plans else None
-        inp = Inputs(now * 1e-9, fs.hip_pos_rad, fs.knee_pos_rad, fs.hip_vel_radps, fs.knee_vel_radps,
-                     fs.hip_tau_nm, fs.knee_tau_nm, fs.yaw_pos_rad, foot_x_m=fs.foot_x_m, foot_z_m=fs.foot_z_m,
-                     valid=fs.valid, age_s=age_s, stop=self._stop_requested.is_set(), plan=plan)
+        inp = inputs_from_estimate(fs, now * 1e-9, age_s=age_s, stop=self._stop_requested.is_set(), plan=plan)
         cmd, events = self.core.step(inp)
         self._cmd_pub.put(m.JointCommand(stamp_ns=now, seq=self._cmd_pub.next_seq(), hip=cmd.hip, knee=cmd.knee,
                                          state=cmd.state, jump=cmd.jump, source_seq=fs.seq))

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.controller.core import Command, ControllerCore, Inputs
+from services.controller.core import Command, ControllerCore, Inputs, inputs_from_estimate
 from services.controller.settings import add_mode_args, apply_modes
 from shared import messages as m
 from shared import topics
@@ -85,9 +85,7 @@ def thesis_plan(course: dict[str, Any], robot: RobotConfig, plan_id: int = 1) ->
 def inputs_from(msg: m.JointState | m.FootState, plan: m.Plan | None) -> Inputs:
     """A core tick from a logged state message (replay: age 0, time = the message stamp)."""
     if isinstance(msg, m.FootState):
-        return Inputs(msg.stamp_ns * 1e-9, msg.hip_pos_rad, msg.knee_pos_rad, msg.hip_vel_radps, msg.knee_vel_radps,
-                      msg.hip_tau_nm, msg.knee_tau_nm, msg.yaw_pos_rad, foot_x_m=msg.foot_x_m,
-                      foot_z_m=msg.foot_z_m, valid=msg.valid, plan=plan)
+        return inputs_from_estimate(msg, msg.stamp_ns * 1e-9, plan=plan)
     return Inputs(msg.stamp_ns * 1e-9, msg.hip_pos_rad, msg.knee_pos_rad, msg.hip_vel_radps, msg.knee_vel_radps,
                   msg.hip_tau_nm, msg.knee_tau_nm, msg.yaw_pos_rad, plan=plan)
 
