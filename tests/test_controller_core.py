@@ -654,3 +654,76 @@ def test_a_non_finite_command_is_never_sent() -> None:
     assert cmd.state == HOLD_LABEL and "hold" in [e.event for e in events]
     fields = [getattr(t, f.name) for t in (cmd.hip, cmd.knee) for f in dataclasses.fields(t)]
     assert all(math.isfinite(v) for v in fields)
+
+
+# ------------------------------------------------------------------------------------- standing check, placement
+def test_the_launch_waits_for_a_standing_foot_when_the_check_is_on() -> None:
+    robot = robot_with(triggers={"launch_foot_speed_max_mps": 0.1})
+    falling = dataclasses.replace(LAUNCH, foot_vx_mps=0.2, foot_vz_mps=-0.5)  # slid off a box, leg still staged
+    core = ControllerCore(robot, make_plan())
+    core.step(falling)
+    assert core.state is State.STAGING
+    core.step(dataclasses.replace(LAUNCH, foot_vx_mps=0.01, foot_vz_mps=0.0))
+    assert core.state is State.EXERTION
+    for inp in (falling, LAUNCH):  # off by default; no foot velocity in the input (a thesis replay): no check
+        other = ControllerCore(robot if inp is LAUNCH else ROBOT, make_plan())
+        other.step(inp)
+        assert other.state is State.EXERTION
+
+
+def _fly(landing_dx_m: float, *, max_deg: float = 15.0,
+         after_apex: bool = True) -> tuple[float, float, list[tuple[float, float]]]:
+    """A ballistic hip at planner.g_mps2 with a leg that follows the commanded angle.
+
+    The landing target is ``landing_dx_m`` beyond where the nominal flight angle would land.  Returns the foot x
+    where it meets the landing height minus the target, the final offset (deg), and (hip vz, offset) per tick.
+    """
+    robot = robot_with(control={"flight_placement": True, "placement_max_deg": max_deg,
+                                "placement_after_apex": after_apex})
+    from services.controller.core import FootPlacement
+    g, r, th0 = robot.planner.g_mps2, 0.2, math.radians(87.0)
+    x0, z0, vx, vz = 0.0, 0.3, 1.0, 2.0
+    z_land = 0.1
+    # nominal landing: hip z - r sin(th0) = z_land
+    drop = z0 - r * math.sin(th0) - z_land
+    tau = (vz + math.sqrt(vz * vz + 2 * g * drop)) / g
+    target = (x0 + vx * tau + r * math.cos(th0) + landing_dx_m, z_land)
+    place = FootPlacement(robot, 0.0, th0, target)
+    dt = 1.0 / robot.control.rate_hz
+    th = th0
+    trace: list[tuple[float, float]] = []
+    t = 0.0
+    prev = (math.nan, math.inf)
+    while True:
+        t += dt
+        hip = (x0 + vx * t, z0 + vz * t - 0.5 * g * t * t)
+        leg = th
+        foot = (hip[0] + r * math.cos(leg), hip[1] - r * math.sin(leg))
+        if foot[1] <= z_land:  # the crossing between the last two ticks
+            x_cross = prev[0] + (foot[0] - prev[0]) * (prev[1] - z_land) / (prev[1] - foot[1])
+            return x_cross - target[0], place.offset_deg, trace
+        prev = foot
+        th = place.step(t, hip, foot, (r, leg))
+        trace.append((vz - g * t, place.offset_deg))
+
+
+@pytest.mark.parametrize("dx", [-0.04, -0.02, 0.0, 0.02, 0.04])
+def test_foot_placement_lands_the_foot_on_the_planned_x(dx: float) -> None:
+    miss, offset, _ = _fly(dx)
+    assert abs(miss) < 0.003, (dx, miss)
+    assert offset == pytest.approx(0.0, abs=0.3) if dx == 0.0 else offset * dx < 0.0  # ahead = smaller angle
+
+
+def test_foot_placement_is_limited_and_waits_for_the_apex() -> None:
+    miss, offset, trace = _fly(0.20, max_deg=10.0)
+    assert offset == pytest.approx(-10.0, abs=1e-9) and miss < -0.1  # out of reach: the limit, no further
+    assert all(off == 0.0 for vz, off in trace if vz > 0.0)  # nothing moves while the hip rises
+    _, _, early = _fly(0.03, after_apex=False)
+    assert any(off != 0.0 for vz, off in early if vz > 0.0)
+
+
+def test_placement_off_keeps_the_flight_target() -> None:
+    core = core_in(State.FLIGHT)
+    target = core._target
+    core.step(dataclasses.replace(TAKEOFF, t_s=0.2, hip_x_m=0.3, hip_z_m=0.3, foot_x_m=0.3, foot_z_m=0.1))
+    assert core._target == target and core._placement is None

@@ -10,7 +10,9 @@ start that must be finite and before the goal, this module derives:
 A measured start that stands on a box (its height nearer the box top than the floor) but lies just off the box's
 top in x -- the foot sphere resting on the box's edge, or an estimate a little off -- is taken as the nearest
 point of that top, when it is no more than ``edge_margin_m`` outside it (:func:`snap_start`): otherwise the
-planner would see a start in front of the box that has to clear it from box height.
+planner would see a start in front of the box that has to clear it from box height.  Such a start is planned
+from the box's height: a landing's measured height is off by up to a few cm (a foot sunk into the soft sim
+contact, or resting on the edge), and a start read 2 cm below a top sat in front of that box to the model.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import math
 from dataclasses import dataclass
 
 from services.planner.jump import Edge
-from shared.config import Course
+from shared.config import Course, Obstacle
 from shared.errors import ConfigError
 
 
@@ -82,10 +84,17 @@ def _subtract(lo: float, hi: float, holes: list[tuple[float, float]]) -> list[tu
 def snap_start(course: Course, x_m: float, z_m: float) -> float:
     """The start x (m) on the box top a measured start ``(x_m, z_m)`` stands on, if it lies at most
     ``course.edge_margin_m`` outside that top; else ``x_m`` unchanged."""
+    top = start_top(course, x_m, z_m)
+    return x_m if top is None else min(max(x_m, top.front_m), top.back_m)
+
+
+def start_top(course: Course, x_m: float, z_m: float) -> Obstacle | None:
+    """The obstacle whose top a measured start stands on (above half its height, at most ``edge_margin_m``
+    outside its top), or None (the floor)."""
     for o in course.obstacles:
         if z_m > o.height_m / 2.0 and o.front_m - course.edge_margin_m <= x_m <= o.back_m + course.edge_margin_m:
-            return min(max(x_m, o.front_m), o.back_m)
-    return x_m
+            return o
+    return None
 
 
 def build_course_model(course: Course, start: tuple[float, float] | None = None) -> CourseModel:
@@ -102,7 +111,9 @@ def build_course_model(course: Course, start: tuple[float, float] | None = None)
         sx, sz = float(start[0]), float(start[1])
         if not (math.isfinite(sx) and math.isfinite(sz)):
             raise ConfigError("start", "must be finite", start)
-        sx = snap_start(course, sx, sz)
+        top = start_top(course, sx, sz)
+        if top is not None:  # a foot on a box top stands at its height (a landing reads up to cm low or high)
+            sx, sz = snap_start(course, sx, sz), top.height_m
     if sx >= course.goal_x_m:
         raise ConfigError("start", f"must lie before the goal ({course.goal_x_m} m)", sx)
     holes = [(r.x_m - r.half_width_m, r.x_m + r.half_width_m) for r in course.restricted]
