@@ -81,9 +81,9 @@ COURSES = [pytest.param("seed_parkour", 12, id="course2_seed_parkour"), pytest.p
 
 # not strict: a lucky multi-process run of course 0 or 1 may meet the bounds (run timing varies), which must
 # not turn CI red; the assertions themselves are the issue's requirement, unchanged
-@pytest.mark.xfail(strict=False, reason="not reached reliably yet: course 1 met the bounds in one of two runs (RMS "
-                   "2.3 cm), course 0's foot slid off its box before the last jump, the seed course landed 9 and 7 of "
-                   "12 jumps on plan (RMS 2.4 cm) before a miss (sim_tuned.toml)")
+@pytest.mark.xfail(strict=False, reason="not reached reliably yet: course 0 met the bounds in 3 of 3 runs (RMS 0.7 "
+                   "cm), course 1 in 3 of 4 (one timed out in STAGING), the seed course landed jumps 1-8 within 2.2 cm "
+                   "before its foot slid off the front edge of the second 0.2 m box (sim_tuned.toml)")
 @pytest.mark.parametrize(("course", "n_jumps"), COURSES)
 def test_course_reaches_goal_on_plan(tmp_path: Path, course: str, n_jumps: int) -> None:
     rc, _, err = _finish(_start(course, tmp_path))
