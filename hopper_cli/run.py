@@ -64,13 +64,15 @@ class Monitor:
     failure: str = ""
     lines: list[str] = field(default_factory=list)
     _planned: dict[int, tuple[float, float]] = field(default_factory=dict)
+    _plans: dict[int, m.Plan] = field(default_factory=dict)  # every plan seen, by id
     _lock: threading.Lock = field(default_factory=threading.Lock)
     surface_tol_m: float = SURFACE_TOL_M
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
-            self.plan = plan
-            self.n_jumps = max(self.n_jumps, plan.first_jump + len(plan.jumps))
+            self._plans[plan.plan_id] = plan
+            if self.plan is None:
+                self.plan = plan
             if plan.status == "infeasible":
                 self.fail(f"the planner found no plan: {plan.message}")
             else:
@@ -78,6 +80,14 @@ class Monitor:
                          f"total flight {plan.objective_s:.4f} s, status {plan.status}, gap {plan.gap:.1e}")
 
     def on_event(self, ev: m.ControllerEvent) -> None:
+        if ev.event == "plan_adopted":  # the controller's plan: its jumps and their number count (a replan can
+            with self._lock:            # add or drop jumps; a plan the controller ignored counts for nothing)
+                adopted = self._plans.get(round(ev.values.get("plan_id", -1.0)))
+                if adopted is not None:
+                    self.plan = adopted
+                if "n_jumps" in ev.values:
+                    self.n_jumps = round(ev.values["n_jumps"])
+            return
         if ev.event != "transition":
             return
         with self._lock:

@@ -1,0 +1,50 @@
+"""``hopper run``'s bus monitor: the jump count and the planned landings follow the plan the controller adopted."""
+
+from __future__ import annotations
+
+from hopper_cli.run import Monitor
+from shared import messages as m
+
+
+def _plan(plan_id: int, first_jump: int, lands: list[float]) -> m.Plan:
+    jumps = tuple(m.PlanJump(t_s=0.4, v_mps=1.5, theta_deg=65.0, x_takeoff_m=0.0, z_takeoff_m=0.0, x_land_m=x,
+                             z_land_m=0.0, surface=0, surface_height_m=0.0, staging_theta_deg=115.0) for x in lands)
+    return m.Plan(stamp_ns=0, seq=plan_id, plan_id=plan_id, course_name="t", status="optimal", objective_s=1.0,
+                  bound_s=1.0, gap=0.0, solve_time_s=0.0, start_x_m=0.0, start_z_m=0.0, first_jump=first_jump,
+                  jumps=jumps, message="")
+
+
+def _ev(event: str, to_state: str, jump: int, **values: float) -> m.ControllerEvent:
+    return m.ControllerEvent(stamp_ns=0, seq=0, event=event, from_state="", to_state=to_state, jump=jump,
+                             values=values)
+
+
+def _adopt(mon: Monitor, plan: m.Plan, jump: int) -> None:
+    mon.on_plan(plan)
+    mon.on_event(_ev("plan_adopted", "STAGING", jump, plan_id=float(plan.plan_id), first_jump=float(plan.first_jump),
+                     n_jumps=float(plan.first_jump + len(plan.jumps))))
+
+
+def test_a_replan_that_drops_a_jump_ends_the_run_at_the_new_count() -> None:
+    mon = Monitor(n_jumps=3)
+    _adopt(mon, _plan(1, 0, [0.3, 0.7, 1.4]), 0)
+    _adopt(mon, _plan(2, 2, [1.1, 1.4]), 2)  # a short landing: two more jumps (4 in all)
+    assert mon.n_jumps == 4
+    _adopt(mon, _plan(3, 2, [1.4]), 2)  # the foot slid forward: one jump reaches the goal again
+    assert mon.n_jumps == 3
+    mon.on_event(_ev("transition", "EXERTION", 2))
+    assert mon._planned[2] == (1.4, 0.0)
+    mon.on_event(_ev("transition", "FLIGHT", 3))
+    assert not mon.finished.is_set()
+    mon.on_event(_ev("transition", "REPOSITION", 3))
+    assert mon.finished.is_set()
+
+
+def test_a_plan_the_controller_ignored_does_not_count() -> None:
+    mon = Monitor(n_jumps=3)
+    _adopt(mon, _plan(1, 0, [0.3, 0.7, 1.4]), 0)
+    mon.on_plan(_plan(2, 1, [0.6, 1.0, 1.4]))  # arrived in flight: the controller kept plan 1
+    mon.on_event(_ev("plan_ignored", "FLIGHT", 1, plan_id=2.0))
+    assert mon.n_jumps == 3
+    mon.on_event(_ev("transition", "EXERTION", 1))
+    assert mon._planned[1] == (0.7, 0.0)
