@@ -307,6 +307,10 @@ class PlannerModel:
     # planner service settings (issue 3); defaulted so older robot files load
     bound_budget_s: float = field(default=10.0, metadata=_pos("s"))  # wall budget of a plan's lower bound
     certify_replans: bool = True  # after a quick replan, prove its bound in the background and republish
+    # the robot's own landing pad (m), added to the course's edge_margin_m for every landing: the course margin is
+    # the user's minimum for the foot point; a real foot has a radius and moves after touchdown (the sim's foot
+    # slides 1-4 cm while it absorbs and repositions), so a landing at the bare margin can slide off the edge
+    landing_pad_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
 
     def validate(self) -> None:
         for lo, hi in (("t_min_s", "t_max_s"), ("v_min_mps", "v_max_mps"), ("theta_min_deg", "theta_max_deg")):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,7 +14,15 @@ from services.planner import checker
 from services.planner.cli import run_cli
 from services.planner.core import Plan, Planner, PlanOptions, plan, replan
 from services.planner.course_model import build_course_model, snap_start
-from shared.config import Course, Obstacle, RestrictedArea, load_course, load_robot, resolve_course_path
+from shared.config import (
+    Course,
+    Obstacle,
+    RestrictedArea,
+    load_course,
+    load_robot,
+    resolve_course_path,
+    resolve_robot_path,
+)
 from shared.errors import ConfigError
 
 KNOWN = {"course0": 1.1718852, "course1": 1.1724241, "seed_parkour": 5.6516627}
@@ -273,3 +282,25 @@ def test_jump_model_knee_offsets(robot):
     assert jm.dx_knee == pytest.approx(0.1360265, abs=1e-7)
     assert jm.dz_knee == pytest.approx(0.1019647, abs=1e-7)
     assert np.hypot(jm.knee_dx, jm.knee_dz) == pytest.approx(np.hypot(0.145, 0.068), abs=2e-3)
+
+
+def test_the_robots_landing_pad_keeps_every_landing_further_from_the_box_edges() -> None:
+    course = load_course(resolve_course_path("seed_parkour"))
+    tuned = load_robot(resolve_robot_path("sim_tuned"))
+
+    def with_pad(pad: float) -> Any:
+        return replace(tuned, planner=replace(tuned.planner, landing_pad_m=pad))
+
+    edges = [e for o in course.obstacles for e in (o.front_m, o.back_m)]
+
+    def closest(p: Plan) -> float:
+        return min(abs(j.x_land_m - e) for j in p.jumps for e in edges)
+
+    pad = 0.015
+    plain, far = plan(course, with_pad(0.0)), plan(course, with_pad(pad))
+    assert plain.status == far.status == "optimal"
+    assert closest(plain) < course.edge_margin_m + pad - 1e-3  # the bare plan lands inside the pad ...
+    assert closest(far) >= course.edge_margin_m + pad - 1e-6  # ... the padded one never does
+    with pytest.raises(ConfigError) as err:
+        plan(course, with_pad(0.025))  # the 0.1 m boxes would have no landing room
+    assert err.value.field == "planner.landing_pad_m"

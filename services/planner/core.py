@@ -27,7 +27,7 @@ from services.planner.diagnose import diagnose
 from services.planner.jump import JumpModel, flight
 from services.planner.polish import polish
 from shared.config import Course, RobotConfig
-from shared.errors import PlanningError
+from shared.errors import ConfigError, PlanningError
 
 Status = Literal["optimal", "feasible", "infeasible"]
 LOOSEN = (0.05, 0.01)
@@ -122,6 +122,21 @@ class Plan:
         return clean(asdict(self))
 
 
+def padded_course(course: Course, pad_m: float) -> Course:
+    """``course`` with the robot's landing pad added to its edge margin (``planner.landing_pad_m``).
+
+    :raises ConfigError: if the padded margin leaves some box top no landing room.
+    """
+    if pad_m <= 0.0:
+        return course
+    margin = course.edge_margin_m + pad_m
+    for i, o in enumerate(course.obstacles):
+        if o.width_m <= 2.0 * margin:
+            raise ConfigError("planner.landing_pad_m", f"leaves obstacle {i} ({o.width_m} m wide) no landing room: "
+                              f"edge_margin_m {course.edge_margin_m} + pad must stay below half its width", pad_m)
+    return replace(course, edge_margin_m=margin)
+
+
 class Planner:
     """A course prepared for planning, pure: the landing grid, its pair costs and the DP value-to-go tables are
     computed once (they depend only on the course and the robot model); each plan or replan then only adds the
@@ -131,6 +146,7 @@ class Planner:
     """
 
     def __init__(self, course: Course, robot: RobotConfig, options: PlanOptions | None = None) -> None:
+        course = padded_course(course, robot.planner.landing_pad_m)
         self.course, self.robot = course, robot
         self.options = options or PlanOptions()
         self.jm = JumpModel.from_config(robot.planner)
