@@ -727,3 +727,24 @@ def test_placement_off_keeps_the_flight_target() -> None:
     target = core._target
     core.step(dataclasses.replace(TAKEOFF, t_s=0.2, hip_x_m=0.3, hip_z_m=0.3, foot_x_m=0.3, foot_z_m=0.1))
     assert core._target == target and core._placement is None
+
+
+def test_a_slewed_target_ramps_from_the_entry_pose_at_the_configured_rate() -> None:
+    rate = 0.5
+    robot = robot_with(control={"target_slew_radps": rate})
+    core = core_in(State.TOUCHDOWN, robot)
+    landed = dataclasses.replace(LANDED, t_s=1.0)
+    cmd, _ = core.step(landed)  # -> REPOSITION: the ramp starts where the leg is
+    assert core.state is State.REPOSITION
+    goal = core._target
+    assert (cmd.hip.q_des_rad, cmd.knee.q_des_rad) == (landed.hip_pos_rad, landed.knee_pos_rad)
+    prev = (cmd.hip.q_des_rad, cmd.knee.q_des_rad)
+    for i in range(1, 400):
+        cmd, _ = core.step(dataclasses.replace(landed, t_s=1.0 + 0.01 * i))
+        now = (cmd.hip.q_des_rad, cmd.knee.q_des_rad)
+        assert all(abs(a - b) <= rate * 0.01 + 1e-12 for a, b in zip(now, prev, strict=True))
+        prev = now
+    assert prev == pytest.approx(goal)  # it arrives
+    stepped = core_in(State.TOUCHDOWN)
+    cmd, _ = stepped.step(landed)  # off (the thesis): the target steps
+    assert (cmd.hip.q_des_rad, cmd.knee.q_des_rad) == stepped._target != (landed.hip_pos_rad, landed.knee_pos_rad)

@@ -467,6 +467,8 @@ class ControllerCore:
         self._pending: tuple[int, int, float] | None = None  # (request id, jump, deadline s)
         self._settled_since: float | None = None  # REPOSITION: first tick of the current settled stretch (s)
         self._placement: FootPlacement | None = None  # FLIGHT with control.flight_placement
+        self._ramp: tuple[float, float] | None = None  # the slewed PD target (control.target_slew_radps)
+        self._ramp_t = 0.0
         self._drift_asks: dict[int, int] = {}  # jump -> replans asked for because the foot drifted before launch
         self._drift_ask = False  # the STAGING trigger found a drift this tick: step() sends the request
         self._next_request = 0
@@ -648,6 +650,7 @@ class ControllerCore:
                                              "knee_tau_nm": inp.knee_tau_nm, **extra})
         self.state = to
         self._settled_since = None
+        self._ramp = None  # a PD state's target ramps from where the leg is at its entry
         return to
 
     def _transition(self, inp: Inputs, leg: LegSample) -> State | None:
@@ -772,7 +775,24 @@ class ControllerCore:
                                          (leg.r_m, leg.theta_rad))
             self._target = leg_ik(self._radius[State.FLIGHT], theta, self._leg)
         assert self._target is not None  # set when the plan is adopted and on every state entry
-        return self._finish(st.value, self._target, (0.0, 0.0), inp, kp=g.kp, kd=g.kd)
+        target = self._target if st is State.FLIGHT else self._slewed(inp)
+        return self._finish(st.value, target, (0.0, 0.0), inp, kp=g.kp, kd=g.kd)
+
+    def _slewed(self, inp: Inputs) -> tuple[float, float]:
+        """The PD target on its way to ``_target`` at <= ``control.target_slew_radps`` per joint, from the joint
+        angles at the state's entry (the target itself when the slew is off or the angles are unusable)."""
+        assert self._target is not None
+        rate = self.robot.control.target_slew_radps
+        if rate <= 0.0 or not _finite(inp.hip_pos_rad, inp.knee_pos_rad):
+            return self._target
+        if self._ramp is None:
+            self._ramp = (inp.hip_pos_rad, inp.knee_pos_rad)
+            self._ramp_t = inp.t_s
+        step = rate * max(0.0, inp.t_s - self._ramp_t)
+        self._ramp_t = inp.t_s
+        self._ramp = tuple(q + min(step, max(-step, goal - q))  # type: ignore[assignment]
+                           for q, goal in zip(self._ramp, self._target, strict=True))
+        return self._ramp
 
     def _finish(self, label: str, q_des: tuple[float, float], tau_ff: tuple[float, float], inp: Inputs, *,
                 kp: tuple[float, float], kd: tuple[float, float]) -> Command:
