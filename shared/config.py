@@ -315,6 +315,10 @@ class PlannerModel:
     # the user's minimum for the foot point; a real foot has a radius and moves after touchdown (the sim's foot
     # slides 1-4 cm while it absorbs and repositions), so a landing at the bare margin can slide off the edge
     landing_pad_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
+    # plans keep this much launch speed (m/s) below v_max_mps when a plan of the wanted jump count exists within it,
+    # else they use the full range: a minimum-time plan puts its long jumps at v_max, and a landing a few mm short
+    # then leaves the next jump no speed to make up for it (a replan adds a jump).  0 = always the full range
+    v_reserve_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
 
     def validate(self) -> None:
         for lo, hi in (("t_min_s", "t_max_s"), ("v_min_mps", "v_max_mps"), ("theta_min_deg", "theta_max_deg")):

@@ -146,37 +146,52 @@ class Planner:
     """
 
     def __init__(self, course: Course, robot: RobotConfig, options: PlanOptions | None = None) -> None:
-        course = padded_course(course, robot.planner.landing_pad_m)
-        self.course, self.robot = course, robot
+        self.course = course
         self.options = options or PlanOptions()
-        self.jm = JumpModel.from_config(robot.planner)
-        self.model = build_course_model(course)
+        pm = robot.planner
+        # with a speed reserve this planner plans within v_max - reserve and keeps a full-range one to fall back on
+        self._full: Planner | None = None
+        if pm.v_reserve_mps > 0.0:
+            self._full = Planner(course, replace(robot, planner=replace(pm, v_reserve_mps=0.0)), options)
+            pm = replace(pm, v_max_mps=max(pm.v_min_mps, pm.v_max_mps - pm.v_reserve_mps), v_reserve_mps=0.0)
+            robot = replace(robot, planner=pm)
+        self.robot = robot
+        self._course = padded_course(course, pm.landing_pad_m)  # what the landings must respect
+        self.jm = JumpModel.from_config(pm)
+        self.model = build_course_model(self._course)
         self.grid = _GridDP(self.model, self.jm, self.options.grid_m)
         self._loose: _GridDP | None = None
         self._cell_togo: CellToGo | None = None
 
+    def _tiers(self) -> tuple[Planner, ...]:
+        """The planners to try in order: within the speed reserve, then the full range (if there is a reserve)."""
+        return (self,) if self._full is None else (self, self._full)
+
     def plan(self, start: tuple[float, float] | None = None, options: PlanOptions | None = None) -> Plan:
         """Plan the course (or its rest, from a measured landing ``start = (x, z)`` in m).
 
-        ``options.grid_m`` is the planner's (fixed at construction); the other options apply per call.
+        ``options.grid_m`` is the planner's (fixed at construction); the other options apply per call.  With
+        ``planner.v_reserve_mps`` the plan keeps that speed in reserve when it can, else uses the full range.
 
         :raises ConfigError: if the start is invalid (not finite, or not before the goal).
         """
         t0 = time.perf_counter()
         opts = options or self.options
-        cm = build_course_model(self.course, start)
         fixed = opts.n_jumps if opts.n_jumps is not None else (self.course.n_jumps if start is None else None)
-        result = self._solve(cm, fixed, opts, t0)
-        if isinstance(result, Plan):
-            return result
-        return _infeasible_plan(cm, self.jm, result, opts, t0)
+        for tier in self._tiers():
+            cm = build_course_model(tier._course, start)
+            result = tier._solve(cm, fixed, opts, t0)
+            if isinstance(result, Plan):
+                return result
+        return _infeasible_plan(cm, tier.jm, result, opts, t0)
 
     def replan(self, landing: tuple[float, float], jumps_done: int, options: PlanOptions | None = None) -> Plan:
         """Plan the rest of the course from a measured landing ``(x, z)`` (m) after ``jumps_done`` jumps.
 
-        With a course ``n_jumps`` the rest first gets exactly the remaining count; if that cannot reach the goal,
-        the course has no count, or the robot already used the count (a recovery hop after a missed landing)
-        N is chosen as in :meth:`plan` (fewest jumps by default): the goal still has to be reached.
+        With a course ``n_jumps`` the rest first gets exactly the remaining count (within the speed reserve, then
+        the full range); if that cannot reach the goal, the course has no count, or the robot already used the
+        count (a recovery hop after a missed landing) N is chosen as in :meth:`plan` (fewest jumps by default):
+        the goal still has to be reached.
 
         :raises ConfigError: if the landing is invalid (not finite, or not before the goal).
         """
@@ -184,9 +199,10 @@ class Planner:
         opts = options or self.options
         remaining = self.course.n_jumps - jumps_done if self.course.n_jumps is not None else 0
         if opts.n_jumps is None and remaining >= 1:
-            result = self._solve(build_course_model(self.course, landing), remaining, opts, t0)
-            if isinstance(result, Plan):
-                return result
+            for tier in self._tiers():
+                result = tier._solve(build_course_model(tier._course, landing), remaining, opts, t0)
+                if isinstance(result, Plan):
+                    return result
         return self.plan(landing, opts)
 
     def _solve(self, cm: CourseModel, fixed: int | None, opts: PlanOptions, t0: float) -> Plan | int:
@@ -219,6 +235,8 @@ class Planner:
         """Build the tables replanning uses (loosened grid, cell bound) now, so that no replan pays for them."""
         self._loosened()
         self._cells()
+        if self._full is not None:
+            self._full.prepare_replanning()
 
     def _loosened(self) -> _GridDP:
         """The grid DP with loosened limits (``LOOSEN``), built on first use."""
