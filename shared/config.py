@@ -183,6 +183,10 @@ class Triggers:
     # leg's own speed is ~0 as well when a staged foot has slid off a box and falls, and a launch then kicks the
     # air.  0 = off (the thesis rule; also skipped when the input carries no foot velocity)
     launch_foot_speed_max_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
+    # FLIGHT -> TOUCHDOWN also when the estimator's foot, once falling faster than this (m/s, parkour frame), stops
+    # falling (vz >= 0): a soft landing near the apex of a low hop onto a box loads the leg too little for the
+    # torque rule, and the foot slid 4-7 cm along the box top before the settled rule saw it.  0 = off
+    touchdown_descent_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
 
     def validate(self) -> None:
         if self.launch_r_min_m > self.launch_r_max_m:

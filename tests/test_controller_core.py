@@ -748,3 +748,21 @@ def test_a_slewed_target_ramps_from_the_entry_pose_at_the_configured_rate() -> N
     stepped = core_in(State.TOUCHDOWN)
     cmd, _ = stepped.step(landed)  # off (the thesis): the target steps
     assert (cmd.hip.q_des_rad, cmd.knee.q_des_rad) == stepped._target != (landed.hip_pos_rad, landed.knee_pos_rad)
+
+
+def test_a_foot_that_stops_falling_ends_flight_when_the_descent_rule_is_on() -> None:
+    robot = robot_with(triggers={"touchdown_descent_mps": 0.2})
+    flying = pose(0.19, 95.0, speed=0.0)  # at the flight radius, no load torque: the torque rule stays quiet
+    core = core_in(State.FLIGHT, robot)
+    for vz in (0.8, 0.0, -0.1):  # rising, the apex, a slow start of the fall: still flying
+        core.step(dataclasses.replace(flying, foot_vx_mps=0.7, foot_vz_mps=vz))
+        assert core.state is State.FLIGHT
+    core.step(dataclasses.replace(flying, foot_vx_mps=0.7, foot_vz_mps=-0.6))
+    assert core.state is State.FLIGHT
+    _, events = core.step(dataclasses.replace(flying, foot_vx_mps=0.3, foot_vz_mps=0.02))  # stopped on a box top
+    assert core.state is State.TOUCHDOWN
+    assert [e.values["arrested"] for e in events if e.event == "transition"] == [1.0]
+    off = core_in(State.FLIGHT)
+    for vz in (-0.6, 0.02):
+        off.step(dataclasses.replace(flying, foot_vx_mps=0.3, foot_vz_mps=vz))
+    assert off.state is State.FLIGHT

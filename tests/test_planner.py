@@ -304,3 +304,24 @@ def test_the_robots_landing_pad_keeps_every_landing_further_from_the_box_edges()
     with pytest.raises(ConfigError) as err:
         plan(course, with_pad(0.025))  # the 0.1 m boxes would have no landing room
     assert err.value.field == "planner.landing_pad_m"
+
+
+def test_a_speed_reserve_is_kept_when_it_can_be_and_given_up_when_it_cannot() -> None:
+    course = load_course(resolve_course_path("course1"))
+    robot = load_robot()
+    pm = robot.planner
+
+    def with_(**kw: float) -> Any:
+        return replace(robot, planner=replace(pm, **kw))
+
+    full = plan(course, robot)
+    top = max(j.v_mps for j in full.jumps)  # 2.54 m/s of 2.8
+    reserve = pm.v_max_mps - 2.5  # binds: the reserved range ends below the full plan's fastest jump
+    kept = plan(course, with_(v_reserve_mps=reserve))
+    assert kept.status == "optimal" and top > 2.5
+    assert max(j.v_mps for j in kept.jumps) <= 2.5 + 1e-6
+    assert kept.objective_s > full.objective_s  # it pays in flight time
+    # a reserve that leaves no plan of the course's jump count (nothing is feasible below 2.45 m/s): the full
+    # range is used instead
+    fallback = plan(course, with_(v_reserve_mps=pm.v_max_mps - 2.3))
+    assert fallback.status == "optimal" and fallback.objective_s == pytest.approx(full.objective_s, rel=1e-6)

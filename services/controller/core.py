@@ -468,6 +468,7 @@ class ControllerCore:
         self._settled_since: float | None = None  # REPOSITION: first tick of the current settled stretch (s)
         self._placement: FootPlacement | None = None  # FLIGHT with control.flight_placement
         self._ramp: tuple[float, float] | None = None  # the slewed PD target (control.target_slew_radps)
+        self._fell = False
         self._ramp_t = 0.0
         self._drift_asks: dict[int, int] = {}  # jump -> replans asked for because the foot drifted before launch
         self._drift_ask = False  # the STAGING trigger found a drift this tick: step() sends the request
@@ -650,6 +651,7 @@ class ControllerCore:
                                              "knee_tau_nm": inp.knee_tau_nm, **extra})
         self.state = to
         self._settled_since = None
+        self._fell = False  # FLIGHT: the foot has fallen faster than triggers.touchdown_descent_mps
         self._ramp = None  # a PD state's target ramps from where the leg is at its entry
         return to
 
@@ -678,12 +680,13 @@ class ControllerCore:
             thr = self._jumps[self.k - 1].contact_threshold_nm
             torque = (abs(inp.hip_tau_nm) > thr or abs(inp.knee_tau_nm) > thr) and r <= tr.touchdown_r_max_m
             settled = r <= tr.settled_touchdown_r_m and leg.speed_mps < tr.landed_speed_max_mps
-            if torque or settled:
+            arrested = self._descent_arrested(inp)
+            if torque or settled or arrested:
                 self._set_target(State.TOUCHDOWN)
                 place, self._placement = self._placement, None
                 extra = {} if place is None else {"placement_deg": place.offset_deg}
                 return self._go(State.TOUCHDOWN, leg, inp, threshold_nm=thr, settled=float(settled and not torque),
-                                **extra)
+                                arrested=float(arrested and not torque), **extra)
         elif st is State.TOUCHDOWN:
             if r <= tr.landed_r_max_m and leg.speed_mps < tr.landed_speed_max_mps:
                 self._set_target(State.REPOSITION)
@@ -696,6 +699,15 @@ class ControllerCore:
             self._thesis_feedback(leg, inp)
             return self._go(State.STAGING, leg, inp)
         return None
+
+    def _descent_arrested(self, inp: Inputs) -> bool:
+        """FLIGHT: the foot fell faster than ``triggers.touchdown_descent_mps`` and has stopped falling."""
+        limit = self._tr.touchdown_descent_mps
+        if limit <= 0.0 or not math.isfinite(inp.foot_vz_mps):
+            return False
+        if inp.foot_vz_mps < -limit:
+            self._fell = True
+        return self._fell and inp.foot_vz_mps >= 0.0
 
     def _standing(self, inp: Inputs) -> bool:
         """The foot is still in the parkour frame (``triggers.launch_foot_speed_max_mps``; True when off or unknown)."""
