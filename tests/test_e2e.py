@@ -75,15 +75,16 @@ def _summary(out: Path) -> dict[str, Any]:
     return data
 
 
-COURSES = [pytest.param("seed_parkour", 12, id="course2_seed_parkour"), pytest.param("course0", 3, id="course0"),
-           pytest.param("course1", 3, id="course1")]
+# the seed course is not strict: it met every bound in 1 of 3 `hopper run`s of this config, reached the goal with
+# 15 jumps in another (a replan added hops after landings that slid) and stopped in the third (its foot slid to
+# 5.712 m, from where the planner proves the 0.35 m box out of reach); a lucky CI run may pass it
+SEED_XFAIL = pytest.mark.xfail(strict=False, reason="not reached reliably yet: 1 of 3 runs met the bounds (12 jumps, "
+                               "RMS 1.3 cm, max 2.8 cm); others needed extra jumps or lost the 0.35 m box after a "
+                               "landing slid (sim_tuned.toml)")
+COURSES = [pytest.param("seed_parkour", 12, id="course2_seed_parkour", marks=SEED_XFAIL),
+           pytest.param("course0", 3, id="course0"), pytest.param("course1", 3, id="course1")]
 
 
-# not strict: a lucky multi-process run of course 0 or 1 may meet the bounds (run timing varies), which must
-# not turn CI red; the assertions themselves are the requirement, unchanged
-@pytest.mark.xfail(strict=False, reason="not reached reliably yet: course 0 met the bounds in 3 of 3 runs (RMS 0.7 "
-                   "cm), course 1 in 3 of 4 (one timed out in STAGING), the seed course landed jumps 1-8 within 2.2 cm "
-                   "before its foot slid off the front edge of the second 0.2 m box (sim_tuned.toml)")
 @pytest.mark.parametrize(("course", "n_jumps"), COURSES)
 def test_course_reaches_goal_on_plan(tmp_path: Path, course: str, n_jumps: int) -> None:
     rc, _, err = _finish(_start(course, tmp_path))
