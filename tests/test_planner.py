@@ -325,3 +325,14 @@ def test_a_speed_reserve_is_kept_when_it_can_be_and_given_up_when_it_cannot() ->
     # range is used instead
     fallback = plan(course, with_(v_reserve_mps=pm.v_max_mps - 2.3))
     assert fallback.status == "optimal" and fallback.objective_s == pytest.approx(full.objective_s, rel=1e-6)
+
+
+def test_a_speed_reserve_never_adds_a_jump_to_a_free_count_plan() -> None:
+    course = load_course(resolve_course_path("course1"))
+    robot = load_robot()
+    start = (0.256, 0.0)
+    capped = plan(course, replace(robot, planner=replace(robot.planner, v_max_mps=2.5)), start=start)
+    assert len(capped.jumps) == 3  # within 2.5 m/s the rest takes three jumps ...
+    reserved = plan(course, replace(robot, planner=replace(robot.planner, v_reserve_mps=0.3)), start=start)
+    assert len(reserved.jumps) == 2  # ... but the full range needs two, so the reserve gives way
+    assert reserved.status == "optimal"

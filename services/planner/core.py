@@ -171,13 +171,19 @@ class Planner:
         """Plan the course (or its rest, from a measured landing ``start = (x, z)`` in m).
 
         ``options.grid_m`` is the planner's (fixed at construction); the other options apply per call.  With
-        ``planner.v_reserve_mps`` the plan keeps that speed in reserve when it can, else uses the full range.
+        ``planner.v_reserve_mps`` the plan keeps that speed in reserve when it can, else uses the full range (and
+        a free jump count is the full range's).
 
         :raises ConfigError: if the start is invalid (not finite, or not before the goal).
         """
         t0 = time.perf_counter()
         opts = options or self.options
         fixed = opts.n_jumps if opts.n_jumps is not None else (self.course.n_jumps if start is None else None)
+        if fixed is None and self._full is not None:  # N chosen by the full range: a reserve never adds a jump
+            full_cm = build_course_model(self._full._course, start)
+            totals = self._full.grid.totals((full_cm.start_x_m, full_cm.start_z_m), opts.n_max)
+            n = _choose_n(totals, opts)
+            fixed = n if math.isfinite(totals[n]) else None
         for tier in self._tiers():
             cm = build_course_model(tier._course, start)
             result = tier._solve(cm, fixed, opts, t0)
