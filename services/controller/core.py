@@ -314,10 +314,10 @@ class FootPlacement:
     slews the commanded angle at <= ``placement_rate_degps`` towards the one that meets it at the landing x.
     The fit starts once the leg is within ``placement_settle_deg`` of its flight angle (its swing from the
     staging angle pushes the hip off the arc); with ``placement_after_apex`` the leg only moves once the hip
-    falls (a foot swung back while rising can catch the edge it took off from).  The
-    foot's offset from the hip is the measured one, moved from the measured leg angle to the candidate at the
-    measured radius (a soft flight PD leaves the leg off its target radius).  Frozen ``placement_freeze_s``
-    before the predicted touchdown.
+    falls (a foot swung back while rising can catch the edge it took off from).  The foot's offset from the hip
+    is the measured one, moved from the measured leg angle to the candidate at the measured radius (a soft
+    flight PD leaves the leg off its target radius).  Frozen ``placement_freeze_s`` before the predicted
+    touchdown.  Known limit: a leg that sags a steady few degrees behind its target lands that much off.
     """
 
     GRID_STEP_DEG = 0.25
