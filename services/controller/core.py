@@ -21,11 +21,13 @@ the robot config (``states.*``, ``triggers.*``, ``contact.*``, ``control.*``, ``
   ``tau = J(q)^T F`` every tick.
 
 Events (``Event.event``): ``transition`` (values: r, theta, foot speed, measured torques; on entry to
-EXERTION also v_des, v_real, force, stroke), ``hold``/``resume`` (safe posture on and off, values name the
-reason), ``stop``, ``torque_clip`` (first tick of each clipping episode), ``plan_adopted``,
-``plan_ignored``, ``plan_rejected``, ``replan_request``, ``replan_timeout``, ``takeoff_drift`` (the foot
-slid off the plan's take-off point before the launch; a replan request follows).  An event's ``jump`` is k
-after it (the FLIGHT entry already counts the jump it starts), like the command's.
+EXERTION also v_des, v_real, force, stroke; on entry to TOUCHDOWN the threshold, which rule saw the landing
+(``settled``, ``arrested``: 1.0 when not the torque rule) and, with flight placement, ``placement_deg``),
+``hold``/``resume`` (safe posture on and off, values name the reason), ``stop``, ``torque_clip`` (first tick
+of each clipping episode), ``plan_adopted``, ``plan_ignored``, ``plan_rejected``, ``replan_request``,
+``replan_timeout``, ``takeoff_drift`` (the foot slid off the plan's take-off point before the launch; a
+replan request follows).  An event's ``jump`` is k after it (the FLIGHT entry already counts the jump it
+starts), like the command's.
 
 Torques are in Nm, angles in rad unless a name says ``_deg``, lengths in m, speeds in m/s, times in s.
 """
