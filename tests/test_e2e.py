@@ -75,12 +75,12 @@ def _summary(out: Path) -> dict[str, Any]:
     return data
 
 
-# the seed course is not strict: it met every bound in 1 of 3 `hopper run`s of this config, reached the goal with
-# 15 jumps in another (a replan added hops after landings that slid) and stopped in the third (its foot slid to
-# 5.712 m, from where the planner proves the 0.35 m box out of reach); a lucky CI run may pass it
-SEED_XFAIL = pytest.mark.xfail(strict=False, reason="not reached reliably yet: 1 of 3 runs met the bounds (12 jumps, "
-                               "RMS 1.3 cm, max 2.8 cm); others needed extra jumps or lost the 0.35 m box after a "
-                               "landing slid (sim_tuned.toml)")
+# the seed course is not strict: it met every bound in 3 of 4 `hopper run`s of this config (12 jumps, RMS 1.2-1.6
+# cm, max 2.7-3.0 cm); the fourth reached the goal too but a replan added a jump after a landing slid; a run that
+# meets the bounds turns this into an XPASS
+SEED_XFAIL = pytest.mark.xfail(strict=False, reason="not reached reliably yet: 3 of 4 runs met the bounds (12 jumps, "
+                               "RMS 1.2-1.6 cm, max 2.7-3.0 cm); the fourth took 13 jumps to the goal after a landing "
+                               "slid (sim_tuned.toml)")
 COURSES = [pytest.param("seed_parkour", 12, id="course2_seed_parkour", marks=SEED_XFAIL),
            pytest.param("course0", 3, id="course0"), pytest.param("course1", 3, id="course1")]
 
