@@ -251,7 +251,7 @@ class Control:
     placement_window_s: float = field(default=0.04, metadata=_pos("s"))
     placement_freeze_s: float = field(default=0.03, metadata={"min": 0.0, "unit": "s"})
     placement_settle_deg: float = field(default=5.0, metadata=_pos("deg"))  # the fit waits for the leg to be this close
-    placement_after_apex: bool = True  # while the hip rises, swing the foot forward only (back once it falls)
+    placement_after_apex: bool = True  # move the leg only once the hip falls
 
     def validate(self) -> None:
         if self.launch_model == "map":

@@ -714,15 +714,12 @@ def test_foot_placement_lands_the_foot_on_the_planned_x(dx: float) -> None:
     assert offset == pytest.approx(0.0, abs=0.3) if dx == 0.0 else offset * dx < 0.0  # ahead = smaller angle
 
 
-def test_foot_placement_is_limited_and_swings_back_only_after_the_apex() -> None:
+def test_foot_placement_is_limited_and_waits_for_the_apex() -> None:
     miss, offset, trace = _fly(0.20, max_deg=10.0)
     assert offset == pytest.approx(-10.0, abs=1e-9) and miss < -0.1  # out of reach: the limit, no further
-    assert any(off < 0.0 for vz, off in trace if vz > 0.0)  # forward (away from the take-off edge) while rising
-    miss, offset, trace = _fly(-0.03)
-    assert abs(miss) < 0.003 and offset > 0.0
-    assert all(off == 0.0 for vz, off in trace if vz > 0.0)  # backward only once the hip falls
-    _, _, early = _fly(-0.03, after_apex=False)
-    assert any(off > 0.0 for vz, off in early if vz > 0.0)
+    assert all(off == 0.0 for vz, off in trace if vz > 0.0)  # nothing moves while the hip rises
+    _, _, early = _fly(0.03, after_apex=False)
+    assert any(off != 0.0 for vz, off in early if vz > 0.0)
 
 
 def test_placement_off_keeps_the_flight_target() -> None:

@@ -315,12 +315,11 @@ class FootPlacement:
     flight leg angle within +-``placement_max_deg`` of the nominal where the foot meets the landing height, and
     slews the commanded angle at <= ``placement_rate_degps`` towards the one that meets it at the landing x.
     The fit starts once the leg is within ``placement_settle_deg`` of its flight angle (its swing from the
-    staging angle pushes the hip off the arc); with ``placement_after_apex`` the foot only swings forward while
-    the hip rises and back once it falls (a foot swung back while rising can catch the edge it took off from).
-    The foot's offset from the hip is the measured one, moved from the measured leg angle to the candidate at
-    the measured radius (a soft flight PD leaves the leg off its target radius).  Frozen
-    ``placement_freeze_s`` before the predicted touchdown.  Known limits: a leg that sags a steady few degrees
-    behind its target lands that much off, and a foot that meets a box's front edge below its top stops there.
+    staging angle pushes the hip off the arc); with ``placement_after_apex`` the leg only moves once the hip
+    falls (a foot swung back while rising can catch the edge it took off from).  The foot's offset from the hip
+    is the measured one, moved from the measured leg angle to the candidate at the measured radius (a soft
+    flight PD leaves the leg off its target radius).  Frozen ``placement_freeze_s`` before the predicted
+    touchdown.  Known limit: a leg that sags a steady few degrees behind its target lands that much off.
     """
 
     GRID_STEP_DEG = 0.25
@@ -385,7 +384,8 @@ class FootPlacement:
         if arc is None:
             return self.theta_rad
         x0, z0, vx, vz = arc
-        rising = vz > 0.0 and self._after_apex  # the foot may still pass the edge it took off from: forward only
+        if vz > 0.0 and self._after_apex:  # rising: the foot may still pass the edge it took off from
+            return self.theta_rad
         th = self.theta_rad
         r_now, th_now = leg
         rel_x = foot[0] - hip[0] - r_now * math.cos(th_now)  # the measured offset less the measured leg's
@@ -404,8 +404,6 @@ class FootPlacement:
             self.frozen = True
             return self.theta_rad
         best = float(self._grid[int(np.argmin(np.abs(miss)))])
-        if rising:
-            best = min(best, th)  # a smaller angle puts the foot further ahead of the hip, away from that edge
         step = self._rate * max(dt, 0.0)
         self.theta_rad += min(step, max(-step, best - th))
         return self.theta_rad
