@@ -235,15 +235,15 @@ class Control:
     # the stroke (m, takeoff_r - r at EXERTION entry) the map was identified at; the force is scaled by
     # launch_map_stroke_m / stroke so a launch from a shallower crouch gets the same work (0: no scaling)
     launch_map_stroke_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
+    # PD targets of STAGING, TOUCHDOWN and REPOSITION ramp from the joint angles at the state's entry at this rate
+    # (rad/s per joint) instead of stepping: a stiff STAGING PD that snaps a folded leg to its crouch pushes the
+    # robot off the ground (the sim's foot hopped 4-8 cm before launches).  0 = step targets (the thesis)
+    target_slew_radps: float = field(default=0.0, metadata={"min": 0.0, "unit": "rad/s"})
     # flight foot placement (off by default, the thesis has none): in FLIGHT the hip's ballistic arc (at
     # planner.g_mps2) is fitted to the last placement_window_s of estimated hip positions, and the flight leg angle
     # within +-placement_max_deg of states.flight.theta_deg whose foot meets the planned landing height at the
     # planned landing x becomes the target, slewed at <= placement_rate_degps.  It starts placement_start_s after
     # lift-off and freezes placement_freeze_s before the predicted touchdown
-    # PD targets of STAGING, TOUCHDOWN and REPOSITION ramp from the joint angles at the state's entry at this rate
-    # (rad/s per joint) instead of stepping: a stiff STAGING PD that snaps a folded leg to its crouch pushes the
-    # robot off the ground (the sim's foot hopped 4-8 cm before launches).  0 = step targets (the thesis)
-    target_slew_radps: float = field(default=0.0, metadata={"min": 0.0, "unit": "rad/s"})
     flight_placement: bool = False
     placement_max_deg: float = field(default=15.0, metadata={"min": 0.0, "max": 45.0, "unit": "deg"})
     placement_rate_degps: float = field(default=100.0, metadata=_pos("deg/s"))

@@ -37,6 +37,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -341,9 +342,7 @@ class FootPlacement:
         self._grid = theta_rad + np.radians(np.arange(-n, n + 1) * self.GRID_STEP_DEG)
         self._grid_cos = np.cos(self._grid)
         self._grid_sin = np.sin(self._grid)
-        self._t: list[float] = []
-        self._x: list[float] = []
-        self._z: list[float] = []
+        self._samples: deque[tuple[float, float, float]] = deque()  # (t s, hip x m, hip z m) in the fit window
 
     @property
     def offset_deg(self) -> float:
@@ -351,16 +350,22 @@ class FootPlacement:
         return math.degrees(self.theta_rad - self.nominal_rad)
 
     def _hip_arc(self) -> tuple[float, float, float, float] | None:
-        """(x, z, vx, vz) of the hip at the newest sample from the fitted arc, or None with < 3 samples."""
-        t = np.asarray(self._t)
-        if t.size < 3:
+        """(x, z, vx, vz) of the hip at the newest sample from the fitted arc, or None with < 3 samples.
+
+        Least-squares lines in tau = t - t_newest through x and through z + g tau^2 / 2 (= z0 + vz tau on the arc).
+        """
+        if len(self._samples) < 3:
             return None
+        t, x, z = np.array(self._samples).T
         tau = t - t[-1]
-        zc = np.asarray(self._z) + 0.5 * self._g * tau * tau  # = z0 + vz tau on the arc
-        a = np.vstack((np.ones_like(tau), tau)).T
-        (x0, vx), *_ = np.linalg.lstsq(a, np.asarray(self._x), rcond=None)
-        (z0, vz), *_ = np.linalg.lstsq(a, zc, rcond=None)
-        return float(x0), float(z0), float(vx), float(vz)
+        zc = z + 0.5 * self._g * tau * tau
+        dt = tau - tau.mean()
+        den = float(dt @ dt)
+        if den <= 0.0:
+            return None
+        vx, vz = float(dt @ x) / den, float(dt @ zc) / den
+        x0, z0 = float(x.mean()) - vx * float(tau.mean()), float(zc.mean()) - vz * float(tau.mean())
+        return x0, z0, vx, vz
 
     def step(self, t_s: float, hip: tuple[float, float], foot: tuple[float, float], leg: tuple[float, float]) -> float:
         """Feed one estimate (parkour-frame hip and foot, m; measured polar leg r m, theta rad); returns the
@@ -368,17 +373,17 @@ class FootPlacement:
         dt, self._last_t = t_s - self._last_t, t_s
         if not _finite(*hip, *foot):
             return self.theta_rad
-        self._t.append(t_s)
-        self._x.append(hip[0])
-        self._z.append(hip[1])
-        while self._t[0] < t_s - self._window_s:
-            del self._t[0], self._x[0], self._z[0]
+        samples = self._samples
+        samples.append((t_s, hip[0], hip[1]))
+        while samples[0][0] < t_s - self._window_s:
+            samples.popleft()
         if self.frozen or t_s - self._t0 < self._start_s:
             return self.theta_rad
         if not self._settled:  # the leg still swings into its flight posture: the hip is not on its arc yet
             self._settled = abs(leg[1] - self.theta_rad) <= self._settle_rad
             if not self._settled:
-                self._t, self._x, self._z = self._t[-1:], self._x[-1:], self._z[-1:]
+                while len(samples) > 1:
+                    samples.popleft()
                 return self.theta_rad
         arc = self._hip_arc()
         if arc is None:
@@ -404,8 +409,7 @@ class FootPlacement:
             self.frozen = True
             return self.theta_rad
         best = float(self._grid[int(np.argmin(np.abs(miss)))])
-        step = self._rate * max(dt, 0.0)
-        self.theta_rad += min(step, max(-step, best - th))
+        self.theta_rad = _toward(th, best, self._rate * max(dt, 0.0))
         return self.theta_rad
 
 
@@ -425,6 +429,11 @@ def _checked_targets(robot: RobotConfig, leg: LegGeometry) -> tuple[dict[State, 
         raise ConfigError("triggers.takeoff_r_m", "must exceed launch_r_max_m (the exertion stroke)",
                           robot.triggers.takeoff_r_m)
     return radius, theta_f
+
+
+def _toward(value: float, goal: float, step: float) -> float:
+    """``value`` moved toward ``goal`` by at most ``step`` (>= 0)."""
+    return value + min(step, max(-step, goal - value))
 
 
 def _finite(*values: float) -> bool:
@@ -804,8 +813,7 @@ class ControllerCore:
             self._ramp_t = inp.t_s
         step = rate * max(0.0, inp.t_s - self._ramp_t)
         self._ramp_t = inp.t_s
-        self._ramp = tuple(q + min(step, max(-step, goal - q))  # type: ignore[assignment]
-                           for q, goal in zip(self._ramp, self._target, strict=True))
+        self._ramp = (_toward(self._ramp[0], self._target[0], step), _toward(self._ramp[1], self._target[1], step))
         return self._ramp
 
     def _finish(self, label: str, q_des: tuple[float, float], tau_ff: tuple[float, float], inp: Inputs, *,

@@ -179,17 +179,17 @@ class Planner:
         t0 = time.perf_counter()
         opts = options or self.options
         fixed = opts.n_jumps if opts.n_jumps is not None else (self.course.n_jumps if start is None else None)
-        if fixed is None and self._full is not None:  # N chosen by the full range: a reserve never adds a jump
-            full_cm = build_course_model(self._full._course, start)
-            totals = self._full.grid.totals((full_cm.start_x_m, full_cm.start_z_m), opts.n_max)
+        tiers = [(tier, build_course_model(tier._course, start)) for tier in self._tiers()]
+        full, full_cm = tiers[-1]
+        if fixed is None and len(tiers) > 1:  # N chosen by the full range: a reserve never adds a jump
+            totals = full.grid.totals((full_cm.start_x_m, full_cm.start_z_m), opts.n_max)
             n = _choose_n(totals, opts)
             fixed = n if math.isfinite(totals[n]) else None
-        for tier in self._tiers():
-            cm = build_course_model(tier._course, start)
+        for tier, cm in tiers:
             result = tier._solve(cm, fixed, opts, t0)
             if isinstance(result, Plan):
                 return result
-        return _infeasible_plan(cm, tier.jm, result, opts, t0)
+        return _infeasible_plan(full_cm, full.jm, result, opts, t0)
 
     def replan(self, landing: tuple[float, float], jumps_done: int, options: PlanOptions | None = None) -> Plan:
         """Plan the rest of the course from a measured landing ``(x, z)`` (m) after ``jumps_done`` jumps.

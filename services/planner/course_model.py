@@ -113,7 +113,7 @@ def build_course_model(course: Course, start: tuple[float, float] | None = None)
             raise ConfigError("start", "must be finite", start)
         top = start_top(course, sx, sz)
         if top is not None:  # a foot on a box top stands at its height (a landing reads up to cm low or high)
-            sx, sz = snap_start(course, sx, sz), top.height_m
+            sx, sz = min(max(sx, top.front_m), top.back_m), top.height_m
     if sx >= course.goal_x_m:
         raise ConfigError("start", f"must lie before the goal ({course.goal_x_m} m)", sx)
     holes = [(r.x_m - r.half_width_m, r.x_m + r.half_width_m) for r in course.restricted]
