@@ -145,7 +145,8 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
                 res.replan_failures.append(f"jump {cmd.replan.next_jump + 1}: {type(exc).__name__}: {exc}")
                 rp = None
             if rp is not None and rp.status != "infeasible":
-                pending = to_message(rp, plan.plan_id + 1, cmd.replan.next_jump, fs.stamp_ns)
+                pending = to_message(rp, plan.plan_id + 1, cmd.replan.next_jump, fs.stamp_ns,
+                                     cmd.replan.request_id)
                 est.set_plan(pending)
                 plan = pending
                 n_total = plan.first_jump + len(plan.jumps)

@@ -11,7 +11,8 @@ type, an over-long array or NaN/inf in a field that does not allow it raises
 Field annotations drive the codec.  Allowed: ``float``, ``int``, ``bool``, ``str``, ``bytes``,
 ``tuple[float, ...]``, ``tuple[<Message part>, ...]`` (nested :class:`Part` dataclasses) and
 ``dict[str, float]``.  ``field(metadata=NAN_OK)`` allows NaN/inf in a float field (raw sensor
-readings may be NaN; consumers decide what that means).
+readings may be NaN; consumers decide what that means).  A field added later is given a default: it may be
+missing on the wire (older logs decode with the default), so the schema version stays.
 """
 
 from __future__ import annotations
@@ -224,6 +225,7 @@ class Plan(Message):
     first_jump: int
     jumps: tuple[PlanJump, ...]
     message: str
+    request_id: int = -1  # the ReplanRequest this plan answers (-1: a plan of the course from its start)
 
 
 @dataclass(frozen=True, slots=True)
@@ -308,6 +310,7 @@ class _Spec:
     kind: str  # float|int|bool|str|bytes|floats|parts|fdict|part
     nan_ok: bool
     part: type | None
+    optional: bool = False  # has a default: may be missing on the wire
 
 
 _SPECS: dict[type, tuple[_Spec, ...]] = {}
@@ -335,7 +338,8 @@ def _specs(cls: type) -> tuple[_Spec, ...]:
             kind, part = "part", tp
         else:  # pragma: no cover - a programming error in this module
             raise TypeError(f"unsupported message field type {tp!r} in {cls.__name__}.{f.name}")
-        out.append(_Spec(f.name, kind, bool(f.metadata.get("nan")), part))
+        optional = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        out.append(_Spec(f.name, kind, bool(f.metadata.get("nan")), part, optional))
     _SPECS[cls] = tuple(out)
     return _SPECS[cls]
 
@@ -389,6 +393,8 @@ def _from_plain(cls: type, d: Any, path: str, skip: tuple[str, ...] = ()) -> Any
         try:
             v = d[s.name]
         except KeyError:
+            if s.optional:
+                continue
             raise DecodeError(f"{path}{s.name}", "missing field") from None
         kind = s.kind
         tv = type(v)

@@ -445,6 +445,29 @@ def test_replan_mode_asks_and_waits_then_adopts_an_answer_in_time() -> None:
     assert ev.values["v_des_mps"] == 2.5
 
 
+def test_a_replan_is_answered_only_by_the_plan_with_its_request_id() -> None:
+    """A late answer to an earlier request for the same jump (or its certified copy) is not this request's answer;
+    a plan without a request id (-1) still is."""
+    core = landed_core("replan")
+    cmd, _ = core.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.52, foot_z_m=0.01))
+    assert cmd.replan is not None and core.pending_request == cmd.replan.request_id
+    other = dataclasses.replace(make_plan(1, plan_id=7, first_jump=1), request_id=cmd.replan.request_id + 1)
+    cmd2, events = core.step(dataclasses.replace(LAUNCH, t_s=10.01, plan=other))
+    assert events[0].event == "plan_ignored" and cmd2.state == State.STAGING.value and core.plan_id == 1
+    mine = dataclasses.replace(make_plan(1, plan_id=8, first_jump=1), request_id=cmd.replan.request_id)
+    _, events = core.step(dataclasses.replace(LAUNCH, t_s=10.02, plan=mine))
+    assert events[0].event == "plan_adopted" and core.plan_id == 8 and core.pending_request is None
+
+
+def test_a_replan_answer_from_jump_0_does_not_restart_the_course() -> None:
+    """Before the first launch a course plan replaces the plan, but a replan's answer (a request id) never does:
+    its certified copy arrives when nothing waits for it."""
+    core = ControllerCore(ROBOT, make_plan(2))
+    copy = dataclasses.replace(make_plan(3, plan_id=2, theta_s=110.0), request_id=0)
+    _, events = core.step(dataclasses.replace(SLOW, plan=copy))
+    assert events[0].event == "plan_ignored" and core.plan_id == 1 and core.n_jumps == 2
+
+
 def test_replan_mode_keeps_the_old_plan_after_the_timeout() -> None:
     core = landed_core("replan")
     core.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.52, foot_z_m=0.0))

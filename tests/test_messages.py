@@ -127,6 +127,23 @@ def test_integer_range_limits_decode() -> None:
         assert m.decode(m.encode(dataclasses.replace(example(m.SimTick), tick=tick)), m.SimTick).tick == tick
 
 
+def test_a_field_with_a_default_may_be_missing_but_not_mistyped() -> None:
+    """Plan.request_id came later: an older log's Plan (no such key) decodes with -1; a wrong type still fails."""
+    plan = dataclasses.replace(example(m.Plan), request_id=5)
+    old = m.to_dict(plan)
+    del old["request_id"]
+    assert m.decode(msgpack.packb(old, use_bin_type=True), m.Plan) == dataclasses.replace(plan, request_id=-1)
+    assert m.decode(m.encode(plan), m.Plan).request_id == 5
+    with pytest.raises(DecodeError) as ei:
+        m.decode(msgpack.packb({**old, "request_id": "5"}, use_bin_type=True), m.Plan)
+    assert ei.value.field == "request_id"
+    required = m.to_dict(plan)
+    del required["plan_id"]
+    with pytest.raises(DecodeError) as ei:
+        m.decode(msgpack.packb(required, use_bin_type=True), m.Plan)
+    assert ei.value.field == "plan_id"
+
+
 def test_expected_type_mismatch_is_decode_error() -> None:
     with pytest.raises(DecodeError) as ei:
         m.decode(m.encode(example(m.StopRequest)), m.JointState)

@@ -443,9 +443,10 @@ def _finite(*values: float) -> bool:
 class ControllerCore:
     """The state machine.  Construct with the robot config; feed :meth:`step` once per tick.
 
-    Plans: the first plan (``first_jump`` 0) is adopted when the core has none or has not launched yet;
-    later a plan is adopted only when it answers the core's pending replan request (``first_jump`` =
-    the requested jump) before ``control.replan_timeout_s``; then it replaces the jumps from there on.
+    Plans: a plan from jump 0 is adopted when the core has none, and a course plan (``request_id`` -1) also while
+    it has not launched yet; later a plan is adopted only when it answers the core's pending replan request
+    (``first_jump`` = the requested jump, and its ``request_id`` unless that is -1) before
+    ``control.replan_timeout_s``; then it replaces the jumps from there on.
     While a replan is pending the launch waits; on timeout the old plan stays.
 
     :param robot: the robot config (``control.feedback`` and ``control.backflip`` choose the modes).
@@ -498,6 +499,11 @@ class ControllerCore:
     def n_jumps(self) -> int:
         """Jumps in the current plan (N)."""
         return len(self._jumps)
+
+    @property
+    def pending_request(self) -> int | None:
+        """The id of the replan request the core waits on (the launch waits for its answer), or None."""
+        return None if self._pending is None else self._pending[0]
 
     @property
     def hold_reason(self) -> str:
@@ -581,8 +587,10 @@ class ControllerCore:
         if not self._plan_usable(plan):
             self._event("plan_rejected", here, values)
             return
-        fresh = plan.first_jump == 0 and (self.plan_id < 0 or (self.k == 0 and self.state is State.STAGING))
-        answers = self._pending is not None and plan.first_jump == self._pending[1] == self.k
+        fresh = plan.first_jump == 0 and (  # a replan's answer (or its certified copy) never restarts the course
+            self.plan_id < 0 or (plan.request_id < 0 and self.k == 0 and self.state is State.STAGING))
+        answers = (self._pending is not None and plan.first_jump == self._pending[1] == self.k
+                   and plan.request_id in (-1, self._pending[0]))  # -1: a planner that does not say
         if not (fresh or answers):
             self._event("plan_ignored", here, values)
             return

@@ -44,8 +44,9 @@ def _wire(v: float) -> float:
     return v if math.isfinite(v) else 0.0
 
 
-def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int) -> m.Plan:
-    """The core result as the bus message (``x/z_takeoff_m`` = the contact point each jump leaves from)."""
+def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int, request_id: int = -1) -> m.Plan:
+    """The core result as the bus message (``x/z_takeoff_m`` = the contact point each jump leaves from;
+    ``request_id``: the ReplanRequest answered, -1 for a plan of the course from its start)."""
     jumps = tuple(m.PlanJump(t_s=j.t_s, v_mps=j.v_mps, theta_deg=j.theta_deg, x_takeoff_m=j.x_takeoff_m,
                              z_takeoff_m=j.z_takeoff_m, x_land_m=j.x_land_m, z_land_m=j.z_land_m,
                              surface=j.surface, surface_height_m=j.surface_height_m,
@@ -54,7 +55,7 @@ def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int) -> m.P
                   objective_s=_wire(p.objective_s), bound_s=_wire(p.bound_s), gap=_wire(p.gap),
                   solve_time_s=p.solve_time_s,
                   start_x_m=p.start_x_m, start_z_m=p.start_z_m, first_jump=first_jump, jumps=jumps,
-                  message=p.message)
+                  message=p.message, request_id=request_id)
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,7 @@ class _Job:
     reply: queue.Queue[m.Plan] | None = None
     replan: bool = False
     certify: m.Plan | None = None  # the quick replan (published) whose certificate this job computes
+    request_id: int = -1  # the ReplanRequest this job answers
 
 
 def _run_core(planner: Planner, job: _Job, opts: PlanOptions) -> CorePlan:
@@ -106,7 +108,8 @@ class PlannerShell:
     def _replan_job(self, req: m.ReplanRequest, reply: queue.Queue[m.Plan] | None = None) -> _Job:
         total = self.course.n_jumps or (self.active.first_jump + len(self.active.jumps) if self.active else None)
         remaining = None if total is None else max(1, total - req.next_jump)
-        return _Job(self.course, (req.x_m, req.z_m), remaining, req.next_jump, reply, replan=True)
+        return _Job(self.course, (req.x_m, req.z_m), remaining, req.next_jump, reply, replan=True,
+                    request_id=req.request_id)
 
     def on_query(self, query: zenoh.Query) -> m.Plan | None:
         if query.payload is None:
@@ -167,7 +170,7 @@ class PlannerShell:
             self.svc.log.error("planning failed: %s", exc)
             self.svc.counters.bad(str(exc))
             return
-        msg = self._message(result, job.first_jump)
+        msg = self._message(result, job)
         self.svc.log.info("plan %d: %s, %d jumps from jump %d, objective %.6f s, gap %.2e, %.1f ms",
                           msg.plan_id, msg.status, len(msg.jumps), job.first_jump, msg.objective_s, msg.gap,
                           1e3 * msg.solve_time_s)
@@ -204,17 +207,17 @@ class PlannerShell:
             abs(a.x_land_m - b.x_land_m) <= 1e-9 for a, b in zip(result.jumps, quick.jumps))
         if not same or self.active is not quick:
             return
-        msg = self._message(result, job.first_jump)
+        msg = self._message(result, job)
         self.svc.log.info("plan %d certifies plan %d: %s, bound %.6f s, gap %.2e, %.1f ms", msg.plan_id,
                           quick.plan_id, msg.status, msg.bound_s, msg.gap, 1e3 * msg.solve_time_s)
         self.active = msg
         self._pub.put(msg)
 
-    def _message(self, result: CorePlan, first_jump: int) -> m.Plan:
-        """The bus message of a core result, with the next plan id."""
+    def _message(self, result: CorePlan, job: _Job) -> m.Plan:
+        """The bus message of a job's core result, with the next plan id."""
         with self._lock:
             self._ids += 1
-            return to_message(result, self._ids, first_jump, time.monotonic_ns())
+            return to_message(result, self._ids, job.first_jump, time.monotonic_ns(), job.request_id)
 
     def info(self) -> dict[str, Any]:
         a = self.active
