@@ -3,7 +3,13 @@
 # Multicast scouting does not work between containers (and is off in every hopper config anyway),
 # so every endpoint is explicit: the router listens on port 7447 of its container and every other
 # service connects to tcp/router:7447 (the compose service name is the host name).
-# Start the simulated stack:  docker compose up        (hardware: docker compose --profile hardware up motor_bridge)
+# Start the simulated stack:  docker compose up   (as `hopper run`: robot sim_tuned; sim, bridge and controller in
+# lockstep on the sim's clock)
+# On hardware (no sim; the bridge and controller on the wall clock, the CAN adapter passed into motor_bridge):
+#   docker compose up --scale sim=0 router recorder planner estimator
+#   docker compose run controller hopper-controller --connect tcp/router:7447 --time-mode realtime
+#   docker compose run motor_bridge hopper-motor-bridge --connect tcp/router:7447 --time-mode realtime \
+#       --set servos.interface=socketcan --set servos.channel=can0
 # tests/test_compose.py checks that every command is a console script of this package and that the
 # endpoints agree (no docker engine is needed for that).
 
@@ -35,21 +41,20 @@ services:
 
   planner:
     <<: *hopper
-    command: ["hopper-planner", "--connect", "tcp/router:7447", "--course", "seed_parkour"]
+    command: ["hopper-planner", "--connect", "tcp/router:7447", "--robot", "sim_tuned", "--course", "seed_parkour"]
 
   estimator:
     <<: *hopper
-    command: ["hopper-estimator", "--connect", "tcp/router:7447"]
+    command: ["hopper-estimator", "--connect", "tcp/router:7447", "--robot", "sim_tuned"]
 
   controller:
     <<: *hopper
-    command: ["hopper-controller", "--connect", "tcp/router:7447"]
+    command: ["hopper-controller", "--connect", "tcp/router:7447", "--robot", "sim_tuned", "--time-mode", "lockstep"]
 
   sim:
     <<: *hopper
-    command: ["hopper-sim", "--connect", "tcp/router:7447", "--course", "seed_parkour"]
+    command: ["hopper-sim", "--connect", "tcp/router:7447", "--robot", "sim_tuned", "--course", "seed_parkour"]
 
   motor_bridge:
     <<: *hopper
-    profiles: [hardware]      # the real rig instead of the sim; needs the CAN adapter passed in
-    command: ["hopper-motor-bridge", "--connect", "tcp/router:7447"]
+    command: ["hopper-motor-bridge", "--connect", "tcp/router:7447", "--robot", "sim_tuned", "--time-mode", "lockstep"]

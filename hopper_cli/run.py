@@ -145,7 +145,7 @@ def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, ov
         args += ["--set", o]
     if name in ("sim", "planner"):
         args += ["--course", str(course_path)]
-    if name in ("sim", "motor_bridge"):
+    if name in ("sim", "motor_bridge", "controller"):  # lockstep: all three run on the sim's clock
         args += ["--time-mode", "realtime" if realtime else "lockstep"]
     return args
 

@@ -117,6 +117,10 @@ class Servos:
     # added by the motor bridge (issue 6): lockstep wall-time wait for SIM_TICK and for the command answering
     # the last joint state, before ticking anyway
     lockstep_wait_s: float = field(default=0.25, metadata=_pos("s"))
+    # lockstep: the longest wall-time wait for the controller's answer to a joint state while the controller
+    # shows its plan-wait token (topics.PLAN_WAIT: it holds its answer until the planner's reply, at most
+    # control.lockstep_plan_wait_s); without the token the wait is lockstep_wait_s
+    lockstep_answer_wait_s: float = field(default=20.0, metadata=_pos("s"))
 
     def validate(self) -> None:
         if self.hip.id == self.knee.id:
@@ -252,6 +256,10 @@ class Control:
     placement_freeze_s: float = field(default=0.03, metadata={"min": 0.0, "unit": "s"})
     placement_settle_deg: float = field(default=5.0, metadata=_pos("deg"))  # the fit waits for the leg to be this close
     placement_after_apex: bool = True  # move the leg only once the hip falls
+    # lockstep (hopper-controller --time-mode lockstep): before the tick after a replan request (and the first tick,
+    # before the first plan), wait up to this long (wall s) for the plan that answers it, so that the plan takes effect
+    # at the same sim time however long the planner takes.  On timeout the tick goes on (counted, logged)
+    lockstep_plan_wait_s: float = field(default=15.0, metadata=_pos("s"))
 
     def validate(self) -> None:
         if self.launch_model == "map":
@@ -378,6 +386,13 @@ class RobotConfig:
     estimator: Estimator
     planner: PlannerModel
     sim: Sim
+
+    def validate(self) -> None:
+        """The lockstep waits nest: the bridge waits longer for a controller that waits on a plan."""
+        answer, plan_wait = self.servos.lockstep_answer_wait_s, self.control.lockstep_plan_wait_s
+        if answer <= plan_wait:
+            raise ConfigError("servos.lockstep_answer_wait_s",
+                              f"must exceed control.lockstep_plan_wait_s ({plan_wait} s)", answer)
 
 
 # --------------------------------------------------------------------------------------- course

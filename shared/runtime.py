@@ -319,13 +319,22 @@ class Service:
 
     def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
         """``callback(service, is_alive)`` whenever a token appears (True) or goes (False)."""
+        self.watch_tokens(t.ALIVE, callback)
+
+    def watch_tokens(self, topic: t.Topic, callback: Callable[[str, bool], None]) -> None:
+        """``callback(service, present)`` whenever a liveliness token of ``topic`` (``.../{service}``) appears or
+        goes; the tokens present now are reported first."""
 
         def _cb(sample: zenoh.Sample) -> None:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
             callback(name, sample.kind == zenoh.SampleKind.PUT)
 
-        self._declared.append(self.session.liveliness().declare_subscriber(t.ALIVE.pattern(self.ns), _cb,
+        self._declared.append(self.session.liveliness().declare_subscriber(topic.pattern(self.ns), _cb,
                                                                            history=True))
+
+    def declare_token(self, topic: t.Topic) -> zenoh.LivelinessToken:
+        """A liveliness token of ``topic`` for this service (``undeclare()`` it; the session's close drops it)."""
+        return self.session.liveliness().declare_token(topic.key(self.ns, service=self.name))
 
 
 def alive_services(session: zenoh.Session, namespace: str | None = None, timeout: float = 1.0) -> set[str]:

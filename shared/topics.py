@@ -76,10 +76,12 @@ PLAN_QUERY = Topic("plan_query", "planner/query/plan", m.Plan, None, "query")
 CONTROLLER_STATE_QUERY = Topic("controller_state", "controller/query/state", m.ControllerEvent, None, "query")
 STATUS = Topic("status", "status/{service}", m.ServiceStatus, None, "query")
 ALIVE = Topic("alive", "alive/{service}", None, None, "liveliness")
+# present while a lockstep service holds its answer waiting for a plan (the bridge and the sim then wait longer)
+PLAN_WAIT = Topic("plan_wait", "lockstep/plan_wait/{service}", None, None, "liveliness")
 
 ALL: tuple[Topic, ...] = (JOINT_STATE, JOINT_COMMAND, FOOT_STATE, CAN_FRAMES, SIM_TICK, SIM_TRUTH, SIM_CONTROL,
                           BRIDGE_EVENTS, CONTROLLER_EVENTS, PLAN, COURSE, REPLAN_REQUEST, STOP, PLAN_QUERY,
-                          CONTROLLER_STATE_QUERY, STATUS, ALIVE)
+                          CONTROLLER_STATE_QUERY, STATUS, ALIVE, PLAN_WAIT)
 BY_NAME = {t.name: t for t in ALL}
 
 

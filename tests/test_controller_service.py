@@ -35,13 +35,13 @@ def robot_with(**control: Any) -> RobotConfig:
     return dataclasses.replace(ROBOT, control=dataclasses.replace(ROBOT.control, **control))
 
 
-def plan(first_jump: int = 0, n: int = 2, plan_id: int = 1, v: float = 2.0) -> m.Plan:
+def plan(first_jump: int = 0, n: int = 2, plan_id: int = 1, v: float = 2.0, request_id: int = -1) -> m.Plan:
     jumps = tuple(m.PlanJump(t_s=0.4, v_mps=v, theta_deg=65.0, x_takeoff_m=0.5 * i, z_takeoff_m=0.0,
                              x_land_m=0.5 * (i + 1), z_land_m=0.0, surface=-1, surface_height_m=0.0,
                              staging_theta_deg=115.0) for i in range(first_jump, first_jump + n))
     return m.Plan(stamp_ns=time.monotonic_ns(), seq=0, plan_id=plan_id, course_name="test", status="optimal",
                   objective_s=0.4 * n, bound_s=0.0, gap=0.0, solve_time_s=0.0, start_x_m=0.0, start_z_m=0.0,
-                  first_jump=first_jump, jumps=jumps, message="")
+                  first_jump=first_jump, jumps=jumps, message="", request_id=request_id)
 
 
 def foot(seq: int, r: float, theta_deg: float, tau: tuple[float, float] = (0.0, 0.0), x: float = 0.0) -> m.FootState:
@@ -107,11 +107,11 @@ class Node:
 
 @contextmanager
 def running(router: ZenohSettings, wait_until: Callable[..., Any], robot: RobotConfig = ROBOT,
-            with_plan: bool = True) -> Iterator[tuple[ControllerService, Node]]:
+            with_plan: bool = True, time_mode: str = "realtime") -> Iterator[tuple[ControllerService, Node]]:
     """A tester node and an in-process controller (own thread), wired up both ways."""
     with Service("tester", router) as tsvc:
         tester = Node(tsvc)
-        ctl = ControllerService(robot, router)
+        ctl = ControllerService(robot, router, time_mode=time_mode)
         with ctl:
             thread = threading.Thread(target=ctl.run, name="controller-loop", daemon=True)
             thread.start()
@@ -230,6 +230,53 @@ def test_replan_request_and_answer_over_the_bus(router: ZenohSettings, wait_unti
         assert [e.values["plan_id"] for e in seen if e.event == "plan_adopted"] == [1.0, 2.0]
         assert "replan_request" in [e.event for e in seen]
         assert seen[-1].values["v_des_mps"] == 2.4 and ctl.core.plan_id == 2
+
+
+def plan_wait_tokens(svc: Service) -> set[str]:
+    """Services showing a plan-wait liveliness token now."""
+    replies = svc.session.liveliness().get(topics.PLAN_WAIT.pattern(svc.ns), timeout=1.0)
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+
+
+def test_lockstep_holds_each_answer_until_its_plan_arrives(router: ZenohSettings,
+                                                           wait_until: Callable[..., Any]) -> None:
+    """Lockstep: the first estimate is answered only once the first plan is there, and the estimate after a replan
+    request only once the plan answering that request (by id) is there, so the plan takes effect on the same tick
+    whatever the planner's wall time; meanwhile the plan-wait token is shown, and no stale re-tick goes out."""
+    robot = robot_with(feedback="replan", replan_timeout_s=5.0, input_staleness_s=0.01)
+    with running(router, wait_until, robot, with_plan=False, time_mode="lockstep") as (ctl, t):
+        assert "controller" in plan_wait_tokens(t.svc)  # shown from the start: no plan yet
+        seq = t.send(STAGED)
+        wait_until(lambda: ctl.plan_waits == 1, what="the controller waiting for its first plan")
+        assert t.commands.empty()  # holds its answer (a realtime controller would send a no_plan hold)
+        t.plan.put(plan())
+        first = t.answer(seq)
+        assert first.state == "STAGING" and ctl.core.plan_id == 1  # the plan was adopted on this very tick
+        wait_until(lambda: "controller" not in plan_wait_tokens(t.svc), what="the token gone")
+        t.step(LAUNCH)
+        for r_theta, tau in CYCLE:
+            cmd = t.step(r_theta, tau, x=0.48)
+        assert cmd.state == "STAGING" and cmd.jump == 1
+        req = t.replans.get(timeout=TIMEOUT)
+        assert "controller" in plan_wait_tokens(t.svc)  # shown with the request, before the next estimate
+        seq = t.send(LAUNCH)
+        wait_until(lambda: ctl.plan_waits == 2, what="the controller waiting for the replan")
+        t.plan.put(plan(first_jump=1, n=1, plan_id=2, v=2.4, request_id=req.request_id + 7))  # answers another ask
+        t.plan.put(plan(first_jump=1, n=1, plan_id=3, v=2.6, request_id=req.request_id))
+        cmd = t.answer(seq)
+        assert cmd.state == "EXERTION" and ctl.core.plan_id == 3  # launched with the answer, on the next tick
+        assert t.commands.empty() and ctl.plan_wait_timeouts == 0  # one answer per estimate: no stale re-ticks
+        wait_until(lambda: "controller" not in plan_wait_tokens(t.svc), what="the token gone")
+
+
+def test_lockstep_plan_wait_times_out_and_ticks_on(router: ZenohSettings, wait_until: Callable[..., Any]) -> None:
+    """No planner: the first tick waits control.lockstep_plan_wait_s once, counts it, then holds (no_plan) and
+    answers every later estimate at once."""
+    robot = robot_with(lockstep_plan_wait_s=0.2)
+    with running(router, wait_until, robot, with_plan=False, time_mode="lockstep") as (ctl, t):
+        cmd = t.step(STAGED)
+        assert cmd.state == HOLD_LABEL and ctl.plan_wait_timeouts == 1
+        assert t.step(STAGED).state == HOLD_LABEL and ctl.plan_waits == 1
 
 
 def test_rate_trigger_repeats_the_latest_estimate_until_it_is_stale(router: ZenohSettings,

@@ -9,6 +9,13 @@ further replies: query with ``ConsolidationMode.NONE`` to get them all).
 Nothing is published before the first estimate.  When estimates stop, a hold command (the core's safe
 posture) goes out every ``control.input_staleness_s``.  A plan is fetched from the planner's
 ``PLAN_QUERY`` at start-up (retried each second until one arrives on either path).
+
+``--time-mode lockstep`` (with the lockstep sim and bridge, as ``hopper run`` starts them): every new estimate is
+ticked in the controller's own thread, and the sim's clock is the only clock.  Before the tick after a replan
+request (and the first tick, before the first plan) the controller waits up to ``control.lockstep_plan_wait_s``
+(wall) for the plan that answers it, so the plan takes effect at the same sim time however long the planner
+takes, and a run is repeatable.  There are no wall-clock stale re-ticks: the bridge measures command age in sim
+time.  Never use it with real servos (``realtime``, the default, keeps the wall-clock watchdog).
 """
 
 from __future__ import annotations
@@ -37,6 +44,9 @@ RECENT_EVENTS = 32
 PLAN_RETRY_S = 1.0
 PLAN_QUERY_TIMEOUT_S = 0.5
 MIN_WAIT_NS = 1_000_000  # the stale watchdog never spins faster than 1 kHz
+TIME_MODES = ("realtime", "lockstep")
+STOP_POLL_S = 0.1  # lockstep waits check the stop event this often
+FIRST_PLAN = -1  # the lockstep wait key of the first plan (replan request ids count from 0)
 
 
 class _Inbox:
@@ -77,15 +87,23 @@ def _finite_values(values: dict[str, float]) -> dict[str, float]:
 class ControllerService:
     """The controller process: owns the session, the timing and the core.  Use as a context manager."""
 
-    def __init__(self, robot: RobotConfig, settings: ZenohSettings) -> None:
+    def __init__(self, robot: RobotConfig, settings: ZenohSettings, time_mode: str = "realtime") -> None:
+        if time_mode not in TIME_MODES:
+            raise ValueError(f"time_mode must be one of {TIME_MODES}, got {time_mode!r}")
         self.robot = robot
         self.core = ControllerCore(robot)
         self.svc = Service("controller", settings, info=self._info)
         self._inbox = _Inbox()
-        self._on_arrival = robot.control.trigger == "estimate"
+        self.lockstep = time_mode == "lockstep"
+        self._on_arrival = robot.control.trigger == "estimate" and not self.lockstep
         self._tick_lock = threading.Lock()
         self._last_tick_ns = 0
         self._plans: collections.deque[m.Plan] = collections.deque()
+        self._plans_cond = threading.Condition()
+        self._waited_for: int | None = None  # lockstep: the last request id (or FIRST_PLAN) waited for
+        self._wait_token: zenoh.LivelinessToken | None = None  # lockstep: shown while the loop waits on a plan
+        self.plan_waits = 0
+        self.plan_wait_timeouts = 0
         self._stop_requested = threading.Event()
         self._recent: collections.deque[m.ControllerEvent] = collections.deque(maxlen=RECENT_EVENTS)
         self._commands = 0
@@ -107,9 +125,21 @@ class ControllerService:
         except BaseException:
             svc.close()
             raise
+        if self.lockstep:  # the first tick waits for the first plan
+            self._show_wait()
         self._fetcher = threading.Thread(target=self._fetch_plan, name="controller-plan-fetch", daemon=True)
         self._fetcher.start()
         return self
+
+    def _show_wait(self) -> None:
+        """Lockstep: show the plan-wait token, so the bridge and the sim wait for this controller's answer."""
+        if self._wait_token is None:
+            self._wait_token = self.svc.declare_token(topics.PLAN_WAIT)
+
+    def _end_wait(self) -> None:
+        if self._wait_token is not None:
+            self._wait_token.undeclare()
+            self._wait_token = None
 
     def __exit__(self, *exc: object) -> None:
         self.svc.stop_event.set()
@@ -121,9 +151,13 @@ class ControllerService:
         self._inbox.put(fs)
         if self._on_arrival:  # trigger "estimate": tick right here, in the subscriber's thread
             self.tick(fs, 0.0)
+        elif self.lockstep:
+            self._inbox.poke()
 
     def _on_plan(self, plan: m.Plan) -> None:
-        self._plans.append(plan)
+        with self._plans_cond:
+            self._plans.append(plan)
+            self._plans_cond.notify_all()
 
     def _on_stop(self, req: m.StopRequest) -> None:
         self.svc.log.warning("stop requested: %s", req.reason)
@@ -137,7 +171,7 @@ class ControllerService:
             try:
                 for rep in self.svc.session.get(key, timeout=PLAN_QUERY_TIMEOUT_S):
                     if rep.ok is not None:
-                        self._plans.append(m.decode(rep.ok.payload.to_bytes(), m.Plan))
+                        self._on_plan(m.decode(rep.ok.payload.to_bytes(), m.Plan))
             except DecodeError as exc:
                 self.svc.counters.bad(f"plan query reply: {exc}")
             except zenoh.ZError as exc:  # session closing under us
@@ -148,10 +182,62 @@ class ControllerService:
     # loop ------------------------------------------------------------------------------------
     def run(self) -> None:
         """Tick until the stop event (SIGINT/SIGTERM) fires."""
-        if self.robot.control.trigger == "estimate":
+        if self.lockstep:
+            self._run_lockstep()
+        elif self.robot.control.trigger == "estimate":
             self._run_on_estimates()
         else:
             self._run_at_rate()
+
+    def _run_lockstep(self) -> None:
+        """Tick each new estimate here (and once more on a stop request), after any plan wait."""
+        while not self.svc.stop_event.is_set():
+            if not self._inbox.wait_poke(STOP_POLL_S):
+                continue
+            msg, _ = self._inbox.latest()
+            if msg is None or (msg.seq == self._last_seq and not self._stop_requested.is_set()):
+                continue
+            self.await_plan()
+            self.tick(msg, 0.0)
+
+    def await_plan(self) -> bool:
+        """Lockstep: if the core waits on a replan (or has no plan yet) and this wait has not been made, wait up to
+        ``control.lockstep_plan_wait_s`` for the plan that answers it and queue it first.  False on a timeout."""
+        want = self.core.pending_request
+        key = FIRST_PLAN if want is None and self.core.plan_id < 0 else want
+        if key is None or key == self._waited_for:
+            self._end_wait()
+            return True
+        try:
+            return self._wait_plan(key)
+        finally:
+            self._end_wait()
+
+    def _wait_plan(self, key: int) -> bool:
+        def answer() -> m.Plan | None:  # what the core would adopt: any plan from jump 0 first, then the reply
+            for p in self._plans:
+                if p.first_jump == 0 if key == FIRST_PLAN else p.request_id == key:
+                    return p
+            return None
+
+        self._waited_for = key
+        self.plan_waits += 1
+        deadline = time.monotonic() + self.robot.control.lockstep_plan_wait_s
+        with self._plans_cond:
+            found = answer()
+            while found is None and not self.svc.stop_event.is_set() and time.monotonic() < deadline:
+                self._plans_cond.wait(min(STOP_POLL_S, max(0.0, deadline - time.monotonic())))
+                found = answer()
+            if found is not None:
+                self._plans.remove(found)
+                self._plans.appendleft(found)
+                return True
+        if not self.svc.stop_event.is_set():
+            self.plan_wait_timeouts += 1
+            what = "the first plan" if key == FIRST_PLAN else f"the answer to replan request {key}"
+            self.svc.log.warning("lockstep: no %s after %.1f s; ticking on without it", what,
+                                 self.robot.control.lockstep_plan_wait_s)
+        return False
 
     def _run_on_estimates(self) -> None:
         """Estimates tick on arrival; this loop only re-ticks the last one when it went stale (or on stop)."""
@@ -190,9 +276,12 @@ class ControllerService:
         # advanced by its age only for a stale re-tick; so a replay of the same inputs gives the same outputs
         now = fs.stamp_ns + (round(age_s * 1e9) if fs.seq == self._last_seq else 0)
         self._last_seq = fs.seq
-        plan = self._plans.popleft() if self._plans else None
+        with self._plans_cond:
+            plan = self._plans.popleft() if self._plans else None
         inp = inputs_from_estimate(fs, now * 1e-9, age_s=age_s, stop=self._stop_requested.is_set(), plan=plan)
         cmd, events = self.core.step(inp)
+        if self.lockstep and cmd.replan is not None:  # the next tick waits for the answer: say so first
+            self._show_wait()
         self._cmd_pub.put(m.JointCommand(stamp_ns=now, seq=self._cmd_pub.next_seq(), hip=cmd.hip, knee=cmd.knee,
                                          state=cmd.state, jump=cmd.jump, source_seq=fs.seq))
         self._commands += 1
@@ -221,7 +310,8 @@ class ControllerService:
         """The snapshot: ``from_state`` = the machine's state, ``to_state`` = the last command's label."""
         with self._tick_lock:
             core = self.core
-            values = {**core.snapshot(), "commands": float(self._commands)}
+            values = {**core.snapshot(), "commands": float(self._commands), "plan_waits": float(self.plan_waits),
+                      "plan_wait_timeouts": float(self.plan_wait_timeouts)}
             return m.ControllerEvent(stamp_ns=time.monotonic_ns(), seq=0, event="state",
                                      from_state=core.state.value, to_state=self._last_label, jump=core.k,
                                      values=values)
@@ -242,6 +332,9 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trigger", choices=["estimate", "rate"], default=None,
                         help="tick on every new estimate or at control.rate_hz (default: control.trigger)")
     parser.add_argument("--rate-hz", type=float, default=None, help="control rate (default: control.rate_hz)")
+    parser.add_argument("--time-mode", choices=TIME_MODES, default="realtime",
+                        help="realtime (default: wall-clock stale watchdog) or lockstep (with the lockstep sim: "
+                             "wait for each replan's answer, so runs repeat exactly)")
 
 
 def robot_from_args(args: argparse.Namespace) -> tuple[RobotConfig, ZenohSettings]:
@@ -258,9 +351,9 @@ def robot_from_args(args: argparse.Namespace) -> tuple[RobotConfig, ZenohSetting
 def run(args: argparse.Namespace) -> int:
     robot, settings = robot_from_args(args)
     setup_logging("controller", args.log_level)
-    with ControllerService(robot, settings) as service:
+    with ControllerService(robot, settings, time_mode=args.time_mode) as service:
         service.svc.install_signal_handlers()
-        service.svc.log.info("running: trigger=%s rate=%.0f Hz feedback=%s backflip=%s",
+        service.svc.log.info("running: %s, trigger=%s rate=%.0f Hz feedback=%s backflip=%s", args.time_mode,
                              robot.control.trigger, robot.control.rate_hz, robot.control.feedback,
                              robot.control.backflip)
         service.run()

@@ -11,9 +11,10 @@ is longer: a late reply there must not cost a tick).  Decisions are made by
 Time modes (``--time-mode``):
 
 - ``lockstep`` (default, deterministic with the simulator): the sim advances one period per cycle and
-  publishes ``SIM_TICK``; joint states are stamped with sim time, the bridge waits (at most
-  ``servos.lockstep_wait_s`` wall time each) for that tick and for the command answering the state it
-  just published, and command age is measured in sim time.
+  publishes ``SIM_TICK``; joint states are stamped with sim time, the bridge waits for that tick (at most
+  ``servos.lockstep_wait_s`` wall time) and for the command answering the state it just published (as long,
+  or up to ``servos.lockstep_answer_wait_s`` while the controller shows its plan-wait token: a lockstep
+  controller holds its answer while a replan is solved), and command age is measured in sim time.
 - ``realtime``: the bridge ticks at ``control.rate_hz`` on the monotonic clock; ages are wall time.
 
 Start-up stops both servos (clearing faults) until both report STOPPED without fault, then publishes a
@@ -58,6 +59,7 @@ from shared.zenoh_config import ZenohSettings
 
 SERVICE = "motor_bridge"
 TIME_MODES = ("lockstep", "realtime")
+STOP_POLL_S = 0.1  # a long wait checks the stop event this often
 STOP_ALL = dict.fromkeys(SERVO_NAMES, STOP)
 ALIVE_QUERY_TIMEOUT_S = 1.0  # bound of the start-up liveliness query (it returns as soon as the router answered)
 TIMING_WINDOW = 4096  # durations kept per phase for the status percentiles
@@ -130,6 +132,7 @@ class BridgeService:
         self.tick_wait_timeouts = 0
         self.command_wait_timeouts = 0
         self._alive: set[str] = set()
+        self._plan_waits: set[str] = set()  # services showing their plan-wait token (topics.PLAN_WAIT)
         self.cycles = 0
         # wall time per phase of a tick: the CAN cycle, and in lockstep the waits for SIM_TICK and the command
         self._timings: dict[str, collections.deque[int]] = {
@@ -189,21 +192,26 @@ class BridgeService:
             self.core.on_controller_alive(alive)
         self._notify()
 
+    def _on_plan_wait(self, name: str, present: bool) -> None:
+        (self._plan_waits.add if present else self._plan_waits.discard)(name)
+        self._notify()
+
     def _notify(self) -> None:
         if self._wake is not None:
             self._wake.set()
 
     async def _wait_for(self, cond: Callable[[], bool], timeout_s: float) -> bool:
-        """Wait until ``cond()`` (re-checked on every bus input); False after ``timeout_s`` wall time."""
+        """Wait until ``cond()`` (re-checked on every bus input); False after ``timeout_s`` wall time or on
+        the stop event (checked every ``STOP_POLL_S``)."""
         assert self._wake is not None
         deadline = time.monotonic() + timeout_s
         while not cond():
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if remaining <= 0 or self.svc.stop_event.is_set():
                 return False
             self._wake.clear()
             try:
-                await asyncio.wait_for(self._wake.wait(), remaining)
+                await asyncio.wait_for(self._wake.wait(), min(remaining, STOP_POLL_S))
             except TimeoutError:
                 continue
         return True
@@ -263,7 +271,8 @@ class BridgeService:
         deadline = time.monotonic() + self.startup_timeout_s
         for name in self.svc.alive(ALIVE_QUERY_TIMEOUT_S):  # a controller up before us is seen at the first tick
             self._on_alive(name, True)
-        if self.lockstep and not await self._wait_for(lambda: self.sim_name in self._alive, self.startup_timeout_s):
+        if (self.lockstep and not await self._wait_for(lambda: self.sim_name in self._alive, self.startup_timeout_s)
+                and not self.svc.stop_event.is_set()):
             raise HopperError(f"no simulator {self.sim_name!r} on the bus after {self.startup_timeout_s:.1f} s "
                               "(lockstep needs one; use --time-mode realtime for hardware)")
         problem = "no reply"
@@ -300,9 +309,22 @@ class BridgeService:
             await self._await_sim(tick)
             if state is not None and self.core.controller_alive and self.core.state is not BridgeState.FAULTED:
                 t0 = time.perf_counter_ns()
-                ok = await self._wait_for(self._answered(state.seq), self.servos.lockstep_wait_s)
+                ok = await self._await_answer(state.seq)
                 self._timings["command_wait"].append(time.perf_counter_ns() - t0)
                 self.command_wait_timeouts += not ok
+
+    async def _await_answer(self, seq: int) -> bool:
+        """Lockstep: wait ``servos.lockstep_wait_s`` for the command answering joint state ``seq``; while the
+        controller shows its plan-wait token, keep waiting (at most ``servos.lockstep_answer_wait_s``), and once the
+        token goes, ``lockstep_wait_s`` more for the answer it then sends.  False on a timeout."""
+        answered = self._answered(seq)
+        ok = await self._wait_for(answered, self.servos.lockstep_wait_s)
+        deadline = time.monotonic() + self.servos.lockstep_answer_wait_s
+        while not ok and self.controller_name in self._plan_waits and time.monotonic() < deadline:
+            await self._wait_for(lambda: answered() or self.controller_name not in self._plan_waits,
+                                 deadline - time.monotonic())
+            ok = await self._wait_for(answered, self.servos.lockstep_wait_s)
+        return ok
 
     def _answered(self, seq: int) -> Callable[[], bool]:
         """Condition: the command in use answers joint state ``seq`` (or a later one), or the controller is gone."""
@@ -329,6 +351,7 @@ class BridgeService:
         self.svc.watch_alive(lambda name, alive: self._post(self._on_alive, name, alive))
         if self.lockstep:
             self.svc.subscribe(topics.SIM_TICK, lambda msg: self._post(self._on_sim_tick, msg))
+            self.svc.watch_tokens(topics.PLAN_WAIT, lambda name, present: self._post(self._on_plan_wait, name, present))
         self.transport = make_transport(self.servos, self.zenoh)
         try:
             self.controllers = make_controllers(self.servos, self.encoders, self.transport)

@@ -7,7 +7,8 @@ The servos answer moteus CAN-FD frames on a ``hopper_zenoh`` python-can bus (sen
   sim time t_k; when every servo has had its frame of the tick the sim advances one control period
   (``1 / sim.rate_hz``, ``sim.substeps`` physics steps) and publishes ``SIM_TICK`` (tick k+1) and
   ``SIM_TRUTH``.  If no frame arrives for ``sim.lockstep_stall_s`` of wall time (the bridge died), the sim
-  runs on in real time until frames come back, so the servos' own watchdogs still fire.
+  runs on in real time until frames come back, so the servos' own watchdogs still fire; the time a lockstep
+  controller shows its plan-wait token (``topics.PLAN_WAIT``: the loop waits on the planner) does not count.
 * ``realtime``: the sim steps on a monotonic timer at ``sim.rate_hz`` and answers frames at any time from
   its current state.
 
@@ -50,7 +51,10 @@ class SimShell:
         self._bad_log_next = 0.0
         self._tick_pub: Publisher[m.SimTick] = svc.publisher(t.SIM_TICK)
         self._truth_pub: Publisher[m.SimTruth] = svc.publisher(t.SIM_TRUTH)
+        self._plan_waits: set[str] = set()
+        self._plan_wait_end = 0.0  # monotonic s when the last plan wait ended
         svc.subscribe(t.SIM_CONTROL, self.on_control)
+        svc.watch_tokens(t.PLAN_WAIT, self.on_plan_wait)
 
     # ---------------------------------------------------------------------------------- inputs
     def on_frame(self, msg: can.Message) -> None:
@@ -88,6 +92,18 @@ class SimShell:
                 return
             self.counts["controls"] += 1
 
+    def on_plan_wait(self, name: str, present: bool) -> None:
+        """A plan-wait token came or went (zenoh callback thread): the loop waits on the planner, not stalled."""
+        with self.lock:
+            (self._plan_waits.add if present else self._plan_waits.discard)(name)
+            self._plan_wait_end = time.monotonic()
+
+    def _stalled(self, now: float, last_frame: float | None, stall_s: float) -> bool:
+        """Frames have flowed, and for ``stall_s`` none came and no plan wait was on."""
+        if stall_s <= 0.0 or last_frame is None or self._plan_waits:
+            return False
+        return now - max(last_frame, self._plan_wait_end) >= stall_s
+
     # ---------------------------------------------------------------------------------- outputs
     def advance(self) -> None:
         """Step one control period and publish the tick and the truth (caller holds the lock)."""
@@ -122,7 +138,7 @@ class SimShell:
         next_free: float | None = None
         while not stop.is_set():
             now = time.monotonic()
-            if next_free is None and stall_s > 0.0 and last_frame is not None and now - last_frame >= stall_s:
+            if next_free is None and self._stalled(now, last_frame, stall_s):
                 self.counts["stalls"] += 1
                 log.warning("no frames for %.2f s: running on in real time", stall_s)
                 next_free = now
