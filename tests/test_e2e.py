@@ -25,12 +25,12 @@ import pytest
 
 from shared import messages as m
 from shared import topics as t
-from shared.mcap_io import read_log
+from shared.mcap_io import read_log, read_messages
 
 HOPPER = str(Path(sys.executable).parent / "hopper")
 RMS_MAX_M = 0.02
 ERROR_MAX_M = 0.04
-RUN_TIMEOUT_S = 90.0  # hopper run's own wall-clock limit (a course run takes ~30 s); the test waits a little longer
+RUN_TIMEOUT_S = 240.0  # hopper run's own wall-clock limit (the seed course takes ~80 s alone); the test waits longer
 # what every lockstep sim run publishes (replan requests only with control.feedback = "replan")
 PUBLISHED = (t.JOINT_STATE, t.JOINT_COMMAND, t.FOOT_STATE, t.SIM_TICK, t.SIM_TRUTH, t.BRIDGE_EVENTS,
              t.CONTROLLER_EVENTS, t.PLAN)
@@ -75,17 +75,10 @@ def _summary(out: Path) -> dict[str, Any]:
     return data
 
 
-# not strict: `hopper run` met every bound in most runs of this config, not all, and CI must not turn red on a
-# run that misses by a hair (course 0: RMS 2.006 cm once); a run that meets them shows as XPASS
-SEED_XFAIL = pytest.mark.xfail(strict=False, reason="not reached reliably yet: 3 of 4 runs met the bounds (12 jumps, "
-                               "RMS 1.2-1.6 cm, max 2.7-3.0 cm); the fourth took 13 jumps to the goal after a landing "
-                               "slid (sim_tuned.toml)")
-SHORT_XFAIL = pytest.mark.xfail(strict=False, reason="not reached reliably yet: courses 0 and 1 reached the goal in "
-                                "every run; course 0 met RMS <= 2 cm in 2 of 3 (2.006 cm once: its climb lands ~3 cm "
-                                "short), course 1 in 3 of 3 (0.5-1.9 cm)")
-COURSES = [pytest.param("seed_parkour", 12, id="course2_seed_parkour", marks=SEED_XFAIL),
-           pytest.param("course0", 3, id="course0", marks=SHORT_XFAIL),
-           pytest.param("course1", 3, id="course1", marks=SHORT_XFAIL)]
+# lockstep runs repeat exactly (test_lockstep_runs_repeat_exactly), so these bounds are met in every run or none
+COURSES = [pytest.param("seed_parkour", 12, id="course2_seed_parkour"),
+           pytest.param("course0", 3, id="course0"),
+           pytest.param("course1", 3, id="course1")]
 
 
 @pytest.mark.parametrize(("course", "n_jumps"), COURSES)
@@ -106,6 +99,24 @@ def test_course_reaches_goal_on_plan(tmp_path: Path, course: str, n_jumps: int) 
     keys = _keys(tmp_path / "run.mcap")
     missing = [tp.name for tp in PUBLISHED if tp.key() not in keys]
     assert not missing, f"topics missing from the log: {missing}"
+
+
+def test_lockstep_runs_repeat_exactly(tmp_path: Path) -> None:
+    """Two lockstep runs of one course, side by side (so each runs at another wall-clock pace), give the same
+    landings and the same joint commands bit for bit: the planner's wall time does not leak into sim time."""
+    procs = [_start("course1", tmp_path / name) for name in ("a", "b")]
+    results = [_finish(p) for p in procs]
+    assert [rc for rc, _, _ in results] == [0, 0], [err for _, _, err in results]
+    landings = [[(j["x_measured"], j["z_measured"], j["flight_time_s"]) for j in _summary(tmp_path / name)["jumps"]]
+                for name in ("a", "b")]
+    assert landings[0] == landings[1] and len(landings[0]) == 3
+    logs = [tmp_path / name / "run.mcap" for name in ("a", "b")]
+    last_touchdown_ns = max(ev.stamp_ns for ev in read_messages(logs[0], t.CONTROLLER_EVENTS.key())
+                            if ev.event == "transition" and ev.to_state == "TOUCHDOWN")
+    # up to the final landing: each run is stopped at its own pace after the goal
+    streams = [[r.payload for r in read_log(log, keys=[t.JOINT_COMMAND.key()]) if r.msg.stamp_ns <= last_touchdown_ns]
+               for log in logs]
+    assert len(streams[0]) > 2000 and streams[0] == streams[1]
 
 
 def test_killed_controller_ends_the_run(tmp_path: Path, wait_until: Callable[..., Any]) -> None:
