@@ -179,6 +179,33 @@ def test_bridge_reads_back_what_the_sim_simulates(stack: Stack, probe: Probe, wa
     assert status[f"servo{SERVOS.hip.id}_mode"] == 0 and status[f"servo{SERVOS.knee.id}_mode"] == 0
 
 
+def test_lockstep_waits_for_a_controller_that_waits_on_a_plan(stack: Stack, probe: Probe,
+                                                              wait_until: Callable[..., Any]) -> None:
+    """A silent controller that shows its plan-wait token (topics.PLAN_WAIT) holds the lockstep loop: sim time stands
+    still and no safe state follows; once the token goes, the usual staleness puts the bridge in the safe state."""
+    _, _, hold = stack.start("lockstep", hold=start_pose_hold(hip_ff=1.0))
+    stack.wait_active(40)
+    token = probe.svc.session.liveliness().declare_token(topics.PLAN_WAIT.key(probe.svc.ns, service="controller"))
+    wait_until(lambda: probe.status("motor_bridge").get("controller_plan_wait") == 1.0, WAIT_S,
+               what="the bridge sees the plan-wait token")
+    n_ev = len(probe.events)
+    hold.signal(signal.SIGSTOP)
+    # an observation window, not a synchronisation: without the token the bridge would tick on after
+    # servos.lockstep_wait_s per state and be in the safe state after command_staleness_s of sim time
+    ticks_to_stale = math.ceil(STALE_NS / PERIOD_NS) + 1
+    window_s = 2 * ticks_to_stale * SERVOS.lockstep_wait_s
+    assert window_s < SERVOS.lockstep_answer_wait_s
+    time.sleep(window_s)
+    assert probe.event("safe_state", n_ev) is None
+    assert probe.status("motor_bridge")["command_wait_timeouts"] == 0.0  # still waiting on the first state
+    token.undeclare()
+    wait_until(lambda: probe.event("safe_state", n_ev), WAIT_S, what="safe state (stale) once the token is gone")
+    ev = probe.event("safe_state", n_ev)
+    assert ev is not None and "stale" in ev.reason
+    assert 0 < ev.stamp_ns - last_answered_stamp(probe, ev.stamp_ns) <= STALE_NS
+    hold.signal(signal.SIGCONT)
+
+
 def test_watchdog_lockstep(stack: Stack, probe: Probe, wait_until: Callable[..., Any]) -> None:
     """Stale commands (controller frozen) and a dead controller (SIGKILL) -> damping within 20 ms of sim
     time; then with the bridge killed too the simulated servos time out on their own watchdog."""

@@ -159,7 +159,8 @@ class BridgeService:
         out = self.core.info()
         out.update(missed_ticks=float(self.missed_ticks), tick_wait_timeouts=float(self.tick_wait_timeouts),
                    command_wait_timeouts=float(self.command_wait_timeouts),
-                   cycles=float(self.cycles), lockstep=float(self.lockstep), rate_hz=1e9 / self.period_ns)
+                   cycles=float(self.cycles), lockstep=float(self.lockstep), rate_hz=1e9 / self.period_ns,
+                   controller_plan_wait=float(self.controller_name in self._plan_waits))
         for phase, samples in self._timings.items():
             window = sorted(samples)
             for name, q in (("p50", 0.5), ("p99", 0.99), ("max", 1.0)) if window else ():
