@@ -63,15 +63,16 @@ class Monitor:
     finished: threading.Event = field(default_factory=threading.Event)
     failure: str = ""
     lines: list[str] = field(default_factory=list)
-    _planned: dict[int, tuple[float, float]] = field(default_factory=dict)
+    _launched: dict[int, int] = field(default_factory=dict)  # jump index -> id of the plan it was launched on
     _plans: dict[int, m.Plan] = field(default_factory=dict)  # every plan seen, by id
+    _adopted_id: int = -1  # the plan the controller last adopted (its event may come before the plan itself)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     surface_tol_m: float = SURFACE_TOL_M
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
             self._plans[plan.plan_id] = plan
-            if self.plan is None:
+            if self.plan is None or plan.plan_id == self._adopted_id:
                 self.plan = plan
             if plan.status == "infeasible":
                 self.fail(f"the planner found no plan: {plan.message}")
@@ -82,7 +83,8 @@ class Monitor:
     def on_event(self, ev: m.ControllerEvent) -> None:
         if ev.event == "plan_adopted":  # the controller's plan: its jumps and their number count (a replan can
             with self._lock:            # add or drop jumps; a plan the controller ignored counts for nothing)
-                adopted = self._plans.get(round(ev.values.get("plan_id", -1.0)))
+                self._adopted_id = round(ev.values.get("plan_id", -1.0))
+                adopted = self._plans.get(self._adopted_id)
                 if adopted is not None:
                     self.plan = adopted
                 if "n_jumps" in ev.values:
@@ -93,9 +95,9 @@ class Monitor:
         with self._lock:
             self.state, self.jump = ev.to_state, ev.jump
             plan = self.plan
-            if ev.to_state == "EXERTION" and plan is not None and 0 <= ev.jump - plan.first_jump < len(plan.jumps):
-                pj = plan.jumps[ev.jump - plan.first_jump]
-                self._planned[ev.jump] = (pj.x_land_m, pj.z_land_m)
+            if ev.to_state == "EXERTION":  # the plan itself may still be on its way: looked up at the touchdown
+                self._launched[ev.jump] = self._adopted_id if self._adopted_id >= 0 else (
+                    plan.plan_id if plan is not None else -1)
             if ev.to_state == "TOUCHDOWN":
                 self._touchdown(ev.jump)
             # done once the last landing has settled (REPOSITION); the final alignment to the last staging
@@ -103,10 +105,18 @@ class Monitor:
             if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state in ("REPOSITION", "STAGING"):
                 self.finished.set()
 
+    def planned(self, k: int) -> tuple[float, float]:
+        """Planned landing (x, z in m) of jump index ``k`` on the plan it was launched on; NaN if unknown."""
+        plan = self._plans.get(self._launched.get(k, -1))
+        if plan is None or not 0 <= k - plan.first_jump < len(plan.jumps):
+            return math.nan, math.nan
+        pj = plan.jumps[k - plan.first_jump]
+        return pj.x_land_m, pj.z_land_m
+
     def _touchdown(self, jump: int) -> None:
         """Report the landing of ``jump`` (1-based); a landing off the planned surface ends the run."""
         x, z = (self.foot.foot_x_m, self.foot.foot_z_m) if self.foot is not None else (math.nan, math.nan)
-        xp, zp = self._planned.get(jump - 1, (math.nan, math.nan))
+        xp, zp = self.planned(jump - 1)
         self.say(f"jump {jump}/{self.n_jumps}: touchdown at x = {x:.3f} m, z = {z:+.3f} m "
                  f"(planned {xp:.3f} m, error {100 * (x - xp):+.1f} cm)")
         if self.surface_tol_m > 0.0 and not abs(z - zp) <= self.surface_tol_m:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from hopper_cli.run import Monitor
 from shared import messages as m
 
@@ -33,7 +35,7 @@ def test_a_replan_that_drops_a_jump_ends_the_run_at_the_new_count() -> None:
     _adopt(mon, _plan(3, 2, [1.4]), 2)  # the foot slid forward: one jump reaches the goal again
     assert mon.n_jumps == 3
     mon.on_event(_ev("transition", "EXERTION", 2))
-    assert mon._planned[2] == (1.4, 0.0)
+    assert mon.planned(2) == (1.4, 0.0)
     mon.on_event(_ev("transition", "FLIGHT", 3))
     assert not mon.finished.is_set()
     mon.on_event(_ev("transition", "REPOSITION", 3))
@@ -47,4 +49,16 @@ def test_a_plan_the_controller_ignored_does_not_count() -> None:
     mon.on_event(_ev("plan_ignored", "FLIGHT", 1, plan_id=2.0))
     assert mon.n_jumps == 3
     mon.on_event(_ev("transition", "EXERTION", 1))
-    assert mon._planned[1] == (0.7, 0.0)
+    assert mon.planned(1) == (0.7, 0.0)
+
+
+def test_an_adoption_seen_before_its_plan_takes_the_plan_when_it_arrives() -> None:
+    """The plan and the controller's plan_adopted event come from two publishers: the event can arrive first (in
+    lockstep the controller adopts a replan on the tick it arrives).  The landing is judged against that plan."""
+    mon = Monitor(n_jumps=3)
+    _adopt(mon, _plan(1, 0, [0.3, 0.7, 1.4]), 0)
+    mon.on_event(_ev("plan_adopted", "STAGING", 1, plan_id=2.0, first_jump=1.0, n_jumps=3.0))
+    mon.on_event(_ev("transition", "EXERTION", 1))  # launched before the monitor has the plan
+    assert math.isnan(mon.planned(1)[0])
+    mon.on_plan(_plan(2, 1, [0.75, 1.4]))
+    assert mon.planned(1) == (0.75, 0.0)
