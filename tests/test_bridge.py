@@ -32,6 +32,8 @@ STALE_NS = round(SERVOS.command_staleness_s * 1e9)
 WAIT_S = 60.0  # generous: process start-up on a loaded 2-core CI box
 HELD_NM = 0.2  # the static joint torque of the leg carrying the boom on the floor exceeds this
 F32_ANGLE_RAD = 2 * math.pi * 2.0**-23  # one float32 ulp of a position below 1 rev, in rad
+FAST_WAIT_S = 0.25  # a silent controller's ticks pass this fast (wall s each) in the lockstep staleness tests
+FAST_STALE = ("--set", f"servos.lockstep_wait_s={FAST_WAIT_S}")
 
 
 class Probe:
@@ -183,7 +185,7 @@ def test_lockstep_waits_for_a_controller_that_waits_on_a_plan(stack: Stack, prob
                                                               wait_until: Callable[..., Any]) -> None:
     """A silent controller that shows its plan-wait token (topics.PLAN_WAIT) holds the lockstep loop: sim time stands
     still and no safe state follows; once the token goes, the usual staleness puts the bridge in the safe state."""
-    _, _, hold = stack.start("lockstep", hold=start_pose_hold(hip_ff=1.0))
+    _, _, hold = stack.start("lockstep", *FAST_STALE, hold=start_pose_hold(hip_ff=1.0))
     stack.wait_active(40)
     token = probe.svc.session.liveliness().declare_token(topics.PLAN_WAIT.key(probe.svc.ns, service="controller"))
     wait_until(lambda: probe.status("motor_bridge").get("controller_plan_wait") == 1.0, WAIT_S,
@@ -193,7 +195,7 @@ def test_lockstep_waits_for_a_controller_that_waits_on_a_plan(stack: Stack, prob
     # an observation window, not a synchronisation: without the token the bridge would tick on after
     # servos.lockstep_wait_s per state and be in the safe state after command_staleness_s of sim time
     ticks_to_stale = math.ceil(STALE_NS / PERIOD_NS) + 1
-    window_s = 2 * ticks_to_stale * SERVOS.lockstep_wait_s
+    window_s = 2 * ticks_to_stale * FAST_WAIT_S
     assert window_s < SERVOS.lockstep_answer_wait_s
     time.sleep(window_s)
     assert probe.event("safe_state", n_ev) is None
@@ -209,7 +211,7 @@ def test_lockstep_waits_for_a_controller_that_waits_on_a_plan(stack: Stack, prob
 def test_watchdog_lockstep(stack: Stack, probe: Probe, wait_until: Callable[..., Any]) -> None:
     """Stale commands (controller frozen) and a dead controller (SIGKILL) -> damping within 20 ms of sim
     time; then with the bridge killed too the simulated servos time out on their own watchdog."""
-    _, bridge, hold = stack.start("lockstep", hold=start_pose_hold(hip_ff=1.0))
+    _, bridge, hold = stack.start("lockstep", *FAST_STALE, hold=start_pose_hold(hip_ff=1.0))
     stack.wait_active(40)
     assert holding_torque(probe.states[-1]) > HELD_NM
     n_ev = len(probe.events)
