@@ -206,6 +206,78 @@ def identify_launch(robot: RobotConfig, course: Course, thetas: list[float], for
     print(f"launch_table_theta_deg = {thetas}\nlaunch_table_force_n = {forces}\nlaunch_table_v_mps = {rows}")
 
 
+def launch_height_corrections(robot: RobotConfig, course: Course, theta_deg: float, force_n: float,
+                              heights: list[float]) -> list[float]:
+    """One flat launch (flight placement off): per landing height h (m above the take-off) the change of the
+    effective launch speed (m/s) from h = 0, i.e. v(h) - v(0), where v(h) is the planner-model speed whose foot meets
+    height h where the measured flight's foot does.  The hip flies ballistically: a parabola at planner.g_mps2 is
+    fitted to the estimated hip in FLIGHT, and the foot keeps its offset from the hip at touchdown, so heights
+    below the floor are extrapolated.  NaN for a height the foot never reaches."""
+    import numpy as np
+
+    rig, flat = _forced_launch(robot, course, theta_deg, force_n)
+    rig = replace(rig, control=replace(rig.control, flight_placement=False))
+    ticks: list[tuple[float, str, float, float, float, float]] = []
+    run_loop(rig, flat, 3.0, plan=_single_jump_plan(theta_deg),
+             on_tick=lambda fs, c: ticks.append((fs.stamp_ns * 1e-9, c.state, fs.foot_x_m, fs.foot_z_m,
+                                                 fs.hip_x_m, fs.hip_z_m)))
+    states = [t[1] for t in ticks]
+    if "FLIGHT" not in states or "TOUCHDOWN" not in states:
+        return [math.nan] * len(heights)
+    i0, i1 = states.index("FLIGHT"), states.index("TOUCHDOWN")
+    fl = ticks[i0 + FIT_SKIP_TICKS:i1]
+    if len(fl) < 10:
+        return [math.nan] * len(heights)
+    g = robot.planner.g_mps2
+    t = np.array([f[0] for f in fl]) - fl[0][0]
+    vz, z0 = np.polyfit(t, np.array([f[5] for f in fl]) + 0.5 * g * t**2, 1)
+    vx, x0 = np.polyfit(t, np.array([f[4] for f in fl]), 1)
+    td = ticks[i1]
+    off_x, off_z = td[2] - td[4], td[3] - td[5]
+    jm = JumpModel.from_config(robot.planner)
+
+    def model_speed(h: float) -> float:
+        disc = vz * vz + 2.0 * g * (z0 + off_z - h)
+        if disc < 0.0:
+            return math.nan
+        x = x0 + off_x + vx * (vz + math.sqrt(disc)) / g
+        return float(flight(jm, 0.0, 0.0, x, h, theta=math.radians(theta_deg))[1])
+
+    base = model_speed(0.0)
+    return [model_speed(h) - base for h in heights]
+
+
+def identify_heights(robot: RobotConfig, course: Course, thetas: list[float], forces: list[float],
+                     heights: list[float]) -> None:
+    """Print ``launch_table_dz_m`` and ``launch_table_v_dz_mps`` (TOML): the robot's base table (it must have
+    ``thetas`` and ``forces``) plus each launch's correction for each height.  A height a launch never reaches
+    takes the correction of the nearest force that reaches it (those forces are too weak for that landing); a height
+    no launch at an angle reaches keeps the next lower height's corrections (``heights`` ascending)."""
+    c = robot.control
+    if list(c.launch_table_theta_deg) != thetas or list(c.launch_table_force_n) != forces:
+        raise HopperError("--thetas/--forces must be the robot's launch_table_theta_deg/launch_table_force_n")
+    dv = [[launch_height_corrections(robot, course, th, f, heights) for f in forces] for th in thetas]
+    tables = []
+    held = [[0.0] * len(forces) for _ in thetas]  # the corrections of the next lower height (0 at dz = 0)
+    for k, h in enumerate(heights):
+        rows = []
+        for i, th in enumerate(thetas):
+            col = [dv[i][j][k] for j in range(len(forces))]
+            ok = [j for j, d in enumerate(col) if math.isfinite(d)]
+            if ok:
+                filled = [col[j] if math.isfinite(col[j]) else col[min(ok, key=lambda o, j=j: abs(o - j))]
+                          for j in range(len(forces))]
+            else:  # no launch at this angle reaches h: hold the lower height's corrections
+                filled = held[i] if h > 0.0 else [0.0] * len(forces)
+            if h > 0.0:
+                held[i] = filled
+            rows.append([round(v + d, 4) for v, d in zip(c.launch_table_v_mps[i], filled, strict=True)])
+            print(f"# dz {h:+.2f} m, theta {th:g} deg: dv " + ", ".join(f"{d:+.4f}" for d in col), flush=True)
+        tables.append(rows)
+    print(f"launch_table_dz_m = {heights}\nlaunch_table_v_dz_mps = {tables}")
+
+
+FIT_SKIP_TICKS = 5  # the first FLIGHT ticks still carry the push's velocity estimate
 POSTURE_R_M = 0.012  # a FLIGHT sample is in the flight posture within these of states.flight.*
 POSTURE_DEG = 5.0
 TOUCHDOWN_WEIGHT = 10
@@ -291,6 +363,9 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--transitions", action="store_true", help="print every transition")
     p.add_argument("--identify-launch", action="store_true",
                    help="identify control.launch_table_* from single flat launches instead of running the course")
+    p.add_argument("--identify-heights", type=float, nargs="+", default=None, metavar="DZ",
+                   help="identify control.launch_table_dz_m/v_dz_mps for these landing heights (m, not 0) from "
+                        "single flat launches over --thetas x --forces (the robot's launch table grid)")
     p.add_argument("--identify-map", action="store_true",
                    help="identify control.launch_map_* (planner-model speed and angle per staged angle and force)")
     p.add_argument("--thetas", type=float, nargs="+", default=[65.0, 75.0, 85.0], help="launch angles (deg)")
@@ -306,6 +381,9 @@ def main(argv: list[str] | None = None) -> int:
     course = load_course(resolve_course_path(args.course))
     if args.identify_launch:
         identify_launch(robot, course, args.thetas, args.forces)
+        return 0
+    if args.identify_heights:
+        identify_heights(robot, course, args.thetas, args.forces, args.identify_heights)
         return 0
     if args.identify_map:
         identify_map(robot, course, args.thetas, args.forces)

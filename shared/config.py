@@ -232,6 +232,11 @@ class Control:
     launch_table_theta_deg: tuple[float, ...] = ()
     launch_table_force_n: tuple[float, ...] = ()
     launch_table_v_mps: tuple[tuple[float, ...], ...] = ()
+    # the table for landings above or below the take-off: per landing height launch_table_dz_m (m, landing minus
+    # take-off surface, ascending, 0 excluded: that is launch_table_v_mps) a table like launch_table_v_mps.  The
+    # controller inverts each, at the jump's planned height difference interpolates the forces (held outside)
+    launch_table_dz_m: tuple[float, ...] = ()
+    launch_table_v_dz_mps: tuple[tuple[tuple[float, ...], ...], ...] = ()
     launch_map_theta_deg: tuple[float, ...] = ()
     launch_map_force_n: tuple[float, ...] = ()
     launch_map_v_mps: tuple[tuple[float, ...], ...] = ()
@@ -275,6 +280,17 @@ class Control:
                 (f"launch_table_v_mps[{i}]", row) for i, row in enumerate(v))):
             if any(b <= a for a, b in itertools.pairwise(seq)):
                 raise ConfigError(name, "must be strictly ascending", seq)
+        dz, vdz = self.launch_table_dz_m, self.launch_table_v_dz_mps
+        if any(b <= a for a, b in itertools.pairwise(dz)) or 0.0 in dz:
+            raise ConfigError("launch_table_dz_m", "must be strictly ascending and leave out 0 (the base table)", dz)
+        if len(vdz) != len(dz):
+            raise ConfigError("launch_table_v_dz_mps", f"needs one table per launch_table_dz_m ({len(dz)})", vdz)
+        for k, table in enumerate(vdz):
+            if len(table) != len(th) or any(len(row) != len(f) for row in table):
+                raise ConfigError(f"launch_table_v_dz_mps[{k}]", f"needs {len(th)} rows of {len(f)} speeds", table)
+            for i, row in enumerate(table):
+                if any(b <= a for a, b in itertools.pairwise(row)):
+                    raise ConfigError(f"launch_table_v_dz_mps[{k}][{i}]", "must be strictly ascending", row)
 
     def _validate_map(self) -> None:
         th, f = self.launch_map_theta_deg, self.launch_map_force_n

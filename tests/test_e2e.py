@@ -11,6 +11,7 @@ Each test runs the real console scripts on a free 127.0.0.1 port (``hopper run``
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -172,6 +173,21 @@ def test_launch_table_inverts_each_identified_row_and_interpolates_angles() -> N
     assert table.force_for(3.0, 65.0) == 55.0 and table.force_for(0.1, 80.0) == 15.0  # held at the ends
 
 
+def test_launch_table_per_landing_height_interpolates_the_forces() -> None:
+    """With tables for other landing heights, the force is each table's inverse interpolated at the jump's
+    height difference, held beyond the outermost heights; dz 0 is the base table."""
+    from services.controller.core import LaunchTable
+
+    base = ((1.0, 2.0),)
+    table = LaunchTable((65.0,), (20.0, 40.0), base, (-0.2, 0.2), (((1.2, 2.2),), ((0.9, 1.9),)))
+    assert table.force_for(1.5, 65.0) == pytest.approx(30.0)  # the base table
+    assert table.force_for(1.5, 65.0, 0.2) == pytest.approx(32.0)  # a climb: its table needs more force
+    assert table.force_for(1.5, 65.0, -0.2) == pytest.approx(26.0)
+    assert table.force_for(1.5, 65.0, 0.1) == pytest.approx(31.0)
+    assert table.force_for(1.5, 65.0, 0.5) == pytest.approx(32.0)  # held beyond
+    assert LaunchTable((65.0,), (20.0, 40.0), base).force_for(1.5, 65.0, 0.2) == pytest.approx(30.0)
+
+
 def test_launch_table_config_is_checked() -> None:
     from shared.config import load_robot, resolve_robot_path
     from shared.errors import ConfigError
@@ -185,3 +201,13 @@ def test_launch_table_config_is_checked() -> None:
         override(robot, "control.launch_table_force_n", str(forces))
     with pytest.raises(ConfigError, match="rows"):
         override(robot, "control.launch_table_theta_deg", "[65.0, 70.0]")
+    flat = [list(row) for row in robot.control.launch_table_v_mps]
+    one = dataclasses.replace(robot, control=dataclasses.replace(
+        robot.control, launch_table_dz_m=(0.2,), launch_table_v_dz_mps=(robot.control.launch_table_v_mps,)))
+    with pytest.raises(ConfigError, match="one table per"):
+        override(one, "control.launch_table_dz_m", "[0.2, 0.35]")
+    with pytest.raises(ConfigError, match="leave out 0") as ei:
+        override(one, "control.launch_table_dz_m", "[0.0]")
+    assert ei.value.field.endswith("launch_table_dz_m")
+    with pytest.raises(ConfigError, match="rows"):
+        override(one, "control.launch_table_v_dz_mps", str([flat[:2]]))

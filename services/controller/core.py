@@ -212,23 +212,36 @@ def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
 class LaunchTable:
     """Identified launch model (``control.launch_model = "table"``): exertion force (N) for a desired
     launch speed (m/s) at a planned launch angle (deg), by inverting each angle's speed(force) row and
-    interpolating linearly between the angles (held constant outside the table)."""
+    interpolating linearly between the angles (held constant outside the table).  With tables for other landing
+    heights (``dz_m``, ``v_dz_mps``; the base table is the one for dz = 0) the forces of the tables are
+    interpolated at the jump's height difference (held outside)."""
 
     theta_deg: tuple[float, ...]
     force_n: tuple[float, ...]
     v_mps: tuple[tuple[float, ...], ...]
+    dz_m: tuple[float, ...] = ()
+    v_dz_mps: tuple[tuple[tuple[float, ...], ...], ...] = ()
 
     @classmethod
     def from_config(cls, robot: RobotConfig) -> LaunchTable:
         c = robot.control
-        return cls(c.launch_table_theta_deg, c.launch_table_force_n, c.launch_table_v_mps)
+        return cls(c.launch_table_theta_deg, c.launch_table_force_n, c.launch_table_v_mps, c.launch_table_dz_m,
+                   c.launch_table_v_dz_mps)
 
-    def force_for(self, v_mps: float, launch_deg: float) -> float:
-        """Force (N) that launches at ``v_mps`` at ``launch_deg`` (180 deg - staging angle)."""
-        per_angle = tuple(_interp(v_mps, row, self.force_n) for row in self.v_mps)
+    def _force(self, v_mps: float, launch_deg: float, table: tuple[tuple[float, ...], ...]) -> float:
+        per_angle = tuple(_interp(v_mps, row, self.force_n) for row in table)
         if len(per_angle) == 1:
             return per_angle[0]
         return _interp(launch_deg, self.theta_deg, per_angle)
+
+    def force_for(self, v_mps: float, launch_deg: float, dz_m: float = 0.0) -> float:
+        """Force (N) that launches at ``v_mps`` at ``launch_deg`` (180 deg - staging angle) onto a landing
+        ``dz_m`` above the take-off."""
+        if not self.dz_m:
+            return self._force(v_mps, launch_deg, self.v_mps)
+        heights = sorted([(0.0, self.v_mps), *zip(self.dz_m, self.v_dz_mps, strict=True)])
+        return _interp(dz_m, tuple(h for h, _ in heights),
+                       tuple(self._force(v_mps, launch_deg, table) for _, table in heights))
 
 
 class LaunchMap:
@@ -786,7 +799,7 @@ class ControllerCore:
             if ref > 0.0 and stroke > 0.0:  # same work as at the identified stroke
                 force *= ref / stroke
         elif self._table is not None:
-            force = self._table.force_for(v_real, 180.0 - j.theta_s_deg)
+            force = self._table.force_for(v_real, 180.0 - j.theta_s_deg, j.dz_m)
         else:
             force = self.robot.masses.exertion_mass_kg * v_real * v_real / (2.0 * stroke)
         self._force = (force * math.sin(leg.theta_rad), -force * math.cos(leg.theta_rad))
