@@ -60,9 +60,15 @@ def lockstep(course: str, timeout_s: float) -> None:
         out = Path(d)
         rc, wall, err = _hopper_run(out, course, [], timeout_s)
         s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+        ticks = [(r.log_time_ns, r.msg.sim_time_ns) for r in read_log(out / "run.mcap", keys=[t.SIM_TICK.key()])
+                 if r.msg is not None] if (out / "run.mcap").exists() else []
     jumps = s.get("jumps", [])
-    print(f"lockstep {course}: wall {wall:.1f} s (target <= 30 s) for {s.get('duration_s') or float('nan'):.1f} s "
-          f"of logged time; {len(jumps)} jumps, reached goal {s.get('reached_goal')}; exit {rc} {err}")
+    sim_s = ticks[-1][1] * 1e-9 if ticks else float("nan")
+    run_s = (ticks[-1][0] - ticks[0][0]) * 1e-9 if len(ticks) > 1 else float("nan")
+    print(f"lockstep {course}: wall {wall:.1f} s (target <= 30 s) for {sim_s:.1f} s of sim time "
+          f"({len(ticks)} ticks); {len(jumps)} jumps, reached goal {s.get('reached_goal')}; exit {rc} {err}")
+    print(f"  ticking {run_s:.1f} s ({1e3 * run_s / max(len(ticks) - 1, 1):.2f} ms wall per tick), "
+          f"start-up, planning and shutdown {wall - run_s:.1f} s")
 
 
 def _latencies(log: Path) -> dict[str, list[float]]:
