@@ -58,22 +58,23 @@ class Monitor:
     n_jumps: int = 0
     state: str = "?"
     jump: int = 0
-    plan: m.Plan | None = None
     foot: m.FootState | None = None
     finished: threading.Event = field(default_factory=threading.Event)
     failure: str = ""
     lines: list[str] = field(default_factory=list)
     _launched: dict[int, int] = field(default_factory=dict)  # jump index -> id of the plan it was launched on
     _plans: dict[int, m.Plan] = field(default_factory=dict)  # every plan seen, by id
-    _adopted_id: int = -1  # the plan the controller last adopted (its event may come before the plan itself)
+    # the plan the controller flies: the last it adopted (its event may come before the plan itself), or the first
+    # plan seen before any adoption
+    _adopted_id: int = -1
     _lock: threading.Lock = field(default_factory=threading.Lock)
     surface_tol_m: float = SURFACE_TOL_M
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
             self._plans[plan.plan_id] = plan
-            if self.plan is None or plan.plan_id == self._adopted_id:
-                self.plan = plan
+            if self._adopted_id < 0:
+                self._adopted_id = plan.plan_id
             if plan.status == "infeasible":
                 self.fail(f"the planner found no plan: {plan.message}")
             else:
@@ -84,9 +85,6 @@ class Monitor:
         if ev.event == "plan_adopted":  # the controller's plan: its jumps and their number count (a replan can
             with self._lock:            # add or drop jumps; a plan the controller ignored counts for nothing)
                 self._adopted_id = round(ev.values.get("plan_id", -1.0))
-                adopted = self._plans.get(self._adopted_id)
-                if adopted is not None:
-                    self.plan = adopted
                 if "n_jumps" in ev.values:
                     self.n_jumps = round(ev.values["n_jumps"])
             return
@@ -94,10 +92,8 @@ class Monitor:
             return
         with self._lock:
             self.state, self.jump = ev.to_state, ev.jump
-            plan = self.plan
             if ev.to_state == "EXERTION":  # the plan itself may still be on its way: looked up at the touchdown
-                self._launched[ev.jump] = self._adopted_id if self._adopted_id >= 0 else (
-                    plan.plan_id if plan is not None else -1)
+                self._launched[ev.jump] = self._adopted_id
             if ev.to_state == "TOUCHDOWN":
                 self._touchdown(ev.jump)
             # done once the last landing has settled (REPOSITION); the final alignment to the last staging

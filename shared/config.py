@@ -206,6 +206,11 @@ class Contact:
     climb_height_m: float = field(metadata=_pos("m"))
 
 
+def _check_ascending(name: str, seq: tuple[float, ...]) -> None:
+    if any(b <= a for a, b in itertools.pairwise(seq)):
+        raise ConfigError(name, "must be strictly ascending", seq)
+
+
 @dataclass(frozen=True)
 class Control:
     rate_hz: float = field(metadata={"gt": 0.0, "max": 10000.0, "unit": "Hz"})
@@ -271,26 +276,22 @@ class Control:
             self._validate_map()
         if self.launch_model != "table":
             return
-        th, f, v = self.launch_table_theta_deg, self.launch_table_force_n, self.launch_table_v_mps
+        th, f = self.launch_table_theta_deg, self.launch_table_force_n
         if len(th) < 1 or len(f) < 2:
             raise ConfigError("launch_table_force_n", "the table needs >= 1 angle and >= 2 forces", f)
-        if len(v) != len(th) or any(len(row) != len(f) for row in v):
-            raise ConfigError("launch_table_v_mps", f"needs {len(th)} rows of {len(f)} speeds", v)
-        for name, seq in (("launch_table_theta_deg", th), ("launch_table_force_n", f), *(
-                (f"launch_table_v_mps[{i}]", row) for i, row in enumerate(v))):
-            if any(b <= a for a, b in itertools.pairwise(seq)):
-                raise ConfigError(name, "must be strictly ascending", seq)
+        for name, seq in (("launch_table_theta_deg", th), ("launch_table_force_n", f)):
+            _check_ascending(name, seq)
         dz, vdz = self.launch_table_dz_m, self.launch_table_v_dz_mps
         if any(b <= a for a, b in itertools.pairwise(dz)) or 0.0 in dz:
             raise ConfigError("launch_table_dz_m", "must be strictly ascending and leave out 0 (the base table)", dz)
         if len(vdz) != len(dz):
             raise ConfigError("launch_table_v_dz_mps", f"needs one table per launch_table_dz_m ({len(dz)})", vdz)
-        for k, table in enumerate(vdz):
+        for name, table in (("launch_table_v_mps", self.launch_table_v_mps),
+                            *((f"launch_table_v_dz_mps[{k}]", t) for k, t in enumerate(vdz))):
             if len(table) != len(th) or any(len(row) != len(f) for row in table):
-                raise ConfigError(f"launch_table_v_dz_mps[{k}]", f"needs {len(th)} rows of {len(f)} speeds", table)
+                raise ConfigError(name, f"needs {len(th)} rows of {len(f)} speeds", table)
             for i, row in enumerate(table):
-                if any(b <= a for a, b in itertools.pairwise(row)):
-                    raise ConfigError(f"launch_table_v_dz_mps[{k}][{i}]", "must be strictly ascending", row)
+                _check_ascending(f"{name}[{i}]", row)
 
     def _validate_map(self) -> None:
         th, f = self.launch_map_theta_deg, self.launch_map_force_n
