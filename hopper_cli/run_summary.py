@@ -87,6 +87,7 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
     foot_by_stamp: dict[int, m.FootState] = {}
     jumps: dict[int, JumpSummary] = {}
     launch_time: dict[int, int] = {}
+    touchdowns: dict[int, int] = {}  # event stamp -> jump index, for a touchdown whose FootState is not logged yet
     last_seq: dict[str, int] = {}
     first_ns = last_ns = None
     active: int | None = None
@@ -118,6 +119,8 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
             foot_by_stamp[msg.stamp_ns] = msg
             if len(foot_by_stamp) > 64:
                 foot_by_stamp.pop(next(iter(foot_by_stamp)))
+            if msg.stamp_ns in touchdowns:  # logged after the event it caused
+                _landed(jumps.get(touchdowns.pop(msg.stamp_ns)), msg, surface_tol_m)
         elif isinstance(msg, m.JointCommand) and active is not None and last_foot is not None:
             js = jumps[active]
             th, tk = _command_torque(msg, (last_foot.hip_pos_rad, last_foot.knee_pos_rad),
@@ -137,13 +140,16 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
             elif msg.to_state == "TOUCHDOWN":
                 j = msg.jump - 1
                 js_opt = jumps.get(j)
-                foot = foot_by_stamp.get(msg.stamp_ns, last_foot)
-                if js_opt is not None and foot is not None:
-                    js_opt.x_measured, js_opt.z_measured = foot.foot_x_m, foot.foot_z_m
-                    js_opt.error_m = foot.foot_x_m - js_opt.x_planned
-                    js_opt.on_planned_surface = abs(foot.foot_z_m - js_opt.z_planned) <= surface_tol_m
-                    if j in launch_time:
-                        js_opt.flight_time_s = (msg.stamp_ns - launch_time[j]) * 1e-9
+                if js_opt is not None and j in launch_time:
+                    js_opt.flight_time_s = (msg.stamp_ns - launch_time[j]) * 1e-9
+                # the estimate the controller saw the landing in (the event carries its stamp); the recorder may
+                # log the event before that estimate
+                foot = foot_by_stamp.get(msg.stamp_ns)
+                if foot is not None:
+                    _landed(js_opt, foot, surface_tol_m)
+                else:
+                    touchdowns[msg.stamp_ns] = j
+                    _landed(js_opt, last_foot, surface_tol_m)  # until that estimate comes (none: the log ended)
     s.jumps = [jumps[k] for k in sorted(jumps)]
     errors = [j.error_m for j in s.jumps if math.isfinite(j.error_m)]
     if errors:
@@ -158,6 +164,15 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
         s.reached_goal = (len(s.jumps) == s.n_planned and math.isfinite(last.x_measured)
                           and abs(last.x_measured - goal_x_m) <= goal_tol_m)
     return s
+
+
+def _landed(js: JumpSummary | None, foot: m.FootState | None, surface_tol_m: float) -> None:
+    """Fill a jump's measured landing from the estimate of its touchdown."""
+    if js is None or foot is None:
+        return
+    js.x_measured, js.z_measured = foot.foot_x_m, foot.foot_z_m
+    js.error_m = foot.foot_x_m - js.x_planned
+    js.on_planned_surface = abs(foot.foot_z_m - js.z_planned) <= surface_tol_m
 
 
 def _same_jumps(a: m.Plan, b: m.Plan) -> bool:

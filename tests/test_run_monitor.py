@@ -1,11 +1,16 @@
-"""``hopper run``'s bus monitor: the jump count and the planned landings follow the plan the controller adopted."""
+"""``hopper run``'s bus monitor: the jump count and the planned landings follow the plan the controller adopted;
+and its summary measures each landing in the estimate the controller saw it in."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from hopper_cli.run import Monitor
+from hopper_cli.run_summary import summarize
 from shared import messages as m
+from shared import topics as t
+from shared.mcap_io import LogRecord
 
 
 def _plan(plan_id: int, first_jump: int, lands: list[float]) -> m.Plan:
@@ -62,3 +67,29 @@ def test_an_adoption_seen_before_its_plan_takes_the_plan_when_it_arrives() -> No
     assert math.isnan(mon.planned(1)[0])
     mon.on_plan(_plan(2, 1, [0.75, 1.4]))
     assert mon.planned(1) == (0.75, 0.0)
+
+
+def _foot_state(stamp_ns: int, x: float) -> m.FootState:
+    return m.FootState(stamp_ns=stamp_ns, seq=stamp_ns // 2_000_000, valid=True, foot_x_m=x, foot_z_m=0.0,
+                       hip_x_m=x, hip_z_m=0.2, knee_x_m=x, knee_z_m=0.1, vx_mps=0.0, vz_mps=0.0,
+                       foot_speed_mps=0.0, r_m=0.2, theta_rad=1.5, contact=False, contact_source="torque",
+                       hip_pos_rad=0.0, knee_pos_rad=0.0, hip_vel_radps=0.0, knee_vel_radps=0.0, hip_tau_nm=0.0,
+                       knee_tau_nm=0.0, yaw_pos_rad=0.0)
+
+
+def test_the_summary_measures_a_landing_in_the_estimate_of_its_event_even_when_logged_after_it() -> None:
+    """The recorder may log the TOUCHDOWN event before the estimate it answers: the landing is still measured
+    in that estimate (same stamp), not in the one before (so two identical runs give identical summaries)."""
+    ms = 1_000_000
+    msgs: list[tuple[str, m.Message]] = [
+        (t.PLAN.key(), _plan(1, 0, [0.5])),
+        (t.CONTROLLER_EVENTS.key(), dataclasses.replace(_ev("transition", "EXERTION", 0), stamp_ns=0)),
+        (t.CONTROLLER_EVENTS.key(), dataclasses.replace(_ev("transition", "FLIGHT", 1), stamp_ns=100 * ms)),
+        (t.FOOT_STATE.key(), _foot_state(398 * ms, 0.497)),
+        (t.CONTROLLER_EVENTS.key(), dataclasses.replace(_ev("transition", "TOUCHDOWN", 1), stamp_ns=400 * ms)),
+        (t.FOOT_STATE.key(), _foot_state(400 * ms, 0.503)),
+    ]
+    records = [LogRecord(key, i, msg.stamp_ns, i, m.encode(msg), msg) for i, (key, msg) in enumerate(msgs)]
+    (jump,) = summarize(records).jumps
+    assert jump.x_measured == 0.503 and abs(jump.error_m - 0.003) < 1e-12
+    assert abs(jump.flight_time_s - 0.3) < 1e-12
