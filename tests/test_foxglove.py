@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+import zenoh
 from websockets.sync.client import ClientConnection, connect
 from websockets.typing import Subprotocol
 
@@ -114,11 +115,12 @@ def test_bus_message_reaches_a_websocket_client_as_schema_json(router: ZenohSett
 
 
 def test_bad_payload_is_dropped_and_counted_and_the_stream_goes_on(router: ZenohSettings, server: FoxgloveServer,
-                                                                    client: ClientConnection) -> None:
+                                                                    client: ClientConnection,
+                                                                    wait_until: Callable[..., Any]) -> None:
     ch = _channels(client, {t.JOINT_STATE.key()})[t.JOINT_STATE.key()]
     _subscribe(client, 2, ch)
     with Service("fox-test-bad", router) as pub_svc:
-        raw = pub_svc.session.declare_publisher(t.JOINT_STATE.key())
+        raw = pub_svc.session.declare_publisher(t.JOINT_STATE.key(), congestion_control=zenoh.CongestionControl.BLOCK)
         pub = pub_svc.publisher(t.JOINT_STATE)
 
         def publish() -> None:
@@ -128,6 +130,9 @@ def test_bad_payload_is_dropped_and_counted_and_the_stream_goes_on(router: Zenoh
 
         got = json.loads(_next_data(client, 2, publish))
     assert got["seq"] == 5
+    # the raw puts go at the default priority, the good one at the topic's REAL_TIME: it may overtake them
+    # (seen in CI: the good message arrived with nothing counted yet)
+    wait_until(lambda: server.service.counters.dropped_bad >= 2, what="both bad payloads counted")
     assert server.service.counters.dropped_bad >= 2
 
 
