@@ -22,6 +22,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from shared import messages as m
+from shared import realtime
 from shared import topics as t
 from shared.errors import DecodeError
 from shared.zenoh_config import ZenohSettings, open_session
@@ -161,6 +162,11 @@ class Service:
         self._declared: list[Any] = []
         self._session: zenoh.Session | None = None
         self._bad_log_next = 0.0
+        self._tracked: list[Callable[[], dict[str, float]]] = [realtime.process_info]
+
+    def track(self, stats: realtime.DeadlineStats | realtime.RateKeeper) -> None:
+        """Report a loop's deadline accounting (missed deadlines, lateness p50/p99/max) in this service's status."""
+        self._tracked.append((stats.stats if isinstance(stats, realtime.RateKeeper) else stats).info)
 
     # lifecycle -------------------------------------------------------------------------------
     @property
@@ -176,6 +182,7 @@ class Service:
         self._token = self.session.liveliness().declare_token(t.ALIVE.key(self.ns, service=self.name))
         self.log.info("up (zenoh %s, connect=%s listen=%s)", self.settings.mode,
                       ",".join(self.settings.connect), ",".join(self.settings.listen))
+        realtime.finish_startup()  # the "frozen" gc policy: the start-up heap is frozen once the session is up
         return self
 
     def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
@@ -216,7 +223,8 @@ class Service:
     # status ----------------------------------------------------------------------------------
     def status(self) -> m.ServiceStatus:
         c = self.counters
-        info = self._info() if self._info else {}
+        info = realtime.merged_info(self._tracked)
+        info.update(self._info() if self._info else {})
         return m.ServiceStatus(stamp_ns=time.monotonic_ns(), seq=0, service=self.name,
                                uptime_s=time.monotonic() - self._t0,
                                received={k: float(v) for k, v in c.received.items()},
