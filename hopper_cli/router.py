@@ -7,6 +7,7 @@ import sys
 
 from shared.errors import ConfigError
 from shared.runtime import Service, setup_logging
+from shared.service_cli import add_robot_args, apply_realtime, robot_from_args
 from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings
 
 
@@ -16,11 +17,13 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                    help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
     p.add_argument("--namespace", default=None, help="robot namespace")
     p.add_argument("--log-level", default="INFO")
+    add_robot_args(p)  # the robot file's [realtime.router] scheduling
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     setup_logging("router", args.log_level)
+    apply_realtime("router", robot_from_args(args))  # before the session: zenoh's threads inherit it
     settings = ZenohSettings(mode="router", connect=(), listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
                              namespace=args.namespace)
     with Service("router", settings) as svc:

@@ -27,7 +27,7 @@ from shared.config import RobotConfig, load_course, load_robot, resolve_course_p
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log, repair
 from shared.runtime import Service, query_status, setup_logging, wait_alive
-from shared.service_cli import apply_overrides
+from shared.service_cli import apply_overrides, describe_realtime
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 SERVICES_SIM = ("sim", "planner", "estimator", "controller")
@@ -140,15 +140,18 @@ class Monitor:
 
 
 def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, overrides: list[str],
-                  realtime: bool, out: Path) -> list[str]:
-    args = ["--connect", ep]
-    if name == "router":
-        return ["--listen", ep]
-    if name == "recorder":
-        return [*args, "-o", str(out / "run.mcap")]
-    args += ["--robot", str(robot_path)]
+                  realtime: bool, out: Path, rt_in_lockstep: bool = False) -> list[str]:
+    robot_args = ["--robot", str(robot_path)]
     for o in overrides:
-        args += ["--set", o]
+        robot_args += ["--set", o]
+    if not realtime and not rt_in_lockstep:  # lockstep waits for every process: keep the OS scheduling
+        robot_args += ["--set", "realtime.enabled=false"]
+    if name == "router":
+        return ["--listen", ep, *robot_args]  # the robot file's [realtime.router] scheduling
+    args = ["--connect", ep]
+    if name == "recorder":
+        return [*args, "-o", str(out / "run.mcap"), *robot_args]
+    args += robot_args
     if name in ("sim", "planner"):
         args += ["--course", str(course_path)]
     if name in ("sim", "motor_bridge", "controller"):  # lockstep: all three run on the sim's clock
@@ -178,11 +181,13 @@ def run(args: argparse.Namespace) -> int:
     mon = Monitor(n_jumps=course.n_jumps or 0,
                   surface_tol_m=0.0 if args.keep_going else SURFACE_TOL_M)
     services = ("planner", "estimator", "controller") if args.hardware else SERVICES_SIM
+    say(describe_realtime(robot, ("router", "recorder", *services, "motor_bridge"), lockstep=not args.realtime))
     t0 = time.monotonic()
     with ProcessGroup(log_dir=out / "logs") as pg:
         def start(name: str) -> None:
             pg.start(name, _service_args(name, ep, robot_path=robot_path, course_path=course_path,
-                                         overrides=args.overrides, realtime=args.realtime, out=out))
+                                         overrides=args.overrides, realtime=args.realtime, out=out,
+                                         rt_in_lockstep=robot.realtime.in_lockstep))
 
         start("router")
         wait_router(port, pg)

@@ -22,8 +22,10 @@ from types import FrameType
 import zenoh
 
 from hopper_cli.procs import SCRIPTS, ProcessGroup
+from shared.config import load_robot, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.runtime import alive_services
+from shared.service_cli import apply_overrides, describe_realtime
 from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, open_session
 
 DEFAULT_SERVICES = ("router", "recorder", "planner", "estimator", "controller", "sim")
@@ -38,6 +40,11 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--namespace", default=None, help="robot namespace passed to every service")
     parser.add_argument("-o", "--record", default=None, metavar="FILE.mcap",
                         help="the recorder's output (default: the recorder's own, runs/<date>-<time>.mcap)")
+    parser.add_argument("--robot", default=None, metavar="NAME|PATH",
+                        help="robot config for every service (default: each service's own, thesis_leg_v2); its "
+                             "[realtime] table sets each process's scheduling")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                        help="override a robot config field in every service, e.g. realtime.enabled=false")
     parser.add_argument("--args", action="append", default=[], metavar="SERVICE=ARGS",
                         help="extra arguments for one service, e.g. --args 'planner=--course course0' (repeatable)")
     parser.add_argument("--log-dir", default=None, metavar="DIR",
@@ -65,6 +72,10 @@ def service_argv(name: str, args: argparse.Namespace, extra: dict[str, list[str]
         argv += ["--namespace", args.namespace]
     if name == "recorder" and args.record:
         argv += ["-o", args.record]
+    if getattr(args, "robot", None):
+        argv += ["--robot", args.robot]
+    for o in getattr(args, "overrides", []):
+        argv += ["--set", o]
     return argv + extra.get(name, [])
 
 
@@ -139,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
     ZenohSettings(mode="client", connect=(args.connect,), namespace=args.namespace)  # validate early
     if args.log_dir and not Path(args.log_dir).parent.is_dir():
         raise ConfigError("--log-dir", "parent folder does not exist", args.log_dir, source="cli")
+    robot = apply_overrides(load_robot(resolve_robot_path(args.robot or "thesis_leg_v2")), args.overrides)
+    print(f"hopper up: {describe_realtime(robot, services)}", flush=True)  # each service applies its own table
     stop = threading.Event()
     _install_stop(stop)
     with ProcessGroup(log_dir=Path(args.log_dir) if args.log_dir else None) as group:

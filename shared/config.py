@@ -15,6 +15,7 @@ from typing import Literal
 
 from shared.errors import ConfigError
 from shared.messages import AreaSpec, CourseSpec, ObstacleSpec
+from shared.realtime import ProcessSettings
 from shared.typed_config import build, load_toml
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -391,6 +392,26 @@ class Sim:
 
 
 @dataclass(frozen=True)
+class Realtime:
+    """Scheduling of each service process (shared/realtime.py), applied by the service itself at start-up."""
+
+    enabled: bool = True       # false: every process keeps the OS defaults
+    in_lockstep: bool = False  # apply in lockstep too (there time waits for every process anyway)
+    router: ProcessSettings = field(default_factory=ProcessSettings)
+    sim: ProcessSettings = field(default_factory=ProcessSettings)
+    motor_bridge: ProcessSettings = field(default_factory=ProcessSettings)
+    estimator: ProcessSettings = field(default_factory=ProcessSettings)
+    controller: ProcessSettings = field(default_factory=ProcessSettings)
+    planner: ProcessSettings = field(default_factory=ProcessSettings)
+    recorder: ProcessSettings = field(default_factory=ProcessSettings)
+
+    def for_service(self, service: str) -> ProcessSettings | None:
+        """The settings of ``service`` (None for a process without a table: viewers, tools)."""
+        value = getattr(self, service, None)
+        return value if isinstance(value, ProcessSettings) else None
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     name: str
     geometry: Geometry
@@ -403,6 +424,7 @@ class RobotConfig:
     estimator: Estimator
     planner: PlannerModel
     sim: Sim
+    realtime: Realtime = field(default_factory=Realtime)
 
     def validate(self) -> None:
         """The lockstep waits nest: the bridge waits longer for a controller that waits on a plan."""

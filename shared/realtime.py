@@ -50,7 +50,7 @@ from shared.errors import ConfigError
 from shared.stats import Histogram
 
 __all__ = ["DeadlineStats", "ProcessSettings", "RateKeeper", "SetupReport", "configure_process", "finish_startup",
-           "process_info"]
+           "probe_fifo", "process_info"]
 
 DEADLINE_KEYS = ("deadline_ticks", "deadline_missed", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms")
 
@@ -200,6 +200,26 @@ def skip_process_setup(service: str, why: str) -> SetupReport:
     report = SetupReport(service, ProcessSettings(), skipped=why)
     _state["report"] = report
     return report
+
+
+def probe_fifo(priority: int = 1) -> str:
+    """Whether this process may use SCHED_FIFO at ``priority``: "" if so, else the OS's reason (tried on a
+    throw-away thread, so nothing here changes)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "no SCHED_FIFO on this OS"
+    out: list[str] = []
+
+    def attempt() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError as exc:
+            out.append(_why(exc))
+
+    th = threading.Thread(target=attempt, name="rt-probe")
+    th.start()
+    th.join()
+    return out[0] if out else ""
 
 
 def _stderr(line: str) -> None:

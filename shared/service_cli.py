@@ -7,6 +7,11 @@ Every ``hopper-<service>`` accepts::
     --set FIELD=VALUE   override one robot config field, e.g. --set control.rate_hz=500 (repeatable)
     --connect/--listen/--mode/--namespace   zenoh (see shared.zenoh_config)
     --log-level LEVEL
+
+Before the service runs, :func:`run_main` applies the robot file's ``[realtime.<service>]`` scheduling (SCHED_FIFO
+priority or nice, CPU affinity, gc policy: :mod:`shared.realtime`) to the process; lockstep runs skip it unless
+``realtime.in_lockstep``.  A process that takes no robot otherwise (router, recorder) gets the flags from
+:func:`add_robot_args`.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from shared import realtime
 from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.typed_config import override
@@ -29,13 +35,18 @@ class CliParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def add_common_args(parser: argparse.ArgumentParser, course: bool = False) -> None:
+def add_robot_args(parser: argparse.ArgumentParser) -> None:
+    """``--robot`` and ``--set`` (for a process that reads only the robot's ``[realtime]`` table, e.g. the router)."""
     parser.add_argument("--robot", default="thesis_leg_v2", help="robot config name or TOML path (default %(default)s)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                        help="override a robot config field, e.g. control.rate_hz=500 (repeatable)")
+
+
+def add_common_args(parser: argparse.ArgumentParser, course: bool = False) -> None:
+    add_robot_args(parser)
     if course:
         parser.add_argument("--course", default="seed_parkour",
                             help="course name or TOML path (default %(default)s)")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
-                        help="override a robot config field, e.g. control.rate_hz=500 (repeatable)")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     add_zenoh_args(parser)
 
@@ -56,9 +67,63 @@ class CommonArgs:
     zenoh: ZenohSettings
 
 
+def robot_from_args(args: argparse.Namespace) -> RobotConfig:
+    """The robot of ``--robot`` with the ``--set`` overrides (loaded once per parsed namespace)."""
+    cached = getattr(args, "_robot_config", None)
+    if isinstance(cached, RobotConfig):
+        return cached
+    robot = apply_overrides(load_robot(resolve_robot_path(args.robot)), args.overrides)
+    args._robot_config = robot
+    return robot
+
+
+def apply_realtime(service: str, robot: RobotConfig, lockstep: bool = False,
+                   sched: realtime.SchedOS | None = None) -> realtime.SetupReport | None:
+    """Apply ``robot.realtime``'s table for ``service`` to this process (None: it has none).  A refusal by the OS
+    is one warning line on stderr, never an error."""
+    rt = robot.realtime
+    settings = rt.for_service(service)
+    if settings is None:
+        return None
+    if not rt.enabled:
+        return realtime.skip_process_setup(service, "realtime.enabled = false")
+    if lockstep and not rt.in_lockstep:
+        return realtime.skip_process_setup(service, "lockstep (realtime.in_lockstep = false)")
+    return realtime.configure_process(service, settings, sched=sched)
+
+
+def describe_realtime(robot: RobotConfig, services: list[str] | tuple[str, ...], lockstep: bool = False) -> str:
+    """One line for a launcher: how each service will be scheduled, and a warning if the OS refuses SCHED_FIFO."""
+    rt = robot.realtime
+    if not rt.enabled:
+        return "scheduling: OS defaults (realtime.enabled = false)"
+    if lockstep and not rt.in_lockstep:
+        return "scheduling: OS defaults in lockstep (realtime.in_lockstep = false)"
+    parts, fifo = [], []
+    for name in services:
+        ps = rt.for_service(name)
+        if ps is None:
+            continue
+        what = f"FIFO {ps.priority}" if ps.policy == "fifo" else f"nice {ps.nice}"
+        parts.append(f"{name} {what}{' cpus ' + ','.join(map(str, ps.cpus)) if ps.cpus else ''}")
+        if ps.policy == "fifo":
+            fifo.append(ps.priority)
+    line = "scheduling: " + ", ".join(parts)
+    why = realtime.probe_fifo(max(fifo)) if fifo else ""
+    if why:
+        line += (f"; warning: SCHED_FIFO refused here ({why}): the control path runs at normal priority "
+                 "(needs root or an RT budget)")
+    return line
+
+
+def service_name(prog: str) -> str:
+    """``hopper-motor-bridge`` -> ``motor_bridge`` (the ``[realtime]`` table's name for it)."""
+    return prog.removeprefix("hopper-").replace("-", "_")
+
+
 def load_common(args: argparse.Namespace) -> CommonArgs:
     """Load the robot (with ``--set`` overrides), the course (if the parser had ``--course``) and zenoh settings."""
-    robot = apply_overrides(load_robot(resolve_robot_path(args.robot)), args.overrides)
+    robot = robot_from_args(args)
     course = load_course(resolve_course_path(args.course)) if getattr(args, "course", None) else None
     return CommonArgs(robot, course, settings_from_args(args))
 
@@ -70,6 +135,8 @@ def run_main(prog: str, build: Callable[[argparse.ArgumentParser], None], run: C
     build(parser)
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "robot", None) is not None and hasattr(args, "overrides"):
+            apply_realtime(service_name(prog), robot_from_args(args), getattr(args, "time_mode", None) == "lockstep")
         return int(run(args) or 0)
     except HopperError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)

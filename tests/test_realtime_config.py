@@ -1,0 +1,127 @@
+"""The robot file's ``[realtime]`` table: validation, how launchers pass it on, and a service process applying it."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import pytest
+from test_realtime import FakeSched
+
+from hopper_cli import run as run_cli
+from hopper_cli import up
+from hopper_cli.procs import ProcessGroup, wait_router
+from shared import realtime
+from shared.config import load_robot, resolve_robot_path
+from shared.errors import ConfigError
+from shared.service_cli import apply_overrides, apply_realtime, describe_realtime, service_name
+from shared.zenoh_config import free_loopback_port
+
+CONTROL_PATH = ("router", "sim", "motor_bridge", "estimator", "controller")
+
+
+@pytest.mark.parametrize("name", ["thesis_leg_v2", "sim_tuned"])
+def test_robot_files_put_the_control_path_above_planner_and_recorder(name: str) -> None:
+    rt = load_robot(resolve_robot_path(name)).realtime
+    assert rt.enabled and not rt.in_lockstep
+    for svc in CONTROL_PATH:
+        ps = rt.for_service(svc)
+        assert ps is not None and ps.policy == "fifo" and ps.priority >= 50 and ps.gc == "frozen", svc
+    for svc in ("planner", "recorder"):
+        ps = rt.for_service(svc)
+        assert ps is not None and ps.policy == "normal" and ps.nice > 0 and ps.gc == "enabled", svc
+    assert rt.for_service("foxglove") is None and rt.for_service("enabled") is None
+
+
+@pytest.mark.parametrize(("field", "value", "named"), [
+    ("realtime.controller.priority", "0", "realtime.controller.priority"),
+    ("realtime.controller.priority", "120", "realtime.controller.priority"),
+    ("realtime.planner.nice", "25", "realtime.planner.nice"),
+    ("realtime.router.policy", '"rr"', "realtime.router.policy"),
+    ("realtime.sim.cpus", "[-1]", "realtime.sim.cpus"),
+    ("realtime.sim.gc", '"off"', "realtime.sim.gc"),
+    ("realtime.enabled", '"yes"', "realtime.enabled"),
+])
+def test_bad_realtime_values_name_the_field(field: str, value: str, named: str) -> None:
+    robot = load_robot(resolve_robot_path("sim_tuned"))
+    with pytest.raises(ConfigError) as err:
+        apply_overrides(robot, [f"{field}={value}"])
+    assert named in str(err.value)
+
+
+def test_an_unknown_service_table_is_an_error_naming_it(tmp_path: Path) -> None:
+    base = resolve_robot_path("thesis_leg_v2").resolve()
+    f = tmp_path / "r.toml"
+    f.write_text(f'extends = "{base}"\n[realtime.planer]\npolicy = "normal"\n')
+    with pytest.raises(ConfigError, match=r"realtime\.planer"):
+        load_robot(f)
+
+
+@pytest.fixture
+def clean_state() -> object:
+    import gc
+    yield None
+    gc.enable()
+    realtime._state.clear()
+
+
+def test_apply_realtime_obeys_enabled_and_lockstep(clean_state: object) -> None:
+    robot = load_robot(resolve_robot_path("sim_tuned"))
+    sched = FakeSched()
+    rep = apply_realtime("controller", robot, sched=sched)
+    assert rep is not None and rep.fifo and {c[2] for c in sched.calls if c[0] == "fifo"} == {52}
+    sched.calls.clear()
+    rep = apply_realtime("controller", robot, lockstep=True, sched=sched)
+    assert rep is not None and rep.skipped and sched.calls == []
+    rep = apply_realtime("controller", apply_overrides(robot, ["realtime.enabled=false"]), sched=sched)
+    assert rep is not None and rep.skipped == "realtime.enabled = false" and sched.calls == []
+    rep = apply_realtime("controller", apply_overrides(robot, ["realtime.in_lockstep=true"]), lockstep=True,
+                         sched=sched)
+    assert rep is not None and rep.fifo and sched.calls
+    assert apply_realtime("foxglove", robot, sched=sched) is None
+    assert service_name("hopper-motor-bridge") == "motor_bridge" and service_name("hopper-sim") == "sim"
+
+
+def test_describe_realtime_is_one_line() -> None:
+    robot = load_robot(resolve_robot_path("sim_tuned"))
+    line = describe_realtime(robot, ["router", "planner", "foxglove"])
+    assert line.startswith("scheduling: router FIFO 54, planner nice 10") and "\n" not in line
+    assert "OS defaults in lockstep" in describe_realtime(robot, ["router"], lockstep=True)
+
+
+def test_launchers_pass_the_robot_to_every_service_and_turn_rt_off_in_lockstep(tmp_path: Path) -> None:
+    kw = {"robot_path": Path("r.toml"), "course_path": Path("c.toml"), "overrides": ["control.rate_hz=500"],
+          "out": tmp_path}
+    for name in ("router", "recorder", "planner", "controller"):
+        rt_args = run_cli._service_args(name, "tcp/127.0.0.1:1", realtime=True, **kw)  # type: ignore[arg-type]
+        assert rt_args[rt_args.index("--robot") + 1] == "r.toml" and "control.rate_hz=500" in rt_args
+        assert "realtime.enabled=false" not in rt_args
+        ls_args = run_cli._service_args(name, "tcp/127.0.0.1:1", realtime=False, **kw)  # type: ignore[arg-type]
+        assert "realtime.enabled=false" in ls_args, name
+        ls_on = run_cli._service_args(name, "tcp/127.0.0.1:1", realtime=False, rt_in_lockstep=True,
+                                      **kw)  # type: ignore[arg-type]
+        assert "realtime.enabled=false" not in ls_on
+    ns = argparse.Namespace(connect="tcp/127.0.0.1:7447", namespace=None, record=None, robot="sim_tuned",
+                            overrides=["realtime.planner.nice=12"])
+    argv = up.service_argv("router", ns, {})
+    assert argv[:2] == ["--listen", "tcp/127.0.0.1:7447"] and "sim_tuned" in argv and "realtime.planner.nice=12" in argv
+
+
+def test_a_router_process_runs_every_thread_at_its_fifo_priority(tmp_path: Path) -> None:
+    """The real thing: ``hopper-router --robot sim_tuned`` applies [realtime.router] to all its threads."""
+    why = realtime.probe_fifo(54)
+    if why:
+        pytest.skip(f"SCHED_FIFO refused here ({why})")
+    port = free_loopback_port()
+    with ProcessGroup(log_dir=tmp_path) as pg:
+        proc = pg.start("router", ["--listen", f"tcp/127.0.0.1:{port}", "--robot", "sim_tuned"])
+        wait_router(port, pg)
+        pid = proc.popen.pid
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        assert len(tids) > 1  # zenoh's threads too
+        for tid in tids:
+            assert os.sched_getscheduler(tid) == os.SCHED_FIFO, tid
+            assert os.sched_getparam(tid).sched_priority == 54
+    log = (tmp_path / "router.log").read_text()
+    assert "warning" not in log.lower()
