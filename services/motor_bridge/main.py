@@ -1,7 +1,8 @@
 """``hopper-motor-bridge``: controller commands to two moteus servos over python-can CAN-FD, joint states back.
 
-One long-lived asyncio loop owns the moteus transport (``moteus.PythonCan`` on ``servos.interface`` /
-``servos.channel``: ``hopper_zenoh`` for the simulator, ``socketcan``/``pcan``/... on the rig).  Each tick
+One long-lived asyncio loop owns the moteus transport (:mod:`services.motor_bridge.transport`: chosen by
+``servos.interface`` / ``servos.channel`` or moteus' own transport flags -- fdcanusb, pi3hat, any python-can
+interface; ``hopper_zenoh`` for the simulator).  Each tick
 is one ``transport.cycle`` carrying, for both servos, the command built by the library
 (``make_position`` / ``make_stop``, with ``watchdog_timeout`` on every position command) and the
 query; every call is bounded by ``servos.call_timeout_s`` (in lockstep by ``servos.lockstep_wait_s`` if that
@@ -38,6 +39,7 @@ import moteus
 import zenoh
 from moteus.protocol import Mode
 
+from services.motor_bridge import transport as moteus_transport
 from services.motor_bridge.core import (
     SERVO_NAMES,
     STOP,
@@ -78,29 +80,15 @@ async def _sleep_until(t_ns: int) -> None:
     await asyncio.sleep(0)  # run the bus callbacks that queued up meanwhile
 
 
-def make_transport(servos: Servos, zenoh: ZenohSettings) -> moteus.Transport:
-    """The moteus python-can transport for ``servos.interface``; ``hopper_zenoh`` joins this process's router.
-
-    :raises HopperError: the interface cannot be opened.
-    """
-    kwargs: dict[str, Any] = {}
-    if servos.interface == "hopper_zenoh":
-        if not zenoh.connect:
-            raise ConfigError("--connect", "the hopper_zenoh CAN link needs a router endpoint", [], source="cli")
-        kwargs = {"zenoh_connect": ",".join(zenoh.connect), "sender": SERVICE, "namespace": zenoh.namespace}
-    try:
-        return moteus.PythonCan(interface=servos.interface, channel=servos.channel, **kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise HopperError(f"cannot open CAN interface {servos.interface!r} channel {servos.channel!r}: {exc}") from None
-
-
 def make_controllers(servos: Servos, encoders: EncoderSource, transport: moteus.Transport
                      ) -> dict[str, moteus.Controller]:
     """One ``moteus.Controller`` per servo; the query includes the encoder source's extra registers."""
     out = {}
     for name in SERVO_NAMES:
         qr = moteus.QueryResolution()
-        qr._extra = encoders.query_registers(name)  # an instance attribute: the class default stays empty
+        # moteus' documented way to query registers QueryResolution has no field for (an instance attribute:
+        # the class default stays empty)
+        qr._extra = encoders.query_registers(name)
         out[name] = moteus.Controller(id=getattr(servos, name).id, query_resolution=qr, transport=transport)
     return out
 
@@ -110,7 +98,7 @@ class BridgeService:
 
     def __init__(self, robot: RobotConfig, zenoh: ZenohSettings, encoders: EncoderSource, *,
                  time_mode: str = "lockstep", controller: str = "controller", sim: str = "sim",
-                 startup_timeout_s: float = 10.0) -> None:
+                 startup_timeout_s: float = 10.0, transport_args: argparse.Namespace | None = None) -> None:
         if time_mode not in TIME_MODES:
             raise ConfigError("--time-mode", f"must be one of {list(TIME_MODES)}", time_mode, source="cli")
         self.robot = robot
@@ -121,6 +109,7 @@ class BridgeService:
         self.controller_name = controller
         self.sim_name = sim
         self.startup_timeout_s = startup_timeout_s
+        self.transport_args = transport_args  # moteus transport flags (services/motor_bridge/transport.py)
         rate_hz = robot.sim.rate_hz if self.lockstep else robot.control.rate_hz
         self.period_ns = round(1e9 / rate_hz)
         self.cycle_timeout_s = (max(self.servos.call_timeout_s, self.servos.lockstep_wait_s) if self.lockstep
@@ -233,7 +222,7 @@ class BridgeService:
             results = await asyncio.wait_for(self.transport.cycle(frames), self.cycle_timeout_s)
         except TimeoutError:
             return None
-        except (can.CanError, OSError) as exc:
+        except (can.CanError, OSError, RuntimeError) as exc:  # RuntimeError: moteus' fdcanusb/serial errors
             log.warning("CAN cycle failed: %s", exc)
             return None
         self.cycles += 1
@@ -353,7 +342,7 @@ class BridgeService:
         if self.lockstep:
             self.svc.subscribe(topics.SIM_TICK, lambda msg: self._post(self._on_sim_tick, msg))
             self.svc.watch_tokens(topics.PLAN_WAIT, lambda name, present: self._post(self._on_plan_wait, name, present))
-        self.transport = make_transport(self.servos, self.zenoh)
+        self.transport = moteus_transport.make_transport(self.servos, self.zenoh, self.transport_args)
         try:
             self.controllers = make_controllers(self.servos, self.encoders, self.transport)
             if not await self._startup():
@@ -382,6 +371,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                         help="lockstep: the simulator service that must be on the bus first (default %(default)s)")
     parser.add_argument("--startup-timeout", type=float, default=10.0, metavar="S",
                         help="give up if the servos do not answer and clear faults within S seconds (default 10)")
+    moteus_transport.add_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -391,7 +381,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.startup_timeout > 0:
         raise ConfigError("--startup-timeout", "must be > 0", args.startup_timeout, source="cli")
     with BridgeService(common.robot, common.zenoh, encoders, time_mode=args.time_mode, controller=args.controller,
-                       sim=args.sim, startup_timeout_s=args.startup_timeout) as bridge:
+                       sim=args.sim, startup_timeout_s=args.startup_timeout, transport_args=args) as bridge:
         bridge.svc.install_signal_handlers()
         asyncio.run(bridge.run())
     return 0

@@ -25,6 +25,7 @@ import time
 
 import can
 
+from services.sim import fdcanusb_pty
 from services.sim.core import SimCore
 from shared import messages as m
 from shared import topics as t
@@ -191,6 +192,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                         help="lockstep: advance one period per tick of frames (default); realtime: wall clock")
     parser.add_argument("--channel", default=None, help="CAN channel (default servos.channel)")
     parser.add_argument("--flat", action="store_true", help="no obstacles (ignore --course)")
+    fdcanusb_pty.add_args(parser)
 
 
 def _open_bus(channel: str, endpoint: str, namespace: str | None) -> can.BusABC:
@@ -214,7 +216,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not common.zenoh.connect:
         raise ConfigError("--connect", "the sim's CAN link needs a router endpoint to connect to", [], source="cli")
-    bus = _open_bus(channel, common.zenoh.connect[0], common.zenoh.namespace)
+    pty_bus = fdcanusb_pty.open_bus(args)  # hardware rehearsal: the servos behind a simulated fdcanusb
+    bus = pty_bus if pty_bus is not None else _open_bus(channel, common.zenoh.connect[0], common.zenoh.namespace)
     try:
         with Service("sim", common.zenoh, info=info) as svc:
             svc.install_signal_handlers()
@@ -222,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
             with shell.lock:
                 shell.publish_truth()
             log.info("ready: %s mode, %.0f Hz x %d substeps, servos %s on %s", args.time_mode, robot.sim.rate_hz,
-                     robot.sim.substeps, sorted(core.servo_ids), channel)
+                     robot.sim.substeps, sorted(core.servo_ids), bus.channel_info)
             if args.time_mode == "lockstep":
                 shell.run_lockstep(svc.stop_event, robot.sim.lockstep_stall_s)
             else:
