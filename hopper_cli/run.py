@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from hopper_cli.procs import ProcessGroup, wait_router
-from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, summarize
+from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
 from shared import messages as m
 from shared import topics as t
 from shared.config import RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
@@ -69,6 +69,7 @@ class Monitor:
     _adopted_id: int = -1
     _lock: threading.Lock = field(default_factory=threading.Lock)
     surface_tol_m: float = SURFACE_TOL_M
+    watched: set[str] = field(default_factory=set)  # the services this run started: only their deaths fail it
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
@@ -127,7 +128,9 @@ class Monitor:
             self.fail(f"servo fault reported by {ev.source}: {ev.reason}")
 
     def on_alive(self, name: str, alive: bool) -> None:
-        if not alive and not self.finished.is_set():
+        """A liveliness token came or went: only the services this run started count (``watched``); viewers and
+        replays (``hopper foxglove``, ``hopper replay``, ...) come and go freely."""
+        if not alive and name in self.watched and not self.finished.is_set():
             self.fail(f"service {name} died (its liveliness token is gone)")
 
     def fail(self, why: str) -> None:
@@ -203,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
             _require_alive(svc, pg, set(services), 60.0)
             start("motor_bridge")
             _require_alive(svc, pg, {"motor_bridge"}, 30.0)
+            mon.watched = {p.name for p in pg.procs}  # watch only what we started
             svc.watch_alive(mon.on_alive)
             (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in pg.procs}))
             say("all services up; running")
@@ -219,20 +223,23 @@ def run(args: argparse.Namespace) -> int:
             _explain_death(mon, pg, out)
             _flush_lines(mon, printed, say)
             mon.finished.set()
-            statuses = {st.service: st.info for st in query_status(svc.session, svc.ns)}
+            # every service's status (deadline accounting) while all still run, before any is stopped
+            statuses = {st.service: st.info for st in query_status(svc.session, svc.ns, timeout=3.0)}
+            started = [p.name for p in pg.procs]
         codes = pg.stop_all()
     log_path = out / "run.mcap"
     summary = _summarize(log_path, course.goal_x_m, mon, codes)
-    summary.services = statuses
+    summary.add_statuses({k: v for k, v in statuses.items() if k in started}, started)
     (out / "summary.json").write_text(json.dumps(summary.to_json(), indent=2))
     if not args.no_plots:
         _plots(log_path, out, course_path, robot, say)
     wall = time.monotonic() - t0
-    if summary.failure:
-        print(f"hopper run: FAILED: {summary.failure} (log: {log_path}, {wall:.1f} s)", file=sys.stderr)
+    for line in summary.timing_lines():
+        say(line)
+    last, failed = final_line(summary, wall, str(out / "summary.json"), str(log_path))
+    print(last, file=sys.stderr if failed else sys.stdout, flush=True)
+    if failed:
         return 1
-    say(f"reached goal: {summary.reached_goal}; landing error RMS {100 * summary.rms_error_m:.1f} cm, "
-        f"max {100 * summary.max_error_m:.1f} cm; wall {wall:.1f} s; summary {out / 'summary.json'}")
     return 0 if summary.reached_goal else 1
 
 

@@ -37,6 +37,36 @@ class JumpSummary:
 
 
 @dataclass
+class LoopTiming:
+    """One loop's deadline accounting at the end of a run (``shared.realtime.DeadlineStats.info``)."""
+
+    service: str
+    loop: str
+    ticks: int
+    missed: int
+    p50_ms: float = math.nan
+    p99_ms: float = math.nan
+    max_ms: float = math.nan
+
+
+def loop_timings(statuses: dict[str, dict[str, float]]) -> list[LoopTiming]:
+    """Every ``[<prefix>]deadline_ticks`` group of every service's status info; a service that reports only the
+    older ``missed_ticks`` counter gives a loop without percentiles."""
+    out = []
+    for service in sorted(statuses):
+        info = statuses[service]
+        prefixes = sorted(k[: -len("deadline_ticks")] for k in info if k.endswith("deadline_ticks"))
+        for p in prefixes:
+            out.append(LoopTiming(service, p.rstrip("_") or "loop", round(info[p + "deadline_ticks"]),
+                                  round(info.get(p + "deadline_missed", 0.0)),
+                                  info.get(p + "lateness_p50_ms", math.nan), info.get(p + "lateness_p99_ms", math.nan),
+                                  info.get(p + "lateness_max_ms", math.nan)))
+        if not prefixes and "missed_ticks" in info:
+            out.append(LoopTiming(service, "tick", round(info.get("cycles", 0.0)), round(info["missed_ticks"])))
+    return out
+
+
+@dataclass
 class RunSummary:
     reached_goal: bool = False
     jumps: list[JumpSummary] = field(default_factory=list)
@@ -54,10 +84,62 @@ class RunSummary:
     sequence_gaps: dict[str, int] = field(default_factory=dict)
     failure: str = ""
     services: dict[str, dict[str, float]] = field(default_factory=dict)  # each service's status info at the end
+    safety_events: dict[str, int] = field(default_factory=dict)  # logged SafetyEvents by kind
+    safe_state_events: int = 0  # logged SafetyEvents of kind safe_state (the bridge fell back to its safe state)
+    loops: list[LoopTiming] = field(default_factory=list)  # each loop's deadline accounting, from its status
+    missed_ticks: int = 0  # over every loop that reports deadlines
+    loop_p50_ms: float = math.nan  # the worst loop's lateness p50 / p99 (ms)
+    loop_p99_ms: float = math.nan
+    no_status: list[str] = field(default_factory=list)  # services started but silent at the end (figures unknown)
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         return _nan_to_none(d)
+
+    def add_statuses(self, statuses: dict[str, dict[str, float]], started: Iterable[str] = ()) -> None:
+        """The services' status info at the end of the run: deadline figures per loop, missed ticks in total."""
+        self.services = statuses
+        self.loops = loop_timings(statuses)
+        self.missed_ticks = sum(lt.missed for lt in self.loops)
+        p50s = [lt.p50_ms for lt in self.loops if math.isfinite(lt.p50_ms)]
+        p99s = [lt.p99_ms for lt in self.loops if math.isfinite(lt.p99_ms)]
+        self.loop_p50_ms = max(p50s) if p50s else math.nan
+        self.loop_p99_ms = max(p99s) if p99s else math.nan
+        self.no_status = sorted(set(started) - set(statuses))
+
+    def timing_lines(self) -> list[str]:
+        """The end-of-run report of every loop (one line each) and of the services that did not answer."""
+        lines = []
+        for lt in self.loops:
+            pct = (f", lateness p50 {lt.p50_ms:.3f} ms, p99 {lt.p99_ms:.3f} ms, max {lt.max_ms:.3f} ms"
+                   if math.isfinite(lt.p99_ms) else "")
+            lines.append(f"loop {lt.service}/{lt.loop}: {lt.ticks} ticks, {lt.missed} missed{pct}")
+        if self.no_status:
+            lines.append(f"no status at the end from: {', '.join(self.no_status)} (their missed ticks are unknown)")
+        return lines
+
+    def clean(self) -> bool:
+        """No safe-state event and no missed tick (and every loop reported)."""
+        return self.safe_state_events == 0 and self.missed_ticks == 0
+
+    def realtime_words(self) -> str:
+        """``0 safe-state events, 0 missed ticks, loop p50 ... p99 ...`` for the last line."""
+        missed = f"{self.missed_ticks} missed ticks" if self.loops else "missed ticks not reported"
+        words = f"{self.safe_state_events} safe-state events, {missed}"
+        if math.isfinite(self.loop_p99_ms):
+            words += f", loop p50 {self.loop_p50_ms:.2f} ms, p99 {self.loop_p99_ms:.2f} ms"
+        return words
+
+
+def final_line(s: RunSummary, wall_s: float, summary_path: str, log_path: str) -> tuple[str, bool]:
+    """``hopper run``'s last line and whether it is a failure (printed on stderr, exit 1).  A run with any
+    safe-state event or missed tick says so here, also when it reached the goal."""
+    rt = s.realtime_words()
+    if s.failure:
+        return f"hopper run: FAILED: {s.failure}; {rt} (log: {log_path}, {wall_s:.1f} s)", True
+    head = "" if s.clean() else f"NOT CLEAN ({s.safe_state_events} safe-state events, {s.missed_ticks} missed ticks): "
+    return (f"{head}reached goal: {s.reached_goal}; landing error RMS {100 * s.rms_error_m:.1f} cm, "
+            f"max {100 * s.max_error_m:.1f} cm; {rt}; wall {wall_s:.1f} s; summary {summary_path}"), False
 
 
 def _nan_to_none(obj: Any) -> Any:
@@ -127,6 +209,8 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
                                      (last_foot.hip_vel_radps, last_foot.knee_vel_radps))
             js.peak_tau_hip_nm = max(js.peak_tau_hip_nm, abs(th))
             js.peak_tau_knee_nm = max(js.peak_tau_knee_nm, abs(tk))
+        elif isinstance(msg, m.SafetyEvent):
+            s.safety_events[msg.kind] = s.safety_events.get(msg.kind, 0) + 1
         elif isinstance(msg, m.ControllerEvent) and msg.event == "transition":
             if msg.to_state == "EXERTION" and plan is not None:
                 idx = msg.jump - plan.first_jump
@@ -151,6 +235,7 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
                     touchdowns[msg.stamp_ns] = j
                     _landed(js_opt, last_foot, surface_tol_m)  # until that estimate comes (none: the log ended)
     s.jumps = [jumps[k] for k in sorted(jumps)]
+    s.safe_state_events = s.safety_events.get("safe_state", 0)
     errors = [j.error_m for j in s.jumps if math.isfinite(j.error_m)]
     if errors:
         s.rms_error_m = math.sqrt(sum(e * e for e in errors) / len(errors))
