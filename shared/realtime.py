@@ -280,11 +280,15 @@ class DeadlineStats:
         return self.record((time.monotonic_ns() if now_ns is None else now_ns) - t_ref_ns)
 
     def info(self) -> dict[str, float]:
+        """Ticks and missed deadlines; the lateness percentiles (ms) once there is a tick (status values are finite:
+        no NaN on the wire)."""
         s = self.hist.summary()
         p = self.prefix
-        return {f"{p}deadline_ticks": float(s.n), f"{p}deadline_missed": float(self.missed),
-                f"{p}lateness_p50_ms": s.p50 * 1e-6, f"{p}lateness_p99_ms": s.p99 * 1e-6,
-                f"{p}lateness_max_ms": s.max * 1e-6}
+        out = {f"{p}deadline_ticks": float(s.n), f"{p}deadline_missed": float(self.missed)}
+        if s.n:
+            out.update({f"{p}lateness_p50_ms": s.p50 * 1e-6, f"{p}lateness_p99_ms": s.p99 * 1e-6,
+                        f"{p}lateness_max_ms": s.max * 1e-6})
+        return out
 
 
 def _sleep_ns(ns: int) -> None:

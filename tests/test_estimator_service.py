@@ -96,6 +96,18 @@ def test_one_estimate_per_sample_with_the_same_stamp_and_seq(bench: tuple[Estima
     assert got[-1].r_m == pytest.approx(0.14)
 
 
+def test_status_reports_the_deadline_accounting_of_every_estimate(bench: tuple[EstimatorService, Bench],
+                                                                   wait_until: Callable[..., Any]) -> None:
+    """One tick per joint state: its latency to the published estimate, against one control period."""
+    _, b = bench
+    for i in range(10):
+        b.pub.put(sample(i))
+    info = wait_until(lambda: (i := b.info()) and i.get("deadline_ticks") == 10 and i, timeout=10.0,
+                      what="10 ticks in the status")
+    assert info["deadline_missed"] >= 0.0
+    assert 0.0 < info["lateness_p50_ms"] <= info["lateness_p99_ms"] <= info["lateness_max_ms"]
+
+
 def test_bad_input_is_counted_flagged_and_survived(bench: tuple[EstimatorService, Bench],
                                                    wait_until: Callable[..., Any]) -> None:
     est, b = bench

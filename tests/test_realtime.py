@@ -144,6 +144,8 @@ def test_deadline_stats_for_an_event_driven_loop() -> None:
     assert ds.record(5, missed=3) == 3 and ds.missed == 4
     with pytest.raises(ValueError):
         DeadlineStats(0.0)
+    # no tick yet: counts only, no NaN percentiles (a ServiceStatus carries finite values only)
+    assert DeadlineStats(0.002).info() == {"deadline_ticks": 0.0, "deadline_missed": 0.0}
 
 
 # --------------------------------------------------------------------------------------- process setup

@@ -22,6 +22,7 @@ from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig
 from shared.errors import DecodeError
+from shared.realtime import DeadlineStats
 from shared.runtime import Publisher, Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
 from shared.zenoh_config import ZenohSettings
@@ -36,6 +37,8 @@ class EstimatorService:
         self.core = EstimatorCore(robot)
         self.staleness_s = robot.estimator.input_staleness_s
         self.svc = Service("estimator", settings, info=self._info)
+        self.deadlines = DeadlineStats(1.0 / robot.control.rate_hz)  # each estimate within one control period
+        self.svc.track(self.deadlines)
         self._lock = threading.Lock()
         self._rx_ns = 0
         self._stale = False
@@ -60,11 +63,13 @@ class EstimatorService:
 
     # bus callbacks ---------------------------------------------------------------------------
     def _on_state(self, js: m.JointState) -> None:
+        t0 = time.monotonic_ns()
         with self._lock:
             est = self.core.step(js)
             self._rx_ns = time.monotonic_ns()
         assert self._pub is not None
         self._pub.put(est)
+        self.deadlines.since(t0)  # a tick per joint state: its latency to the published estimate
 
     def _on_plan(self, plan: m.Plan) -> None:
         with self._lock:
