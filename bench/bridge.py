@@ -39,7 +39,7 @@ from services.motor_bridge.main import make_controllers
 from services.sim.model import default_start_pose
 from services.sim.servos import decode_request, encode_reply
 from shared import messages as m
-from shared import topics
+from shared import stats, topics
 from shared.config import RobotConfig, load_robot
 from shared.runtime import Service, query_status
 from shared.zenoh_config import ZenohSettings, free_loopback_port
@@ -52,8 +52,8 @@ START_TIMEOUT_S = 60.0
 
 def percentiles_us(samples_ns: list[int]) -> tuple[float, float]:
     """(p50, p99) in µs."""
-    q = statistics.quantiles(samples_ns, n=100, method="inclusive")
-    return q[49] / 1e3, q[98] / 1e3
+    p50, p99 = stats.percentiles(samples_ns, (0.5, 0.99))
+    return p50 / 1e3, p99 / 1e3
 
 
 def per_call_us(fn: Callable[[], object], n: int = 2000, repeats: int = 5) -> float:

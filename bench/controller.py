@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import math
 import queue
-import statistics
 import sys
 import time
 
@@ -26,7 +25,7 @@ from hopper_cli.procs import ProcessGroup, wait_router
 from services.controller.core import ControllerCore, Inputs
 from services.controller.replay import thesis_plan
 from shared import messages as m
-from shared import topics
+from shared import stats, topics
 from shared.config import RobotConfig, load_robot
 from shared.kinematics import LegGeometry, leg_ik
 from shared.recorded_runs import course_for_run, load_plans, load_run, thesis_runs_dir
@@ -36,8 +35,8 @@ from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 def percentiles(samples: list[float]) -> tuple[float, float]:
     """(median, p99)."""
-    q = statistics.quantiles(samples, n=100, method="inclusive")
-    return statistics.median(samples), q[98]
+    p50, p99 = stats.percentiles(samples, (0.5, 0.99))
+    return p50, p99
 
 
 def _synthetic(robot: RobotConfig) -> tuple[m.Plan, list[Inputs]]:

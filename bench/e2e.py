@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,7 @@ import time
 from pathlib import Path
 
 from shared import messages as m
+from shared import stats
 from shared import topics as t
 from shared.mcap_io import read_log
 
@@ -51,8 +51,8 @@ def _pct(values: list[float]) -> tuple[float, float]:
     """(p50, p99) of ``values``."""
     if len(values) < 2:
         return float("nan"), float("nan")
-    q = statistics.quantiles(values, n=100, method="inclusive")
-    return statistics.median(values), q[98]
+    p50, p99 = stats.percentiles(values, (0.5, 0.99))
+    return p50, p99
 
 
 def lockstep(course: str, timeout_s: float) -> None:

@@ -16,14 +16,13 @@ from __future__ import annotations
 import argparse
 import math
 import queue
-import statistics
 import sys
 import time
 
 from hopper_cli.procs import ProcessGroup, wait_router
 from services.estimator.core import EstimatorCore
 from shared import messages as m
-from shared import topics
+from shared import stats, topics
 from shared.config import load_robot
 from shared.recorded_runs import load_run, thesis_runs_dir
 from shared.runtime import Service, wait_alive
@@ -36,8 +35,8 @@ DT_NS = 7_692_308
 
 def percentiles(samples: list[float]) -> tuple[float, float]:
     """(median, p99)."""
-    q = statistics.quantiles(samples, n=100, method="inclusive")
-    return statistics.median(samples), q[98]
+    p50, p99 = stats.percentiles(samples, (0.5, 0.99))
+    return p50, p99
 
 
 def samples() -> tuple[str, list[m.JointState]]:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import queue
 import socket
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -27,6 +26,7 @@ import zenoh
 
 from hopper_cli.procs import terminate
 from shared import messages as m
+from shared import stats
 from shared import topics as t
 from shared.errors import HopperError
 from shared.mcap_io import read_log
@@ -42,8 +42,8 @@ RAW_PING_KEY, RAW_PONG_KEY = "bench/raw/ping", "bench/raw/pong"  # outside hoppe
 
 def percentiles(samples_ns: list[int]) -> tuple[float, float]:
     """(p50, p99) in µs."""
-    q = statistics.quantiles(samples_ns, n=100, method="inclusive")
-    return q[49] / 1e3, q[98] / 1e3
+    p50, p99 = stats.percentiles(samples_ns, (0.5, 0.99))
+    return p50 / 1e3, p99 / 1e3
 
 
 def joint_state(seq: int) -> m.JointState:

@@ -23,6 +23,7 @@ import time
 import moteus
 
 from shared import messages as m
+from shared import stats
 from shared import topics as t
 from shared.config import Servos
 from shared.errors import HopperError
@@ -68,10 +69,6 @@ def _wait_tick(ticks: queue.Queue[m.SimTick], last: int, timeout_s: float) -> in
             return tick
 
 
-def _percentile_ms(sorted_s: list[float], q: float) -> float:
-    return 1e3 * sorted_s[min(len(sorted_s) - 1, int(q * len(sorted_s)))] if sorted_s else math.nan
-
-
 async def _drive(args: argparse.Namespace, svc: Service) -> dict[str, float]:
     common = load_common(args)
     servos = common.robot.servos
@@ -107,9 +104,9 @@ async def _drive(args: argparse.Namespace, svc: Service) -> dict[str, float]:
             deadline += period
             await asyncio.sleep(max(0.0, deadline - time.monotonic()))
     wall = time.monotonic() - t0
-    cycle_s.sort()
-    return {"ticks": k, "wall_s": wall, "robot_s": k * period, "cycle_p50_ms": _percentile_ms(cycle_s, 0.5),
-            "cycle_p99_ms": _percentile_ms(cycle_s, 0.99)}
+    p50_s, p99_s = stats.percentiles(cycle_s, (0.5, 0.99))
+    return {"ticks": k, "wall_s": wall, "robot_s": k * period, "cycle_p50_ms": 1e3 * p50_s,
+            "cycle_p99_ms": 1e3 * p99_s}
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
