@@ -63,6 +63,35 @@ class Proc:
     def alive(self) -> bool:
         return self.popen.poll() is None
 
+    def log_path(self) -> Path | None:
+        name = getattr(self.log_file, "name", None)
+        return Path(name) if isinstance(name, str) else None
+
+    def last_error(self, max_bytes: int = 65536) -> str:
+        """The last error line the process wrote to its log (e.g. ``hopper-motor-bridge: error: ...``), or ''."""
+        path = self.log_path()
+        if path is None:
+            return ""
+        if self.log_file is not None and not self.log_file.closed:
+            self.log_file.flush()
+        try:
+            with path.open("rb") as f:
+                f.seek(max(0, path.stat().st_size - max_bytes))
+                lines = f.read().decode("utf-8", "replace").splitlines()
+        except OSError:
+            return ""
+        for marks in ((": error:",), ("Error", "ERROR", "error")):
+            hits = [ln.strip() for ln in lines if any(k in ln for k in marks)]
+            if hits:
+                return hits[-1]
+        return ""
+
+    def exit_message(self) -> str:
+        """``NAME exited with code N: <its last error line> (log: PATH)``."""
+        err = self.last_error()
+        where = f" (log: {self.log_path()})" if self.log_path() is not None else ""
+        return f"{self.name} exited with code {self.popen.returncode}{': ' + err if err else ''}{where}"
+
 
 @dataclass
 class ProcessGroup:

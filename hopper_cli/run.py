@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from hopper_cli import hardware
 from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
 from shared import messages as m
@@ -35,13 +36,21 @@ SERVICES_SIM = ("sim", "planner", "estimator", "controller")
 
 def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--course", default="seed_parkour", help="course name or TOML path (default %(default)s)")
-    p.add_argument("--robot", default="sim_tuned",
-                   help="robot config name or TOML path (default %(default)s: the thesis leg tuned for the sim; "
-                        "thesis_leg_v2 for the rig as the thesis ran it)")
+    p.add_argument("--robot", default=None,
+                   help="robot config name or TOML path (default: sim_tuned, the thesis leg tuned for the sim; with "
+                        "--hardware thesis_leg_v2, the rig as the thesis ran it)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="override a robot config field for every service, e.g. control.feedback=replan")
     p.add_argument("--realtime", action="store_true", help="run the sim at wall-clock rate (default: lockstep)")
-    p.add_argument("--hardware", action="store_true", help="no sim: the bridge drives the real servos")
+    p.add_argument("--hardware", action="store_true",
+                   help="no sim: the bridge drives the real servos in real time (robot thesis_leg_v2 by default; "
+                        "sim-only settings are refused; see docs/hardware.md)")
+    p.add_argument("--transport", default=None, metavar="INTERFACE[:CHANNEL]",
+                   help="--hardware: the servos' moteus transport, e.g. fdcanusb:/dev/ttyACM0, fdcanusb (detect), "
+                        "pi3hat, socketcan:can0, auto (default: servos.interface/channel of the robot file)")
+    p.add_argument("--rehearsal", action="store_true",
+                   help="--hardware through the real transport code with simulated servos: the sim serves them as "
+                        "a simulated fdcanusb on a pseudo-terminal that the bridge opens with moteus.Fdcanusb")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<timestamp>/)")
     p.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free port)")
     p.add_argument("--timeout-s", type=float, default=180.0, help="wall-clock limit of the whole run (s)")
@@ -166,31 +175,42 @@ def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, ov
 
 def run(args: argparse.Namespace) -> int:
     setup_logging("run", "WARNING")
-    robot_path = resolve_robot_path(args.robot)
+    args.hardware = args.hardware or args.rehearsal
+    if args.transport and not args.hardware:
+        raise ConfigError("--transport", "needs --hardware (the sim has its own CAN link)", args.transport, "cli")
+    out: Path = args.out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    rig = hardware.plan(out, rehearsal=args.rehearsal, transport=args.transport) if args.hardware else None
+    if rig is not None:
+        args.overrides = [*args.overrides, *rig.overrides]
+    robot_path = resolve_robot_path(args.robot or hardware.default_robot(args.hardware))
     course_path = resolve_course_path(args.course)
     robot: RobotConfig = apply_overrides(load_robot(robot_path), args.overrides)
     course = load_course(course_path)
     if args.timeout_s <= 0:
         raise ConfigError("--timeout-s", "must be > 0", args.timeout_s, source="cli")
     if args.hardware:
+        hardware.check(robot, args.overrides, rehearsal=args.rehearsal)
         args.realtime = True  # real servos run on the wall clock; lockstep needs the sim's ticks
-    out: Path = args.out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     port = args.port or free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     say(f"hopper run: course {course.name} ({course_path}), robot {robot.name}, "
-        f"{'real-time' if args.realtime else 'lockstep'}{', hardware' if args.hardware else ''}; output {out}/")
+        f"{'real-time' if args.realtime else 'lockstep'}"
+        f"{', hardware rehearsal (simulated fdcanusb)' if args.rehearsal else ', hardware' if args.hardware else ''}"
+        f"{'' if not args.hardware else f', transport {robot.servos.interface} {robot.servos.channel}'}; "
+        f"output {out}/")
     mon = Monitor(n_jumps=course.n_jumps or 0,
                   surface_tol_m=0.0 if args.keep_going else SURFACE_TOL_M)
-    services = ("planner", "estimator", "controller") if args.hardware else SERVICES_SIM
+    services = ("planner", "estimator", "controller") if args.hardware and not args.rehearsal else SERVICES_SIM
     say(describe_realtime(robot, ("router", "recorder", *services, "motor_bridge"), lockstep=not args.realtime))
     t0 = time.monotonic()
     with ProcessGroup(log_dir=out / "logs") as pg:
         def start(name: str) -> None:
-            pg.start(name, _service_args(name, ep, robot_path=robot_path, course_path=course_path,
-                                         overrides=args.overrides, realtime=args.realtime, out=out,
-                                         rt_in_lockstep=robot.realtime.in_lockstep))
+            pg.start(name, [*_service_args(name, ep, robot_path=robot_path, course_path=course_path,
+                                           overrides=args.overrides, realtime=args.realtime, out=out,
+                                           rt_in_lockstep=robot.realtime.in_lockstep),
+                            *(rig.extra_args.get(name, []) if rig is not None else [])])
 
         start("router")
         wait_router(port, pg)
@@ -215,8 +235,7 @@ def run(args: argparse.Namespace) -> int:
                 printed = _flush_lines(mon, printed, say)
                 dead = pg.dead()
                 if dead:
-                    mon.fail(f"service {dead[0].name} exited with code {dead[0].popen.returncode} "
-                             f"(see {out / 'logs' / (dead[0].name + '.log')})")
+                    mon.fail(f"service {dead[0].exit_message()}")
                 elif time.monotonic() - t0 > args.timeout_s:
                     mon.fail(f"timed out after {args.timeout_s:.0f} s in state {mon.state}, "
                              f"jump {mon.jump}/{mon.n_jumps}")
@@ -252,10 +271,10 @@ def _explain_death(mon: Monitor, pg: ProcessGroup, out: Path, wait_s: float = 3.
     if not procs:
         return
     try:
-        code = procs[0].popen.wait(wait_s)
+        procs[0].popen.wait(wait_s)
     except subprocess.TimeoutExpired:
         return  # still running: it hung or lost its session; the liveliness message stands
-    mon.failure = f"service {name} exited with code {code} (see {out / 'logs' / (name + '.log')})"
+    mon.failure = f"service {procs[0].exit_message()}"
 
 
 def _flush_lines(mon: Monitor, printed: int, say: object) -> int:
@@ -271,8 +290,7 @@ def _require_alive(svc: Service, pg: ProcessGroup, names: set[str], timeout_s: f
     while missing and time.monotonic() < deadline:
         dead = [p for p in pg.dead() if p.name in names]
         if dead:
-            raise HopperError(f"service {dead[0].name} exited at start-up with code {dead[0].popen.returncode} "
-                              f"(see its log in {pg.log_dir})")
+            raise HopperError(f"service {dead[0].exit_message()} at start-up")
         missing = wait_alive(svc.session, missing, min(1.0, max(0.1, deadline - time.monotonic())), svc.ns)
     if missing:
         raise HopperError(f"service(s) {', '.join(sorted(missing))} did not come up within {timeout_s:.0f} s")

@@ -83,7 +83,7 @@ def _raise_if_dead(group: ProcessGroup) -> None:
     dead = group.dead()
     if dead:
         p = dead[0]
-        raise HopperError(f"{p.name} exited with code {p.popen.returncode} ({' '.join(p.argv)})")
+        raise HopperError(f"{p.exit_message()} ({' '.join(p.argv)})")
 
 
 @dataclass

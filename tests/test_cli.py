@@ -133,6 +133,7 @@ def test_up_reports_a_service_that_dies(tmp_path: Path, spawn: Any, free_port: i
     assert up.wait(90.0) == 2
     lines = up.stderr().strip().splitlines()
     assert len(lines) == 1 and "recorder exited with code 2" in lines[0], up.stderr()
+    assert "folder does not exist" in lines[0], lines[0]  # the reason itself, on the terminal (issue 17)
     assert "folder does not exist" in (tmp_path / "logs" / "recorder.log").read_text()
 
 
