@@ -42,7 +42,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -302,7 +302,13 @@ class RateKeeper:
     period or more after its slot has missed that slot: the missed slots are counted and skipped (the next slot is
     the next one still ahead), never made up in a burst.  The first :meth:`wait` anchors the schedule and returns at
     once.  ``clock`` (monotonic ns) and ``sleep`` (ns) are injectable; ``sleep`` may return early (it is re-armed)
-    and, when ``stop`` is given, waits on it instead (a set stop event ends :meth:`wait` at once)."""
+    and, when ``stop`` is given, waits on it instead (a set stop event ends :meth:`wait` at once).
+
+    A loop that sleeps its own way (asyncio, a condition) uses the two halves::
+
+        await asyncio.sleep(rate.remaining_ns() * 1e-9)   # or: await rate.wait_async()
+        missed = rate.tick()                              # account this tick's start
+    """
 
     def __init__(self, rate_hz: float, clock: Callable[[], int] = time.monotonic_ns,
                  sleep: Callable[[int], None] = _sleep_ns, stop: threading.Event | None = None,
@@ -316,30 +322,30 @@ class RateKeeper:
         self._stop = stop
         self._next_ns: int | None = None
         self.frame = 0
-        self.lateness_ns = 0   # of the last wake-up
+        self.lateness_ns = 0   # of the last tick's start
 
     @property
     def next_ns(self) -> int | None:
-        """The slot the next :meth:`wait` sleeps to (None before the first)."""
+        """The slot the next tick is due at (None before the first)."""
         return self._next_ns
 
-    def wait(self) -> int:
-        """Sleep to the next slot; returns the slots missed before this tick (0 on time)."""
-        now = self._clock()
+    def remaining_ns(self, now_ns: int | None = None) -> int:
+        """Time to the next slot (<= 0: due or late; 0 before the first tick)."""
+        if self._next_ns is None:
+            return 0
+        return self._next_ns - (self._clock() if now_ns is None else now_ns)
+
+    def tick(self, now_ns: int | None = None) -> int:
+        """Account the start of a tick at ``now_ns`` (default the clock); returns the slots it missed."""
+        now = self._clock() if now_ns is None else now_ns
         if self._next_ns is None:
             self._next_ns = now + self.period_ns
             self.frame += 1
+            self.lateness_ns = 0
             self.stats.record(0)
             return 0
         due = self._next_ns
-        while now < due:
-            if self._stop is not None:
-                if self._stop.wait((due - now) * 1e-9):
-                    return 0
-            else:
-                self._sleep(due - now)
-            now = self._clock()
-        late = now - due
+        late = max(0, now - due)  # an early start (a sleep that returned early) counts as on time
         missed = late // self.period_ns
         self.stats.record(late, missed)
         self.lateness_ns = late
@@ -347,8 +353,29 @@ class RateKeeper:
         self.frame += 1
         return missed
 
+    def wait(self) -> int:
+        """Sleep to the next slot, then :meth:`tick`; returns the slots missed before this tick (0 on time)."""
+        rem = self.remaining_ns()
+        while rem > 0:
+            if self._stop is not None:
+                if self._stop.wait(rem * 1e-9):
+                    return 0
+            else:
+                self._sleep(rem)
+            rem = self.remaining_ns()
+        return self.tick()
+
+    async def wait_async(self, asleep: Callable[[float], Awaitable[None]] | None = None) -> int:
+        """:meth:`wait` for an asyncio loop: ``asleep`` (default ``asyncio.sleep``) for the bulk, then a short blocking
+        sleep (asyncio's timer resolution is about 1 ms)."""
+        import asyncio
+        rem = self.remaining_ns()
+        if rem > 1_500_000:
+            await (asleep or asyncio.sleep)((rem - 1_000_000) * 1e-9)
+        return self.wait()
+
     def reset(self) -> None:
-        """Re-anchor at the next :meth:`wait` (after a deliberate pause, e.g. a lockstep plan wait)."""
+        """Re-anchor at the next tick (after a deliberate pause, e.g. a lockstep plan wait)."""
         self._next_ns = None
 
 

@@ -133,6 +133,42 @@ def test_rate_keeper_rearms_an_early_return_and_honours_stop() -> None:
     assert rk2.wait() == 0 and rk2.stats.ticks == 1
 
 
+def test_rate_keeper_halves_for_a_loop_that_sleeps_its_own_way() -> None:
+    clk = FakeClock()
+    rk = RateKeeper(500.0, clock=clk)
+    assert rk.remaining_ns() == 0 and rk.tick() == 0  # anchors
+    t0 = clk.now
+    clk.now += 500_000
+    assert rk.remaining_ns() == 1_500_000
+    clk.now = t0 + 2_000_000 + 100_000  # woke 0.1 ms after the slot
+    assert rk.tick() == 0 and rk.lateness_ns == 100_000
+    clk.now = t0 + 4_000_000 - 50_000  # an early start (a sleep that returned early) is on time
+    assert rk.tick() == 0 and rk.lateness_ns == 0 and rk.next_ns == t0 + 6_000_000
+    clk.now = t0 + 12_500_000  # due at +6 ms: 6.5 ms late, 3 slots lost
+    assert rk.tick() == 3 and rk.next_ns == t0 + 14_000_000
+    rk.reset()
+    assert rk.remaining_ns() == 0 and rk.tick() == 0 and rk.next_ns == clk.now + 2_000_000
+    assert rk.stats.missed == 3 and rk.stats.ticks == 5
+
+
+def test_rate_keeper_wait_async_sleeps_on_the_event_loop_then_ticks() -> None:
+    import asyncio
+    clk = FakeClock()
+    rk = RateKeeper(100.0, clock=clk, sleep=clk.sleep)
+    naps: list[float] = []
+
+    async def fake_asleep(s: float) -> None:
+        naps.append(s)
+        clk.now += round(s * 1e9)
+
+    async def main() -> list[int]:
+        return [await rk.wait_async(fake_asleep) for _ in range(3)]
+
+    assert asyncio.run(main()) == [0, 0, 0]
+    assert naps == [pytest.approx(0.009)] * 2 and clk.slept == [1_000_000] * 2  # bulk on the loop, rest blocking
+    assert rk.stats.info()["lateness_max_ms"] == 0.0
+
+
 def test_deadline_stats_for_an_event_driven_loop() -> None:
     ds = DeadlineStats(budget_s=0.002, prefix="answer_")
     for lat_us in (100, 150, 120, 2500, 130):

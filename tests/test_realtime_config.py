@@ -15,8 +15,9 @@ from hopper_cli.procs import ProcessGroup, wait_router
 from shared import realtime
 from shared.config import load_robot, resolve_robot_path
 from shared.errors import ConfigError
+from shared.runtime import Service, query_status
 from shared.service_cli import apply_overrides, apply_realtime, describe_realtime, service_name
-from shared.zenoh_config import free_loopback_port
+from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 CONTROL_PATH = ("router", "sim", "motor_bridge", "estimator", "controller")
 
@@ -123,5 +124,8 @@ def test_a_router_process_runs_every_thread_at_its_fifo_priority(tmp_path: Path)
         for tid in tids:
             assert os.sched_getscheduler(tid) == os.SCHED_FIFO, tid
             assert os.sched_getparam(tid).sched_priority == 54
+        with Service("probe", ZenohSettings.client(port)) as probe:  # and its status says so
+            info = next((st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"), {})
+        assert info.get("rt_fifo") == 1.0 and info.get("rt_priority") == 54.0 and info.get("gc_disabled") == 1.0
     log = (tmp_path / "router.log").read_text()
     assert "warning" not in log.lower()
