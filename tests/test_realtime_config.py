@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -11,7 +13,7 @@ from test_realtime import FakeSched
 
 from hopper_cli import run as run_cli
 from hopper_cli import up
-from hopper_cli.procs import ProcessGroup, wait_router
+from hopper_cli.procs import Proc, ProcessGroup, script_path, terminate, wait_router
 from shared import realtime
 from shared.config import load_robot, resolve_robot_path
 from shared.errors import ConfigError
@@ -129,3 +131,32 @@ def test_a_router_process_runs_every_thread_at_its_fifo_priority(tmp_path: Path)
         assert info.get("rt_fifo") == 1.0 and info.get("rt_priority") == 54.0 and info.get("gc_disabled") == 1.0
     log = (tmp_path / "router.log").read_text()
     assert "warning" not in log.lower()
+
+
+def test_a_router_refused_sched_fifo_warns_once_and_runs(tmp_path: Path) -> None:
+    """The refusal for real: without CAP_SYS_NICE (setpriv drops it) SCHED_FIFO is EPERM; the router says so in one
+    line and serves anyway."""
+    setpriv = shutil.which("setpriv")
+    if setpriv is None or os.geteuid() != 0:
+        pytest.skip("needs root and setpriv to drop CAP_SYS_NICE")
+    port = free_loopback_port()
+    log = tmp_path / "router.log"
+    argv = [setpriv, "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice", script_path("hopper-router"),
+            "--listen", f"tcp/127.0.0.1:{port}", "--robot", "sim_tuned"]
+    with log.open("wb") as out:
+        popen = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                 start_new_session=True)
+    try:
+        with ProcessGroup() as pg:
+            pg.procs.append(Proc("router", argv, popen))  # so wait_router sees an early exit
+            wait_router(port, pg)
+            with Service("probe", ZenohSettings.client(port)) as probe:
+                info = next((st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"),
+                            {})
+            assert popen.poll() is None
+    finally:
+        terminate(popen)
+    assert info.get("rt_fifo") == 0.0 and info.get("rt_refused", 0.0) >= 1.0 and info.get("gc_disabled") == 1.0
+    lines = [ln for ln in log.read_text().splitlines() if "warning" in ln.lower()]
+    assert len(lines) == 1 and "SCHED_FIFO 54: EPERM" in lines[0], lines
+    assert popen.returncode in (0, -15)
