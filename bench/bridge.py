@@ -293,7 +293,7 @@ class Bench:
     def hold(self) -> None:
         pose = default_start_pose(self.robot)
         kp, kd = self.robot.states.staging.kp, self.robot.states.staging.kd
-        self.start("hold", [sys.executable, "-m", "services.motor_bridge.hold", "--connect", self.endpoint,
+        self.start("hold", [sys.executable, "-m", "services.motor_bridge.hold", "--arm", "--connect", self.endpoint,
                             "--log-level", "WARNING", "--hip", str(pose.hip_rad), "0", str(kp[0]), str(kd[0]), "0",
                             "--knee", str(pose.knee_rad), "0", str(kp[1]), str(kd[1]), "0"])
 

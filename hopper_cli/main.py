@@ -13,6 +13,7 @@ from shared.errors import HopperError
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("hopper_cli.run", "plan and run a whole parkour course in simulation (or on hardware)"),
     "up": ("hopper_cli.up", "start a set of services as separate processes and wait for them"),
+    "arm": ("hopper_cli.arm", "arm the motor bridge (it moves the servos only when armed), or --disarm it"),
     "status": ("hopper_cli.status", "liveliness and status of every service, as a table"),
     "echo": ("hopper_cli.echo", "print decoded messages of a key expression, live"),
     "record": ("services.recorder.main", "record every hopper/** message to an MCAP file"),

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -24,6 +25,7 @@ from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
 from shared import messages as m
 from shared import topics as t
+from shared.arming import ArmWatch, arm_bridge
 from shared.config import RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log, repair
@@ -79,6 +81,8 @@ class Monitor:
     _lock: threading.Lock = field(default_factory=threading.Lock)
     surface_tol_m: float = SURFACE_TOL_M
     watched: set[str] = field(default_factory=set)  # the services this run started: only their deaths fail it
+    bridge_ready: threading.Event = field(default_factory=threading.Event)
+    plan_adopted: threading.Event = field(default_factory=threading.Event)
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
@@ -97,6 +101,7 @@ class Monitor:
                 self._adopted_id = round(ev.values.get("plan_id", -1.0))
                 if "n_jumps" in ev.values:
                     self.n_jumps = round(ev.values["n_jumps"])
+            self.plan_adopted.set()
             return
         if ev.event != "transition":
             return
@@ -133,8 +138,12 @@ class Monitor:
         self.foot = foot
 
     def on_bridge(self, ev: m.SafetyEvent) -> None:
+        if ev.kind == "ready":
+            self.bridge_ready.set()
         if ev.kind == "fault":
             self.fail(f"servo fault reported by {ev.source}: {ev.reason}")
+        if ev.kind == "latched" and not self.finished.is_set():
+            self.fail(f"the motor bridge latched its safe state: {ev.reason}")
 
     def on_alive(self, name: str, alive: bool) -> None:
         """A liveliness token came or went: only the services this run started count (``watched``); viewers and
@@ -228,6 +237,7 @@ def run(args: argparse.Namespace) -> int:
             _require_alive(svc, pg, {"motor_bridge"}, 30.0)
             mon.watched = {p.name for p in pg.procs}  # watch only what we started
             svc.watch_alive(mon.on_alive)
+            _arm(svc, mon, pg, say)
             (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in pg.procs}))
             say("all services up; running")
             printed = 0
@@ -260,6 +270,27 @@ def run(args: argparse.Namespace) -> int:
     if failed:
         return 1
     return 0 if summary.reached_goal else 1
+
+
+def _arm(svc: Service, mon: Monitor, pg: ProcessGroup, say: Callable[[str], None], timeout_s: float = 60.0) -> None:
+    """The operator's go: once the bridge is ready and the controller adopted a plan, arm the bridge."""
+    deadline = time.monotonic() + timeout_s
+    checks = (("the motor bridge ready", mon.bridge_ready), ("the controller's plan adopted", mon.plan_adopted))
+    for what, flag in checks:
+        while not flag.wait(0.2):
+            if mon.finished.is_set():
+                return  # failed meanwhile: the run loop reports why
+            dead = pg.dead()
+            if dead:
+                raise HopperError(f"service {dead[0].name} exited with code {dead[0].popen.returncode} before the "
+                                  f"arm (see its log in {pg.log_dir})")
+            if time.monotonic() > deadline:
+                raise HopperError(f"not armed: no sign of {what} within {timeout_s:.0f} s")
+    watch = ArmWatch()
+    svc.subscribe(t.BRIDGE_EVENTS, watch.on_event)
+    answer = arm_bridge(svc, watch, f"hopper run: bridge ready, plan {mon._adopted_id} adopted",
+                        timeout_s=max(1.0, deadline - time.monotonic()), operator="hopper run")
+    say(f"armed: {answer.reason}")
 
 
 def _explain_death(mon: Monitor, pg: ProcessGroup, out: Path, wait_s: float = 3.0) -> None:

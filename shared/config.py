@@ -28,6 +28,19 @@ def _pos(unit: str) -> dict[str, object]:
     return {"gt": 0.0, "unit": unit}
 
 
+def _within(lo: float, hi: float, unit: str = "", gt: bool = False) -> dict[str, object]:
+    """Physical bounds of a safety value: ``lo <= v <= hi`` (``lo < v`` with ``gt``)."""
+    return {"gt" if gt else "min": lo, "max": hi, "unit": unit}
+
+
+# physical limits the safety values are checked against
+QDD100_PEAK_TORQUE_NM = 16.0  # mjbots qdd100 beta 2 peak output torque (mjbots spec; the thesis URDF's effort 16 Nm)
+QDD100_MAX_SPEED_RADPS = 50.0  # qdd100 no-load speed, 8.0 rev/s at the output (sim.servo_no_load_speed_rps, identified)
+WATCHDOG_MIN_PERIODS = 2.0  # the moteus watchdog must outlast this many realtime loop periods (jitter) ...
+WATCHDOG_MAX_PERIODS = 8.0  # ... and trip within this many (or WATCHDOG_FLOOR_S for a fast loop) ...
+WATCHDOG_FLOOR_S = 0.05  # ... so a dead bridge leaves torque on for at most 50 ms (issue 16)
+
+
 # --------------------------------------------------------------------------------------- robot
 @dataclass(frozen=True)
 class Geometry:
@@ -77,12 +90,15 @@ class Masses:
     boom_mass_kg: float = field(metadata=_pos("kg"))
 
 
+POSITION_LIMIT_MAX_RAD = 4.0 * math.pi  # joint position limits stay within two turns either way
+
+
 @dataclass(frozen=True)
 class Servo:
     id: int = field(metadata={"min": 1, "max": 127})
-    gear_ratio: float = field(metadata=_pos(""))
+    gear_ratio: float = field(metadata=_within(0.0, 100.0, gt=True))
     sign: int = field(metadata={"min": -1, "max": 1})
-    zero_offset_rad: float = 0.0
+    zero_offset_rad: float = field(default=0.0, metadata=_within(-1000.0, 1000.0, "rad"))
 
     def validate(self) -> None:
         if self.sign not in (-1, 1):
@@ -95,33 +111,39 @@ class EncoderSource:
 
     servo: Literal["hip", "knee"]
     aux: Literal[1, 2]
-    sign: int = 1
-    zero_offset_rad: float = 0.0
+    sign: int = field(default=1, metadata={"min": -1, "max": 1})
+    zero_offset_rad: float = field(default=0.0, metadata=_within(-1000.0, 1000.0, "rad"))
+
+    def validate(self) -> None:
+        if self.sign not in (-1, 1):
+            raise ConfigError("sign", "must be 1 or -1", self.sign)
 
 
 @dataclass(frozen=True)
 class Servos:
     interface: str
     channel: str
-    bus_id: int
+    bus_id: int = field(metadata=_within(0, 255))
+    # at most the servo's peak (QDD100_PEAK_TORQUE_NM at the output shaft: times the gear ratio, joint side)
     torque_limit_nm: float = field(metadata=_pos("Nm"))
     position_limits_rad: tuple[float, float]
-    watchdog_timeout_s: float = field(metadata=_pos("s"))
-    command_staleness_s: float = field(metadata=_pos("s"))
-    call_timeout_s: float = field(metadata=_pos("s"))
+    # a few realtime loop periods (WATCHDOG_MIN_PERIODS..WATCHDOG_MAX_PERIODS of control.rate_hz), never over 0.1 s
+    watchdog_timeout_s: float = field(metadata=_within(0.0, 0.1, "s", gt=True))
+    command_staleness_s: float = field(metadata=_within(0.0, 0.1, "s", gt=True))  # below the watchdog
+    call_timeout_s: float = field(metadata=_within(0.0, 1.0, "s", gt=True))
     safe_mode: Literal["damping", "stop"]
-    damping_kd: float = field(metadata={"min": 0.0})
+    damping_kd: float = field(metadata=_within(0.0, 5.0, "Nm s/rad"))
     hip: Servo
     knee: Servo
     pitch_encoder: EncoderSource
     yaw_encoder: EncoderSource
     # added by the motor bridge (issue 6): lockstep wall-time wait for SIM_TICK and for the command answering
     # the last joint state, before ticking anyway
-    lockstep_wait_s: float = field(default=0.25, metadata=_pos("s"))
+    lockstep_wait_s: float = field(default=0.25, metadata=_within(0.0, 60.0, "s", gt=True))
     # lockstep: the longest wall-time wait for the controller's answer to a joint state while the controller
     # shows its plan-wait token (topics.PLAN_WAIT: it holds its answer until the planner's reply, at most
     # control.lockstep_plan_wait_s); without the token the wait is lockstep_wait_s
-    lockstep_answer_wait_s: float = field(default=20.0, metadata=_pos("s"))
+    lockstep_answer_wait_s: float = field(default=20.0, metadata=_within(0.0, 600.0, "s", gt=True))
 
     def validate(self) -> None:
         if self.hip.id == self.knee.id:
@@ -130,6 +152,21 @@ class Servos:
         if lo >= hi:
             raise ConfigError("position_limits_rad", "lower limit must be below upper limit",
                               list(self.position_limits_rad))
+        if not (lo >= -POSITION_LIMIT_MAX_RAD and hi <= POSITION_LIMIT_MAX_RAD):
+            raise ConfigError("position_limits_rad", f"must lie within +-{POSITION_LIMIT_MAX_RAD} rad",
+                              list(self.position_limits_rad))
+        gear = min(self.hip.gear_ratio, self.knee.gear_ratio)
+        if self.torque_limit_nm > QDD100_PEAK_TORQUE_NM * gear:
+            raise ConfigError("torque_limit_nm", f"must be <= the qdd100 peak {QDD100_PEAK_TORQUE_NM} Nm x the "
+                              f"smallest gear ratio {gear} = {QDD100_PEAK_TORQUE_NM * gear} Nm (joint side)",
+                              self.torque_limit_nm)
+        if self.command_staleness_s >= self.watchdog_timeout_s:
+            raise ConfigError("command_staleness_s", f"must be below watchdog_timeout_s ({self.watchdog_timeout_s} s):"
+                              " the bridge's own safe state comes before the servo watchdog", self.command_staleness_s)
+
+
+GAIN_KP_MAX = 500.0  # Nm/rad: 1 mrad of error already gives the 0.5 Nm a joint holds against friction
+GAIN_KD_MAX = 10.0  # Nm s/rad: far beyond the ~0.5 that is stable with a 2 ms loop delay (sim_tuned.toml)
 
 
 @dataclass(frozen=True)
@@ -142,10 +179,12 @@ class StateGains:
     theta_deg: float | None = None
 
     def validate(self) -> None:
-        for name in ("kp", "kd"):
+        for name, top in (("kp", GAIN_KP_MAX), ("kd", GAIN_KD_MAX)):
             for i, g in enumerate(getattr(self, name)):
                 if g < 0:
                     raise ConfigError(f"{name}[{i}]", "gain must be >= 0", g)
+                if g > top:
+                    raise ConfigError(f"{name}[{i}]", f"gain must be <= {top}", g)
 
 
 @dataclass(frozen=True)
@@ -218,8 +257,8 @@ class Control:
     trigger: Literal["estimate", "rate"]
     feedback: Literal["thesis", "replan", "off"]
     backflip: bool
-    input_staleness_s: float = field(metadata=_pos("s"))
-    replan_timeout_s: float = field(metadata=_pos("s"))
+    input_staleness_s: float = field(metadata=_within(0.0, 1.0, "s", gt=True))
+    replan_timeout_s: float = field(metadata=_within(0.0, 60.0, "s", gt=True))
     g_feedback_mps2: float = field(metadata=_pos("m/s^2"))
     # replan mode: before a launch, the foot must still be within this distance (m) of the plan's take-off point;
     # a foot that slid further (a landing that settles, a foot that slips off a box) asks for a new plan from
@@ -270,7 +309,7 @@ class Control:
     # lockstep (hopper-controller --time-mode lockstep): before the tick after a replan request (and the first tick,
     # before the first plan), wait up to this long (wall s) for the plan that answers it, so that the plan takes effect
     # at the same sim time however long the planner takes.  On timeout the tick goes on (counted, logged)
-    lockstep_plan_wait_s: float = field(default=15.0, metadata=_pos("s"))
+    lockstep_plan_wait_s: float = field(default=15.0, metadata=_within(0.0, 300.0, "s", gt=True))
 
     def validate(self) -> None:
         if self.launch_model == "map":
@@ -313,7 +352,7 @@ class Control:
 class Estimator:
     velocity_window: int = field(metadata={"min": 3, "max": 101})
     velocity_polyorder: int = field(metadata={"min": 1, "max": 5})
-    input_staleness_s: float = field(metadata=_pos("s"))
+    input_staleness_s: float = field(metadata=_within(0.0, 1.0, "s", gt=True))
 
     def validate(self) -> None:
         if self.velocity_window % 2 == 0:
@@ -364,7 +403,7 @@ class Sim:
     counterweight_kg: float = field(metadata={"min": 0.0})
     counterweight_arm_m: float = field(metadata={"min": 0.0})
     friction: float = field(metadata={"min": 0.0})
-    servo_watchdog_s: float = field(metadata=_pos("s"))
+    servo_watchdog_s: float = field(metadata=_within(0.0, 1.0, "s", gt=True))
     # added by the sim (issue 6); the defaults keep older robot files loadable.  Units in the names;
     # *_per_s2 / *_per_s are MuJoCo's mass-normalised contact stiffness / damping (solref < 0).
     gravity_mps2: float = field(default=9.80665, metadata=_pos("m/s^2"))
@@ -382,7 +421,7 @@ class Sim:
     servo_no_load_speed_rps: float = field(default=1e6, metadata=_pos("rev/s"))
     start_theta_deg: float = field(default=115.0, metadata={"gt": 0.0, "max": 180.0, "unit": "deg"})
     obstacle_depth_m: float = field(default=0.4, metadata=_pos("m"))
-    lockstep_stall_s: float = field(default=1.0, metadata={"min": 0.0, "unit": "s"})
+    lockstep_stall_s: float = field(default=1.0, metadata=_within(0.0, 600.0, "s"))
 
     def validate(self) -> None:
         for name in ("boom_damping_nms", "joint_damping_nms", "joint_frictionloss_nm", "armature_kgm2"):
@@ -412,6 +451,26 @@ class Realtime:
 
 
 @dataclass(frozen=True)
+class Safety:
+    """Arming and the motor bridge's divergence guard (issue 16); defaulted so older robot files load.
+
+    The bridge latches its safe state (a new arm is needed) on: a controller restart or a new controller session,
+    ``max_safe_entries`` safe-state entries within ``safe_entry_window_s``, or the guard: a joint or boom speed over
+    its limit for ``guard_persist_s``, or the foot further than ``plan_margin_m`` outside every plan's x range.
+    """
+
+    max_safe_entries: int = field(default=5, metadata={"min": 1, "max": 1000})
+    safe_entry_window_s: float = field(default=10.0, metadata=_within(0.0, 3600.0, "s", gt=True))
+    # over 0.1 s the thesis runs peak at 31 rad/s (hip, backflip), 0.88 m/s ahead, 0.10 m/s back (sim: 4, 0.76, 0.07)
+    max_joint_speed_radps: float = field(default=45.0, metadata=_within(0.0, QDD100_MAX_SPEED_RADPS, "rad/s", gt=True))
+    # boom speed along the course (m/s, parkour frame: yaw rate x parkour radius), forward and backward
+    max_boom_speed_mps: float = field(default=2.5, metadata=_within(0.0, 10.0, "m/s", gt=True))
+    max_reverse_speed_mps: float = field(default=0.4, metadata=_within(0.0, 10.0, "m/s", gt=True))
+    guard_persist_s: float = field(default=0.1, metadata=_within(0.0, 0.25, "s"))
+    plan_margin_m: float = field(default=0.5, metadata=_within(0.0, 10.0, "m", gt=True))
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     name: str
     geometry: Geometry
@@ -425,13 +484,27 @@ class RobotConfig:
     planner: PlannerModel
     sim: Sim
     realtime: Realtime = field(default_factory=Realtime)
+    safety: Safety = field(default_factory=Safety)
 
     def validate(self) -> None:
-        """The lockstep waits nest: the bridge waits longer for a controller that waits on a plan."""
+        """The lockstep waits nest: the bridge waits longer for a controller that waits on a plan.  The servo
+        watchdog is a few periods of the realtime loop (``control.rate_hz``)."""
         answer, plan_wait = self.servos.lockstep_answer_wait_s, self.control.lockstep_plan_wait_s
         if answer <= plan_wait:
             raise ConfigError("servos.lockstep_answer_wait_s",
                               f"must exceed control.lockstep_plan_wait_s ({plan_wait} s)", answer)
+        period_s = 1.0 / self.control.rate_hz
+        lo, hi = WATCHDOG_MIN_PERIODS * period_s, max(WATCHDOG_MAX_PERIODS * period_s, WATCHDOG_FLOOR_S)
+        wd = self.servos.watchdog_timeout_s
+        if not lo <= wd <= hi:
+            raise ConfigError("servos.watchdog_timeout_s",
+                              f"must be {WATCHDOG_MIN_PERIODS:g} to {WATCHDOG_MAX_PERIODS:g} periods of "
+                              f"control.rate_hz ({self.control.rate_hz:g} Hz; up to {WATCHDOG_FLOOR_S} s for a fast "
+                              f"loop): {lo:.4f} to {hi:.4f} s", wd)
+        if self.servos.command_staleness_s < 2.0 * period_s:
+            raise ConfigError("servos.command_staleness_s", f"must be >= 2 periods of control.rate_hz "
+                              f"({2.0 * period_s:.4f} s): an answer is a period old when the next tick uses it",
+                              self.servos.command_staleness_s)
 
 
 # --------------------------------------------------------------------------------------- course

@@ -93,11 +93,29 @@ class JointCommand(Message):
     state: str
     jump: int
     source_seq: int
+    # the controller process's identity (a random id made at its start): the bridge's arm holds for this session
+    # only, so a restarted or second controller needs a new arm ("" = none given, from older logs)
+    session: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class ArmRequest(Message):
+    """The operator arms the motor bridge (``disarm`` False) or latches its safe state (``disarm`` True).
+
+    ``controller_session``: the controller session the arm is for ("" = the one whose commands the bridge has now,
+    or the next one to command).  ``operator``: who asks (a tool name), ``reason``: why, for the log.
+    """
+
+    operator: str
+    controller_session: str
+    reason: str
+    disarm: bool = False
 
 
 @dataclass(frozen=True, slots=True)
 class SafetyEvent(Message):
-    """Bridge (or sim) safety/lifecycle event: ``kind`` in ready, safe_state, fault, clamp, recovered, shutdown."""
+    """Bridge (or sim) safety/lifecycle event: ``kind`` in ready, armed, arm_refused, latched, safe_state, fault,
+    clamp, recovered, shutdown (``latched``: the bridge disarmed itself and holds its safe state until a new arm)."""
 
     source: str
     kind: str
@@ -299,7 +317,7 @@ class ServiceStatus(Message):
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (JointState, JointCommand, SafetyEvent, SimTruth, SimTick, SimControl, CanFrame, FootState, Plan,
-                CourseSpec, ReplanRequest, ControllerEvent, StopRequest, ServiceStatus)
+                CourseSpec, ReplanRequest, ControllerEvent, StopRequest, ServiceStatus, ArmRequest)
 }
 
 

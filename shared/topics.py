@@ -70,6 +70,8 @@ COURSE = Topic("course", "planner/course", m.CourseSpec, None, "config", priorit
 REPLAN_REQUEST = Topic("replan_request", "planner/replan_request", m.ReplanRequest, None, "command",
                        priority="INTERACTIVE_HIGH")
 STOP = Topic("stop", "control/stop", m.StopRequest, None, "command", priority="REAL_TIME", express=True)
+# the operator arms (or disarms) the motor bridge: it moves the servos only while armed (issue 16)
+ARM = Topic("arm", "bridge/arm", m.ArmRequest, None, "command", priority="REAL_TIME", express=True)
 
 # queryables (request/reply); the reply message type is given
 PLAN_QUERY = Topic("plan_query", "planner/query/plan", m.Plan, None, "query")
@@ -80,7 +82,7 @@ ALIVE = Topic("alive", "alive/{service}", None, None, "liveliness")
 PLAN_WAIT = Topic("plan_wait", "lockstep/plan_wait/{service}", None, None, "liveliness")
 
 ALL: tuple[Topic, ...] = (JOINT_STATE, JOINT_COMMAND, FOOT_STATE, CAN_FRAMES, SIM_TICK, SIM_TRUTH, SIM_CONTROL,
-                          BRIDGE_EVENTS, CONTROLLER_EVENTS, PLAN, COURSE, REPLAN_REQUEST, STOP, PLAN_QUERY,
+                          BRIDGE_EVENTS, CONTROLLER_EVENTS, PLAN, COURSE, REPLAN_REQUEST, STOP, ARM, PLAN_QUERY,
                           CONTROLLER_STATE_QUERY, STATUS, ALIVE, PLAN_WAIT)
 BY_NAME = {t.name: t for t in ALL}
 

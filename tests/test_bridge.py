@@ -94,11 +94,13 @@ class Stack:
         bridge = self.spawn("hopper-motor-bridge", "--connect", self.endpoint, "--time-mode", mode, *bridge_args)
         self.wait_until(lambda: self.probe.event("ready") or bridge.poll() is not None, WAIT_S, what="bridge ready")
         assert bridge.poll() is None, bridge.stderr()[-2000:]
+        if ctl is not None:  # the stand-in controller arms the bridge (hold --arm): it moves only when armed
+            self.wait_until(lambda: self.probe.event("armed"), WAIT_S, what="bridge armed")
         self.wait_until(lambda: self.probe.states, WAIT_S, what="first joint state")
         return sim, bridge, ctl
 
     def hold(self, hip: tuple[float, ...], knee: tuple[float, ...]) -> Any:
-        return self.spawn.module("services.motor_bridge.hold", "--connect", self.endpoint,
+        return self.spawn.module("services.motor_bridge.hold", "--connect", self.endpoint, "--arm",
                                  "--hip", *map(str, hip), "--knee", *map(str, knee))
 
     def wait_active(self, ticks: int) -> None:

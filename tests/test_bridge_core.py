@@ -53,9 +53,12 @@ def command(source_seq: int, hip: m.JointTarget | None = None, knee: m.JointTarg
 class Rig:
     """A core driven tick by tick in lockstep units: tick k at k * PERIOD."""
 
-    def __init__(self, servos: Servos, **cfg: object) -> None:
+    def __init__(self, servos: Servos, armed: bool = True, **cfg: object) -> None:
         self.core = BridgeCore(dataclasses.replace(servos, **cfg), AuxEncoderSource(servos.pitch_encoder,
                                                                                     servos.yaw_encoder), PERIOD)
+        if armed:  # the operator's arm (issue 16); tests/test_safety_core.py covers arming itself
+            assert self.core.on_arm(m.ArmRequest(stamp_ns=0, seq=0, operator="test", controller_session="",
+                                                 reason="test")).kind == "armed"
         self.k = 0
         self.hip = reply()
         self.knee = reply()

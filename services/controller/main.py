@@ -26,6 +26,7 @@ import math
 import sys
 import threading
 import time
+import uuid
 
 import zenoh
 
@@ -110,6 +111,7 @@ class ControllerService:
         self._last_seq = -1
         self._last_label = HOLD_LABEL
         self._fetcher: threading.Thread | None = None
+        self.session_id = uuid.uuid4().hex  # this process's identity in its commands: the bridge's arm holds for it
 
     # lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> ControllerService:
@@ -283,7 +285,7 @@ class ControllerService:
         if self.lockstep and cmd.replan is not None:  # the next tick waits for the answer: say so first
             self._show_wait()
         self._cmd_pub.put(m.JointCommand(stamp_ns=now, seq=self._cmd_pub.next_seq(), hip=cmd.hip, knee=cmd.knee,
-                                         state=cmd.state, jump=cmd.jump, source_seq=fs.seq))
+                                         state=cmd.state, jump=cmd.jump, source_seq=fs.seq, session=self.session_id))
         self._commands += 1
         for ev in events:
             self._publish_event(ev, now)

@@ -16,9 +16,22 @@ A boom encoder (moteus aux encoder ``ENCODER_<aux>_POSITION/VELOCITY`` of one se
 
 Safety state machine (:class:`BridgeState`)::
 
-    IDLE --fresh command, controller alive--> ACTIVE
-    ACTIVE --stale command | controller token gone | no servo reply--> SAFE --fresh command--> ACTIVE
-    any --servo FAULT or TIMEOUT mode--> FAULTED (latched until the bridge restarts)
+    IDLE (not armed yet) --arm, fresh command, controller alive--> ACTIVE
+    ACTIVE --stale command | no servo reply--> SAFE --fresh command newer than the entry, still armed--> ACTIVE
+    ACTIVE/SAFE --latch--> SAFE, disarmed --arm, then a fresh command newer than the arm--> ACTIVE
+    any --servo FAULT or TIMEOUT mode--> FAULTED (latched until the bridge restarts; an arm is refused)
+
+The bridge moves the servos only while **armed**: an explicit :class:`~shared.messages.ArmRequest` from the operator
+(``hopper arm``; ``hopper run`` arms after its checks).  It disarms itself -- latches its safe state -- on
+(``[safety]`` of the robot config):
+
+- the controller's liveliness token going (a restart), or a command from another controller session
+  (``JointCommand.session``) than the one armed;
+- ``safety.max_safe_entries`` safe-state entries within ``safety.safe_entry_window_s`` (a loop that flips);
+- the divergence guard (:class:`Guard`): a joint speed over ``safety.max_joint_speed_radps``, a boom speed along the
+  course over ``safety.max_boom_speed_mps`` forward or ``safety.max_reverse_speed_mps`` backward, each for
+  ``safety.guard_persist_s``, or the foot further than ``safety.plan_margin_m`` outside every plan's x range;
+- a disarm request.
 
 IDLE sends moteus stop; SAFE and FAULTED send the configured safe state (``servos.safe_mode``:
 ``damping`` = joint torque ``-damping_kd * qd``, ``stop`` = moteus stop).  A command is used on a
@@ -43,6 +56,7 @@ from moteus.protocol import Mode, Register
 from shared import config
 from shared import messages as m
 from shared.errors import ConfigError
+from shared.kinematics import RigKinematics
 
 TAU = 2.0 * math.pi
 SERVO_NAMES = ("hip", "knee")
@@ -241,9 +255,81 @@ class Counters:
     recoveries: int = 0
     faults: int = 0
     no_reply: int = 0
+    arms: int = 0
+    arm_refusals: int = 0
+    latches: int = 0
+    guard_trips: int = 0
+    foreign_session: int = 0  # commands from a controller session other than the armed one
     # ticks per state; every key exists from the start, so the status thread never sees the dict grow
     by_state: collections.Counter[str] = field(
         default_factory=lambda: collections.Counter(dict.fromkeys((s.value for s in BridgeState), 0)))
+
+
+# ------------------------------------------------------------------------------------------- divergence guard
+class Guard:
+    """Trips when the measured motion diverges from anything the plan allows (the runaway of issue 16: a leg
+    flailing in STAGING drove the boom 70 m backwards in 60 s).
+
+    Per joint state: a joint speed over ``max_joint_speed_radps``, a boom speed along the course (yaw rate x
+    parkour radius) over ``max_boom_speed_mps`` forward or ``max_reverse_speed_mps`` backward, each sustained for
+    ``guard_persist_s`` (single noisy samples do not trip it); the foot further than ``plan_margin_m`` outside the x
+    range of every plan seen (not checked before a plan).  The boom and foot checks need ``kinematics`` (the
+    parkour radius and the foot position) and boom encoders: NaN readings are not checked.
+    """
+
+    def __init__(self, safety: config.Safety, kinematics: RigKinematics | None = None) -> None:
+        self.cfg = safety
+        self.kin = kinematics
+        self.radius_m = kinematics.boom.parkour_radius_m if kinematics is not None else math.nan
+        self.persist_ns = round(safety.guard_persist_s * 1e9)
+        self._since: dict[str, int] = {}
+        self.plan_x: tuple[float, float] | None = None  # the x range of every plan seen (m)
+        self.foot_x_m = math.nan
+
+    def on_plan(self, plan: m.Plan) -> None:
+        """Widen the plan x range by this plan's take-off and landing points."""
+        xs = [plan.start_x_m] + [x for j in plan.jumps for x in (j.x_takeoff_m, j.x_land_m)]
+        xs = [x for x in xs if math.isfinite(x)]
+        if not xs:
+            return
+        lo, hi = min(xs), max(xs)
+        if self.plan_x is not None:
+            lo, hi = min(lo, self.plan_x[0]), max(hi, self.plan_x[1])
+        self.plan_x = (lo, hi)
+
+    def reset(self) -> None:
+        """Forget the sustained excursions (after an arm)."""
+        self._since.clear()
+
+    def _sustained(self, name: str, over: bool, now_ns: int) -> bool:
+        if not over:
+            self._since.pop(name, None)
+            return False
+        since = self._since.setdefault(name, now_ns)
+        return now_ns - since >= self.persist_ns
+
+    def check(self, s: m.JointState) -> str | None:
+        """The reason the guard trips on joint state ``s``, or None."""
+        c, now = self.cfg, s.stamp_ns
+        for name, v in (("hip", s.hip_vel_radps), ("knee", s.knee_vel_radps)):
+            if self._sustained(name, abs(v) > c.max_joint_speed_radps, now):
+                return (f"{name} joint speed {v:+.1f} rad/s beyond {c.max_joint_speed_radps} rad/s for "
+                        f"{(now - self._since[name]) * 1e-9:.3f} s")
+        boom_mps = s.yaw_vel_radps * self.radius_m
+        if self._sustained("forward", boom_mps > c.max_boom_speed_mps, now):
+            return f"boom speed {boom_mps:+.2f} m/s beyond {c.max_boom_speed_mps} m/s forward"
+        if self._sustained("reverse", boom_mps < -c.max_reverse_speed_mps, now):
+            return (f"boom running backwards at {-boom_mps:.2f} m/s (limit {c.max_reverse_speed_mps} m/s) for "
+                    f"{(now - self._since['reverse']) * 1e-9:.3f} s")
+        if self.kin is not None and self.plan_x is not None:
+            x = self.kin.cylinder_pose(s.pitch_pos_rad, s.yaw_pos_rad, s.hip_pos_rad, s.knee_pos_rad).foot_x_m
+            self.foot_x_m = x
+            lo, hi = self.plan_x
+            off = max(lo - x, x - hi)
+            if self._sustained("plan", off > c.plan_margin_m, now):
+                return (f"foot at x = {x:.2f} m, {off:.2f} m outside every plan (x {lo:.2f} to {hi:.2f} m, "
+                        f"margin {c.plan_margin_m} m)")
+        return None
 
 
 @dataclass(frozen=True)
@@ -258,10 +344,20 @@ class BridgeCore:
     :param servos: the ``[servos]`` config (ids, gear ratios, limits, staleness, safe mode).
     :param encoders: where the boom angles come from.
     :param period_ns: tick period (sim time in lockstep, wall time in real time), ns.
+    :param safety: the ``[safety]`` config (latch triggers, guard limits); its defaults if None.
+    :param kinematics: the rig's kinematics, for the guard's foot-outside-every-plan check (off if None).
     """
 
-    def __init__(self, servos: config.Servos, encoders: EncoderSource, period_ns: int) -> None:
+    def __init__(self, servos: config.Servos, encoders: EncoderSource, period_ns: int,
+                 safety: config.Safety | None = None, kinematics: RigKinematics | None = None) -> None:
         self.cfg = servos
+        self.safety = safety or config.Safety()
+        self.guard = Guard(self.safety, kinematics)
+        self.armed = False
+        self.latch_reason = "not armed yet"
+        self._session: str | None = None  # the controller session the arm holds for (None: the next to command)
+        self._safe_entry_ns: collections.deque[int] = collections.deque()
+        self._pending: list[Event] = []  # events raised between ticks (arm, latch), sent with the next step
         self.encoders = encoders
         self.period_ns = period_ns
         self.maps = {name: JointMap.from_config(getattr(servos, name)) for name in SERVO_NAMES}
@@ -281,8 +377,42 @@ class BridgeCore:
 
     # ---------------------------------------------------------------------------------- inputs
     def on_controller_alive(self, alive: bool) -> None:
-        """The controller's liveliness token appeared (True) or went away (False)."""
+        """The controller's liveliness token appeared (True) or went away (False: latched, a restart needs an arm)."""
+        if self.controller_alive and not alive:
+            self.latch("controller liveliness token gone: a restarted controller needs a new arm")
         self.controller_alive = alive
+
+    def on_arm(self, req: m.ArmRequest) -> Event:
+        """An operator's arm (or disarm) request; the event says what came of it (the caller publishes it)."""
+        if req.disarm:
+            if not self.armed:
+                return Event("latched", f"disarm by {req.operator}: was not armed ({self.latch_reason})")
+            self.latch(f"disarmed by {req.operator}: {req.reason}")
+            return self._pending.pop()
+        if self.state is BridgeState.FAULTED:
+            self.counters.arm_refusals += 1
+            return Event("arm_refused", "servo fault latched: restart the bridge")
+        session = req.controller_session or (self._command.session if self._command is not None else None)
+        self.armed, self._session = True, session
+        self.latch_reason = ""
+        self._safe_entry_ns.clear()
+        self.guard.reset()
+        self.counters.arms += 1
+        who = f"controller session {session!r}" if session else "the next controller to command"
+        return Event("armed", f"armed by {req.operator} for {who}: {req.reason}")
+
+    def on_plan(self, plan: m.Plan) -> None:
+        """A plan on the bus: the guard's foot check allows its x range."""
+        self.guard.on_plan(plan)
+
+    def latch(self, reason: str) -> None:
+        """Disarm: hold the safe state until a new arm (raises a ``latched`` event once)."""
+        if not self.armed:
+            return
+        self.armed = False
+        self.latch_reason = reason
+        self.counters.latches += 1
+        self._pending.append(Event("latched", reason))
 
     def on_command(self, cmd: m.JointCommand) -> bool:
         """Take a controller command; False (and counted) if it is rejected or answers no known state."""
@@ -290,6 +420,13 @@ class BridgeCore:
         if any(t.kp_nm_per_rad < 0 or t.kd_nms_per_rad < 0 for t in targets):
             self.counters.rejected += 1
             return False
+        if self.armed and self._session is not None and cmd.session != self._session:
+            self.counters.foreign_session += 1
+            self.latch(f"a command from controller session {cmd.session!r}, armed for {self._session!r}: "
+                       "a new controller needs a new arm")
+            return False
+        if self.armed and self._session is None:
+            self._session = cmd.session
         stamp = self._stamps.get(cmd.source_seq)
         if stamp is None or (self._command is not None and cmd.source_seq < self._command.source_seq):
             self.counters.unmatched += 1
@@ -306,7 +443,8 @@ class BridgeCore:
     # ---------------------------------------------------------------------------------- decisions
     def step(self, now_ns: int) -> tuple[dict[str, ServoCommand], list[Event]]:
         """The commands for the tick starting at ``now_ns``, and the events the decision raised."""
-        events = self._transition(now_ns)
+        events, self._pending = self._pending, []
+        events += self._transition(now_ns)
         self.counters.by_state[self.state.value] += 1
         if self.state is BridgeState.ACTIVE:
             commands = self._active_commands()
@@ -327,13 +465,14 @@ class BridgeCore:
 
     def _transition(self, now_ns: int) -> list[Event]:
         fresh = self._fresh(now_ns)
-        if self.state is BridgeState.ACTIVE and not (fresh and self.controller_alive):
-            return [self._enter_safe(now_ns, self._why_not_fresh(now_ns) if self.controller_alive
-                                     else "controller liveliness token gone")]
-        if self.state is BridgeState.IDLE and fresh and self.controller_alive:
+        if self.state is BridgeState.ACTIVE and not (fresh and self.controller_alive and self.armed):
+            why = (self._why_not_fresh(now_ns) if self.controller_alive and self.armed else
+                   "controller liveliness token gone" if not self.controller_alive else f"latched: {self.latch_reason}")
+            return self._enter_safe(now_ns, why)
+        go = fresh and self.controller_alive and self.armed
+        if self.state is BridgeState.IDLE and go:
             self.state = BridgeState.ACTIVE
-        elif (self.state is BridgeState.SAFE and fresh and self.controller_alive
-              and self._command_stamp_ns >= self._safe_since_ns):
+        elif self.state is BridgeState.SAFE and go and self._command_stamp_ns >= self._safe_since_ns:
             self.state = BridgeState.ACTIVE
             self.counters.recoveries += 1
             return [Event("recovered", f"fresh command answering state {self.command_source_seq}")]
@@ -344,11 +483,20 @@ class BridgeCore:
         return (f"command stale: it answers state {self.command_source_seq}, {age_ms:.1f} ms old "
                 f"(limit {self.staleness_ns * 1e-6:.1f} ms incl. one {self.period_ns * 1e-6:.1f} ms tick)")
 
-    def _enter_safe(self, now_ns: int, reason: str) -> Event:
+    def _enter_safe(self, now_ns: int, reason: str) -> list[Event]:
+        """ACTIVE -> SAFE; the entry that makes ``safety.max_safe_entries`` within the window also latches."""
         self.state = BridgeState.SAFE
         self._safe_since_ns = now_ns
         self.counters.safe_entries += 1
-        return Event("safe_state", reason)
+        window = self._safe_entry_ns
+        window.append(now_ns)
+        while window and now_ns - window[0] > round(self.safety.safe_entry_window_s * 1e9):
+            window.popleft()
+        if len(window) >= self.safety.max_safe_entries:
+            self.latch(f"{len(window)} safe-state entries within {self.safety.safe_entry_window_s:g} s "
+                       f"(limit {self.safety.max_safe_entries})")
+        events, self._pending = self._pending, []
+        return [*events, Event("safe_state", reason)]
 
     def _torque_command(self, name: str, joint_nm: float) -> ServoCommand:
         lim = self.cfg.torque_limit_nm
@@ -389,11 +537,18 @@ class BridgeCore:
         if replies is None or not all(name in replies and replies[name].complete for name in SERVO_NAMES):
             self.counters.no_reply += 1
             if self.state is BridgeState.ACTIVE:
-                return None, [self._enter_safe(stamp_ns, "no complete reply from both servos")]
+                return None, self._enter_safe(stamp_ns, "no complete reply from both servos")
             return None, []
         events = self._check_faults(replies)
         state = self._joint_state(replies, stamp_ns)
         self._remember(state.seq, stamp_ns)
+        if self.armed:
+            trip = self.guard.check(state)
+            if trip is not None:
+                self.counters.guard_trips += 1
+                self.latch(f"divergence guard: {trip}")
+                events += self._pending
+                self._pending = []
         return state, events
 
     def _check_faults(self, replies: Mapping[str, ServoReply]) -> list[Event]:
@@ -436,7 +591,9 @@ class BridgeCore:
         c = self.counters
         out = {k: float(getattr(c, k)) for k in ("commands", "rejected", "unmatched", "torque_clamps",
                                                   "position_clamps", "safe_entries", "recoveries", "faults",
-                                                  "no_reply")}
+                                                  "no_reply", "arms", "arm_refusals", "latches", "guard_trips",
+                                                  "foreign_session")}
+        out["armed"] = float(self.armed)
         out.update({f"ticks_{k}": float(v) for k, v in c.by_state.items()})
         out["state_" + self.state.value] = 1.0
         out["controller_alive"] = float(self.controller_alive)

@@ -55,6 +55,7 @@ from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig, Servos
 from shared.errors import ConfigError, HopperError
+from shared.kinematics import RigKinematics
 from shared.runtime import Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
 from shared.zenoh_config import ZenohSettings
@@ -114,7 +115,8 @@ class BridgeService:
         self.period_ns = round(1e9 / rate_hz)
         self.cycle_timeout_s = (max(self.servos.call_timeout_s, self.servos.lockstep_wait_s) if self.lockstep
                                 else self.servos.call_timeout_s)
-        self.core = BridgeCore(self.servos, encoders, self.period_ns)
+        self.core = BridgeCore(self.servos, encoders, self.period_ns, robot.safety,
+                               RigKinematics.from_config(robot.geometry))
         self.svc = Service(SERVICE, zenoh, info=self._info)
         self.ids = {name: getattr(self.servos, name).id for name in SERVO_NAMES}
         self.missed_ticks = 0
@@ -165,6 +167,10 @@ class BridgeService:
 
     def _on_command(self, cmd: m.JointCommand) -> None:
         self.core.on_command(cmd)
+        self._notify()
+
+    def _on_arm(self, req: m.ArmRequest) -> None:
+        self._publish(self.core.on_arm(req), self._now_ns())
         self._notify()
 
     def _on_sim_tick(self, tick: m.SimTick) -> None:
@@ -233,7 +239,7 @@ class BridgeService:
         return {name: ServoReply.from_values(by_id[self.ids[name]]) for name in SERVO_NAMES}
 
     def _publish(self, ev: Event, stamp_ns: int) -> None:
-        level = logging.INFO if ev.kind in ("ready", "shutdown", "recovered") else logging.WARNING
+        level = logging.INFO if ev.kind in ("ready", "shutdown", "recovered", "armed") else logging.WARNING
         log.log(level, "%s: %s", ev.kind, ev.reason)
         self._event_pub.put(m.SafetyEvent(stamp_ns=stamp_ns, seq=self._event_pub.next_seq(), source=SERVICE,
                                           kind=ev.kind, reason=ev.reason, safe_state=self.servos.safe_mode,
@@ -302,6 +308,21 @@ class BridgeService:
                 ok = await self._await_answer(state.seq)
                 self._timings["command_wait"].append(time.perf_counter_ns() - t0)
                 self.command_wait_timeouts += not ok
+                await self._await_arm()
+
+    async def _await_arm(self) -> None:
+        """Lockstep: while disarmed with a live controller that commands, hold the sim's clock until the operator
+        arms (the plan-wait token meanwhile tells the sim this is no stall), so the first armed tick is the same
+        sim tick however long the arm takes."""
+        core = self.core
+        if core.armed or core.command_source_seq < 0 or core.state is BridgeState.FAULTED:
+            return
+        token = self.svc.declare_token(topics.PLAN_WAIT)
+        try:
+            while not (core.armed or not core.controller_alive or self.svc.stop_event.is_set()):
+                await self._wait_for(lambda: core.armed or not core.controller_alive, STOP_POLL_S)
+        finally:
+            token.undeclare()
 
     async def _await_answer(self, seq: int) -> bool:
         """Lockstep: wait ``servos.lockstep_wait_s`` for the command answering joint state ``seq``; while the
@@ -338,6 +359,8 @@ class BridgeService:
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
         self.svc.subscribe(topics.JOINT_COMMAND, lambda msg: self._post(self._on_command, msg))
+        self.svc.subscribe(topics.ARM, lambda msg: self._post(self._on_arm, msg))
+        self.svc.subscribe(topics.PLAN, lambda msg: self._post(self.core.on_plan, msg))
         self.svc.watch_alive(lambda name, alive: self._post(self._on_alive, name, alive))
         if self.lockstep:
             self.svc.subscribe(topics.SIM_TICK, lambda msg: self._post(self._on_sim_tick, msg))
