@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     samples: queue.Queue[tuple[str, bytes]] = queue.Queue()
     deadline = None if args.timeout is None else time.monotonic() + args.timeout
     seen = 0
-    with open_session(settings) as session:
+    with open_session(settings, "echo") as session:
         session.declare_subscriber(key, lambda s: samples.put((str(s.key_expr), s.payload.to_bytes())))
         while args.count is None or seen < args.count:
             remaining = None if deadline is None else deadline - time.monotonic()

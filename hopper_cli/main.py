@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("hopper_cli.plot", "draw the poster's figures from a log"),
     "export": ("hopper_cli.export", "export a log, e.g. --foxglove for JSON channels"),
     "foxglove": ("hopper_cli.foxglove_server", "serve the live bus to Foxglove over WebSocket"),
+    "security": ("hopper_cli.security", "bus credentials and access-control policy: 'hopper security init'"),
 }
 
 

@@ -15,6 +15,7 @@ from typing import IO
 
 from shared.errors import HopperError
 from shared.runtime import Service
+from shared.security import Security, child_env
 from shared.zenoh_config import ZenohSettings
 
 log = logging.getLogger("hopper.procs")
@@ -95,10 +96,15 @@ class Proc:
 
 @dataclass
 class ProcessGroup:
-    """A set of service processes, stopped in reverse start order (SIGTERM, then SIGKILL after a grace)."""
+    """A set of service processes, stopped in reverse start order (SIGTERM, then SIGKILL after a grace).
+
+    :param security: the bus credentials; each child logs in with them as the role of its name
+        (``$HOPPER_SECURITY_DIR`` / ``$HOPPER_ZENOH_USER`` in its environment); None: an open bus.
+    """
 
     log_dir: Path | None = None
     procs: list[Proc] = field(default_factory=list)
+    security: Security | None = None
 
     def start(self, name: str, args: list[str]) -> Proc:
         argv = [script_path(SCRIPTS[name]), *args]
@@ -108,6 +114,7 @@ class ProcessGroup:
             out = (self.log_dir / f"{name}.log").open("wb")
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env.update(child_env(self.security, name))
         popen = subprocess.Popen(argv, stdout=out or subprocess.DEVNULL, stderr=subprocess.STDOUT if out else None,
                                  stdin=subprocess.DEVNULL, env=env, start_new_session=True)
         proc = Proc(name, argv, popen, out)
@@ -163,7 +170,7 @@ def wait_router(port: int, pg: ProcessGroup, timeout_s: float = 20.0) -> None:
         if any(p.name == "router" for p in pg.dead()):
             raise HopperError(f"the router exited at start-up (port {port} busy?)")
         try:
-            with Service("probe", ZenohSettings.client(port)):
+            with Service("probe", ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), security=pg.security)):
                 return
         except HopperError:
             time.sleep(0.05)  # poll interval while the router process starts

@@ -1,14 +1,19 @@
-"""``hopper router``: a zenoh router inside a Python process (no zenohd needed)."""
+"""``hopper router``: a zenoh router inside a Python process (no zenohd needed).
+
+With ``--security-dir`` (or ``$HOPPER_SECURITY_DIR``) it admits only the deployment's users (their
+passwords are in the folder's ``router.users``) and enforces the default-deny access-control policy
+generated from the topic registry (``hopper security policy`` prints it); without, the bus is open.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from shared.errors import ConfigError
+from shared.errors import HopperError
 from shared.runtime import Service, setup_logging
 from shared.service_cli import add_robot_args, apply_realtime, robot_from_args
-from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings
+from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, add_security_args, security_from_args
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -18,6 +23,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--namespace", default=None, help="robot namespace")
     p.add_argument("--log-level", default="INFO")
     add_robot_args(p)  # the robot file's [realtime.router] scheduling
+    add_security_args(p)
     return p
 
 
@@ -25,8 +31,12 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("router", args.log_level)
     apply_realtime("router", robot_from_args(args))  # before the session: zenoh's threads inherit it
     settings = ZenohSettings(mode="router", connect=(), listen=tuple(args.listen or [DEFAULT_ENDPOINT]),
-                             namespace=args.namespace)
+                             namespace=args.namespace, security=security_from_args(args), user="router")
     with Service("router", settings) as svc:
+        if settings.security is None:
+            svc.log.warning("bus security off: any local process may publish and subscribe (docs/security.md)")
+        else:
+            svc.log.info("bus security on: credentials %s, default-deny access control", settings.security.dir)
         svc.install_signal_handlers()
         svc.wait()
     return 0
@@ -36,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return run(args)
-    except ConfigError as exc:
+    except HopperError as exc:
         print(f"hopper router: error: {exc}", file=sys.stderr)
         return 2
 

@@ -9,10 +9,13 @@ bridge; watches the run (jump k/N, state, landing error per jump); stops everyth
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import math
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -24,6 +27,7 @@ from hopper_cli import hardware
 from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
 from shared import messages as m
+from shared import security as bus_security
 from shared import topics as t
 from shared.arming import ArmWatch, arm_bridge
 from shared.config import RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
@@ -60,6 +64,10 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--keep-going", action="store_true",
                    help="do not end the run at a landing off the planned surface (default: that is a failure)")
+    p.add_argument("--security-dir", type=Path, default=None, metavar="DIR",
+                   help=f"bus credentials (default ${bus_security.ENV_DIR}, else {bus_security.DEFAULT_DIR} if it "
+                        "holds some, else ephemeral ones made for this run in a private temp folder)")
+    p.add_argument("--insecure", action="store_true", help="an open bus: no login, no access control")
 
 
 @dataclass
@@ -182,6 +190,21 @@ def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, ov
 
 
 
+def _security(args: argparse.Namespace) -> tuple[bus_security.Security | None, str]:
+    """The run's bus credentials and how they were chosen; ephemeral ones are deleted when the run exits."""
+    if args.insecure:
+        return None, "open bus (--insecure)"
+    given = args.security_dir or bus_security.from_env()
+    if given is not None:
+        sec = given if isinstance(given, bus_security.Security) else bus_security.Security(given)
+        return sec, f"credentials {sec.dir}"
+    if bus_security.Security(bus_security.DEFAULT_DIR).dictionary.exists():
+        return bus_security.Security(bus_security.DEFAULT_DIR), f"credentials {bus_security.DEFAULT_DIR}"
+    tmp = tempfile.mkdtemp(prefix="hopper-run-security-")  # 0700, this user's only
+    atexit.register(shutil.rmtree, tmp, True)
+    return bus_security.init(Path(tmp) / "bus"), "ephemeral credentials"
+
+
 def run(args: argparse.Namespace) -> int:
     setup_logging("run", "WARNING")
     args.hardware = args.hardware or args.rehearsal
@@ -203,18 +226,19 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     port = args.port or free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
+    sec, sec_note = _security(args)
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     say(f"hopper run: course {course.name} ({course_path}), robot {robot.name}, "
         f"{'real-time' if args.realtime else 'lockstep'}"
         f"{', hardware rehearsal (simulated fdcanusb)' if args.rehearsal else ', hardware' if args.hardware else ''}"
         f"{'' if not args.hardware else f', transport {robot.servos.interface} {robot.servos.channel}'}; "
-        f"output {out}/")
+        f"output {out}/; bus: {sec_note}")
     mon = Monitor(n_jumps=course.n_jumps or 0,
                   surface_tol_m=0.0 if args.keep_going else SURFACE_TOL_M)
     services = ("planner", "estimator", "controller") if args.hardware and not args.rehearsal else SERVICES_SIM
     say(describe_realtime(robot, ("router", "recorder", *services, "motor_bridge"), lockstep=not args.realtime))
     t0 = time.monotonic()
-    with ProcessGroup(log_dir=out / "logs") as pg:
+    with ProcessGroup(log_dir=out / "logs", security=sec) as pg:
         def start(name: str) -> None:
             pg.start(name, [*_service_args(name, ep, robot_path=robot_path, course_path=course_path,
                                            overrides=args.overrides, realtime=args.realtime, out=out,
@@ -223,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
 
         start("router")
         wait_router(port, pg)
-        with Service("run", ZenohSettings.client(port)) as svc:
+        with Service("run", ZenohSettings(connect=(ep,), security=sec)) as svc:
             svc.subscribe(t.PLAN, mon.on_plan)
             svc.subscribe(t.CONTROLLER_EVENTS, mon.on_event)
             svc.subscribe(t.FOOT_STATE, mon.on_foot)

@@ -56,7 +56,7 @@ def _cell(value: Any) -> str:
 
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
-    with open_session(settings) as session:
+    with open_session(settings, "status") as session:
         missing = wait_alive(session, set(args.wait), args.timeout, settings.namespace) if args.wait else set()
         alive = alive_services(session, settings.namespace, args.timeout)
         statuses = {st.service: st for st in query_status(session, settings.namespace, args.timeout)}

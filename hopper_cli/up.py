@@ -10,6 +10,7 @@ everything in reverse order, the recorder and then the router last.
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import signal
 import sys
@@ -22,6 +23,7 @@ from types import FrameType
 import zenoh
 
 from hopper_cli.procs import SCRIPTS, ProcessGroup
+from shared import security as bus_security
 from shared.config import load_robot, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.runtime import alive_services
@@ -53,6 +55,10 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                         help="seconds to wait for every liveliness token (default %(default)s)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop everything after S seconds (default: run until Ctrl-C)")
+    parser.add_argument("--security-dir", type=Path, default=None, metavar="DIR",
+                        help=f"bus credentials, made there if it holds none (default ${bus_security.ENV_DIR}, "
+                             f"else {bus_security.DEFAULT_DIR}); each service logs in as its own role")
+    parser.add_argument("--insecure", action="store_true", help="an open bus: no login, no access control")
 
 
 def _extra_args(items: list[str], services: list[str]) -> dict[str, list[str]]:
@@ -94,6 +100,7 @@ class _Startup:
     group: ProcessGroup
     stop: threading.Event
     deadline: float
+    security: bus_security.Security | None = None
 
     def _go_on(self, what: str) -> bool:
         """False if asked to stop; raises if a child exited on its own or the deadline passed."""
@@ -104,10 +111,11 @@ class _Startup:
 
     def connect(self) -> zenoh.Session | None:
         """An observer session to the router, retried until it accepts (None: asked to stop)."""
-        settings = ZenohSettings(mode="client", connect=(self.args.connect,), namespace=self.args.namespace)
+        settings = ZenohSettings(mode="client", connect=(self.args.connect,), namespace=self.args.namespace,
+                                 security=self.security)
         while self._go_on(f"no router reachable at {self.args.connect}"):
             try:
-                return open_session(settings)
+                return open_session(settings, "operator")
             except HopperError:
                 time.sleep(POLL_S)
         return None
@@ -147,15 +155,21 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise ConfigError("SERVICE", f"unknown service (choose from {', '.join(SCRIPTS)})", unknown[0], "cli")
     extra = _extra_args(args.args, services)
-    ZenohSettings(mode="client", connect=(args.connect,), namespace=args.namespace)  # validate early
+    sec = None if args.insecure else bus_security.Security(
+        args.security_dir or os.environ.get(bus_security.ENV_DIR) or bus_security.DEFAULT_DIR)
+    ZenohSettings(mode="client", connect=(args.connect,), namespace=args.namespace, security=sec)  # validate early
     if args.log_dir and not Path(args.log_dir).parent.is_dir():
         raise ConfigError("--log-dir", "parent folder does not exist", args.log_dir, source="cli")
     robot = apply_overrides(load_robot(resolve_robot_path(args.robot or "thesis_leg_v2")), args.overrides)
     print(f"hopper up: {describe_realtime(robot, services)}", flush=True)  # each service applies its own table
+    if sec is not None:
+        sec, made = bus_security.ensure(sec.dir)
+        if made:
+            print(f"hopper up: made bus credentials in {sec.dir} (hopper security init)", flush=True)
     stop = threading.Event()
     _install_stop(stop)
-    with ProcessGroup(log_dir=Path(args.log_dir) if args.log_dir else None) as group:
-        startup = _Startup(args, group, stop, time.monotonic() + args.timeout)
+    with ProcessGroup(log_dir=Path(args.log_dir) if args.log_dir else None, security=sec) as group:
+        startup = _Startup(args, group, stop, time.monotonic() + args.timeout, sec)
         if "router" in services:
             group.start("router", service_argv("router", args, extra))
         session = startup.connect()

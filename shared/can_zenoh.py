@@ -27,6 +27,8 @@ import select
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import can
@@ -35,6 +37,7 @@ import zenoh
 from shared import messages as m
 from shared import topics as t
 from shared.errors import DecodeError, HopperError
+from shared.security import Security
 from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, open_session
 
 log = logging.getLogger("hopper.can_zenoh")
@@ -75,13 +78,15 @@ class ZenohCanBus(can.BusABC):
     :param namespace: robot namespace of the topic key (``hopper/<ns>/can/<channel>``).
     :param receive_own_messages: also receive the frames this bus sends.
     :param rx_queue_size: received frames held before new ones are dropped (counted in ``dropped_rx``).
+    :param zenoh_security: bus credentials folder (default ``$HOPPER_SECURITY_DIR``); the session logs in
+        as ``$HOPPER_ZENOH_USER``, else as the role named by ``sender``.
     :raises can.CanInitializationError: bad channel or endpoint, or the router is unreachable.
     """
 
     def __init__(self, channel: Any = "can0", can_filters: Any = None, *,
                  zenoh_connect: str | Sequence[str] = DEFAULT_ENDPOINT, sender: str | None = None,
                  namespace: str | None = None, receive_own_messages: bool = False,
-                 rx_queue_size: int = DEFAULT_RX_QUEUE, **kwargs: Any) -> None:
+                 rx_queue_size: int = DEFAULT_RX_QUEUE, zenoh_security: str | None = None, **kwargs: Any) -> None:
         channel = str(channel)
         if not channel or _BAD_CHANNEL_CHARS & set(channel):
             raise can.CanInitializationError(f"hopper_zenoh: channel must be one key chunk, got {channel!r}")
@@ -104,7 +109,9 @@ class ZenohCanBus(can.BusABC):
         os.set_blocking(self._wfd, False)
         try:
             settings = ZenohSettings(mode="client", connect=_endpoints(zenoh_connect), namespace=namespace)
-            self._session = open_session(settings)
+            if zenoh_security:
+                settings = replace(settings, security=Security(Path(zenoh_security)))
+            self._session = open_session(settings, self.sender)
         except (HopperError, zenoh.ZError) as exc:
             self._close_fds()
             raise can.CanInitializationError(f"hopper_zenoh: cannot join the bus: {exc}") from None

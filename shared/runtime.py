@@ -176,7 +176,7 @@ class Service:
         return self._session
 
     def __enter__(self) -> Service:
-        self._session = open_session(self.settings)
+        self._session = open_session(self.settings, self.name)  # on a secure bus: its role by default
         self._declared.append(self.session.declare_queryable(t.STATUS.key(self.ns, service=self.name),
                                                              self._on_status))
         self._token = self.session.liveliness().declare_token(t.ALIVE.key(self.ns, service=self.name))
@@ -234,7 +234,9 @@ class Service:
 
     def _on_status(self, query: zenoh.Query) -> None:
         with query:
-            query.reply(query.key_expr, m.encode(self.status()), encoding="application/msgpack")
+            # on its own key, not the query's (maybe a wildcard): the bus's access control admits only that
+            query.reply(t.STATUS.key(self.ns, service=self.name), m.encode(self.status()),
+                        encoding="application/msgpack")
 
     # pub / sub -------------------------------------------------------------------------------
     def publisher(self, topic: t.Topic, **params: str) -> Publisher[Any]:
@@ -316,9 +318,10 @@ class Service:
                     query.reply_err(f"{type(exc).__name__}: {exc}")
                     return
                 if reply is not None:
-                    query.reply(query.key_expr, m.encode(reply), encoding="application/msgpack")
+                    query.reply(key, m.encode(reply), encoding="application/msgpack")
 
-        self._declared.append(self.session.declare_queryable(topic.key(self.ns, **params), _on_query))
+        key = topic.key(self.ns, **params)  # replies on the declared key (a wildcard query's key may not be replied on)
+        self._declared.append(self.session.declare_queryable(key, _on_query))
 
     # discovery -------------------------------------------------------------------------------
     def alive(self, timeout: float = 1.0) -> set[str]:

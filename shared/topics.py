@@ -103,3 +103,52 @@ def topic_for_key(key: str, namespace: str | None = None) -> Topic | None:
         if len(parts) == len(rest) and all(p.startswith("{") or p == r for p, r in zip(parts, rest)):
             return t
     return None
+
+
+# ------------------------------------------------------------------------------------------ access control
+# Who may use each topic.  The bus's default-deny access-control policy is generated from this table
+# (shared/security.py), so a topic added above needs its row here (tests/test_security.py checks that).
+# Roles are the zenoh usernames of the services (``hopper security init`` makes one password per role).
+ROLES: tuple[str, ...] = ("router", "recorder", "sim", "motor_bridge", "estimator", "planner", "controller",
+                          "operator", "viewer", "replay")
+# may subscribe to / query / watch every key (they change nothing): the recorder and the operator's tools
+OBSERVERS: tuple[str, ...] = ("recorder", "operator", "viewer", "replay")
+
+
+@dataclass(frozen=True)
+class Access:
+    """Who may use a topic, besides :data:`OBSERVERS` (who read everything).
+
+    :param writers: publish (state/command/event/config), answer (query: the queryable) or hold the
+        token (liveliness: each on its own ``{service}`` key only).
+    :param readers: subscribe, query (``get``) or watch the tokens.
+    """
+
+    writers: tuple[str, ...]
+    readers: tuple[str, ...] = ()
+
+
+_EVERY_ROLE = ROLES
+ACCESS: dict[str, Access] = {
+    # the bridge publishes the measured joints; replay re-publishes recorded ones (a replay identity
+    # exists only in a deployment made with `hopper security init --with-replay`)
+    JOINT_STATE.name: Access(("motor_bridge", "replay"), ("estimator", "controller")),
+    JOINT_COMMAND.name: Access(("controller",), ("motor_bridge",)),  # only the controller drives the servos
+    FOOT_STATE.name: Access(("estimator", "replay"), ("controller",)),
+    # one key per channel carries both directions: the bridge's requests and the simulated servos' answers
+    CAN_FRAMES.name: Access(("motor_bridge", "sim"), ("motor_bridge", "sim")),
+    SIM_TICK.name: Access(("sim",), ("motor_bridge", "controller", "estimator")),
+    SIM_TRUTH.name: Access(("sim", "replay"), ("estimator", "controller")),
+    SIM_CONTROL.name: Access(("operator",), ("sim",)),  # fault injection is the operator's
+    BRIDGE_EVENTS.name: Access(("motor_bridge", "replay"), ("controller", "estimator", "planner")),
+    CONTROLLER_EVENTS.name: Access(("controller", "replay"), ("motor_bridge", "estimator", "planner")),
+    PLAN.name: Access(("planner", "replay"), ("controller", "estimator", "motor_bridge")),
+    COURSE.name: Access(("operator", "replay"), ("planner", "sim")),  # only the operator changes the course
+    REPLAN_REQUEST.name: Access(("controller", "replay"), ("planner",)),
+    STOP.name: Access(("operator", "replay"), ("controller", "motor_bridge", "sim", "planner", "estimator")),
+    PLAN_QUERY.name: Access(("planner",), ("controller", "estimator")),
+    CONTROLLER_STATE_QUERY.name: Access(("controller",), ()),
+    STATUS.name: Access(_EVERY_ROLE, ()),  # each service answers on status/<its own name> only
+    ALIVE.name: Access(_EVERY_ROLE, _EVERY_ROLE),  # each service holds alive/<its own name> only
+    PLAN_WAIT.name: Access(("controller", "estimator"), ("motor_bridge", "sim")),
+}

@@ -19,9 +19,11 @@ from hopper_cli.main import COMMANDS
 from hopper_cli.main import main as hopper_main
 from shared import messages as m
 from shared import topics as t
+from shared.errors import HopperError
 from shared.mcap_io import read_log
 from shared.runtime import Service, alive_services, query_status
-from shared.zenoh_config import ZenohSettings
+from shared.security import Security
+from shared.zenoh_config import ZenohSettings, open_session
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -110,13 +112,18 @@ def test_up_starts_waits_and_stops_on_sigint(tmp_path: Path, spawn: Any, free_po
                                             wait_until: Callable[..., Any]) -> None:
     ep = f"tcp/127.0.0.1:{free_port}"
     out = tmp_path / "up.mcap"
+    sec = tmp_path / "security"  # hopper up makes the bus credentials there (the default is ~/.config/hopper)
     up = spawn("hopper", "up", "router", "recorder", "--connect", ep, "-o", str(out), "--log-dir",
-               str(tmp_path / "logs"), "--timeout", "60")
+               str(tmp_path / "logs"), "--timeout", "60", "--security-dir", str(sec))
     wait_until(lambda: "alive" in up.stdout() or up.poll() is not None, timeout=90.0, what="hopper up")
     assert up.poll() is None, up.stderr()
-    with Service("probe", ZenohSettings(connect=(ep,))) as probe:
+    assert "made bus credentials" in up.stdout()
+    with pytest.raises(HopperError):  # a secure bus by default: no login, no session
+        open_session(ZenohSettings(connect=(ep,), security=None))
+    with Service("probe", ZenohSettings(connect=(ep,), security=Security(sec))) as probe, \
+            Service("sim", ZenohSettings(connect=(ep,), security=Security(sec))) as sim:  # only the sim ticks
         assert {"router", "recorder"} <= alive_services(probe.session)
-        pub = probe.publisher(t.SIM_TICK)
+        pub = sim.publisher(t.SIM_TICK)
         wait_until(pub.has_subscribers, timeout=20.0, what="the recorder's subscription")
         pub.put(m.SimTick(1, 0, 1, 2_000_000))
         wait_until(lambda: _recorded(probe.session) >= 1, timeout=20.0, what="the tick recorded")
@@ -129,7 +136,8 @@ def test_up_starts_waits_and_stops_on_sigint(tmp_path: Path, spawn: Any, free_po
 
 def test_up_reports_a_service_that_dies(tmp_path: Path, spawn: Any, free_port: int) -> None:
     up = spawn("hopper", "up", "router", "recorder", "--connect", f"tcp/127.0.0.1:{free_port}",
-               "-o", str(tmp_path / "missing" / "x.mcap"), "--log-dir", str(tmp_path / "logs"), "--timeout", "60")
+               "-o", str(tmp_path / "missing" / "x.mcap"), "--log-dir", str(tmp_path / "logs"), "--timeout", "60",
+               "--security-dir", str(tmp_path / "security"))
     assert up.wait(90.0) == 2
     lines = up.stderr().strip().splitlines()
     assert len(lines) == 1 and "recorder exited with code 2" in lines[0], up.stderr()

@@ -52,7 +52,8 @@ def _sim_link(servos: Servos, zenoh: ZenohSettings) -> moteus.Transport:
     if not zenoh.connect:
         raise ConfigError("--connect", "the hopper_zenoh CAN link needs a router endpoint", [], source="cli")
     return _python_can(servos.interface, servos.channel, zenoh_connect=",".join(zenoh.connect),
-                       sender="motor_bridge", namespace=zenoh.namespace)
+                       sender="motor_bridge", namespace=zenoh.namespace,
+                       zenoh_security=str(zenoh.security.dir) if zenoh.security else None)
 
 
 # transports built here rather than by a moteus factory: name -> builder.  Other helpers add theirs here.

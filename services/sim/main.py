@@ -195,10 +195,10 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     fdcanusb_pty.add_args(parser)
 
 
-def _open_bus(channel: str, endpoint: str, namespace: str | None) -> can.BusABC:
+def _open_bus(channel: str, endpoint: str, namespace: str | None, security: str | None = None) -> can.BusABC:
     try:
         return can.Bus(interface="hopper_zenoh", channel=channel, zenoh_connect=endpoint, sender="sim",
-                       namespace=namespace)
+                       namespace=namespace, zenoh_security=security)
     except can.CanError as exc:
         raise ConfigError("--connect", f"cannot open the CAN link: {exc}", endpoint, source="cli") from None
 
@@ -217,7 +217,9 @@ def run(args: argparse.Namespace) -> int:
     if not common.zenoh.connect:
         raise ConfigError("--connect", "the sim's CAN link needs a router endpoint to connect to", [], source="cli")
     pty_bus = fdcanusb_pty.open_bus(args)  # hardware rehearsal: the servos behind a simulated fdcanusb
-    bus = pty_bus if pty_bus is not None else _open_bus(channel, common.zenoh.connect[0], common.zenoh.namespace)
+    bus = pty_bus if pty_bus is not None else _open_bus(channel, common.zenoh.connect[0], common.zenoh.namespace,
+                                                        str(common.zenoh.security.dir) if common.zenoh.security
+                                                        else None)
     try:
         with Service("sim", common.zenoh, info=info) as svc:
             svc.install_signal_handlers()
