@@ -156,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("SERVICE", f"unknown service (choose from {', '.join(SCRIPTS)})", unknown[0], "cli")
     extra = _extra_args(args.args, services)
     sec = None if args.insecure else bus_security.Security(
-        args.security_dir or os.environ.get(bus_security.ENV_DIR) or bus_security.DEFAULT_DIR)
+        Path(args.security_dir or os.environ.get(bus_security.ENV_DIR) or bus_security.DEFAULT_DIR))
     ZenohSettings(mode="client", connect=(args.connect,), namespace=args.namespace, security=sec)  # validate early
     if args.log_dir and not Path(args.log_dir).parent.is_dir():
         raise ConfigError("--log-dir", "parent folder does not exist", args.log_dir, source="cli")
