@@ -247,6 +247,7 @@ def test_malformed_raises_decode_error_naming_field(case: str, payload: bytes, f
 
 # ------------------------------------------------------------------------------------------ fuzzing
 def _decode_or_typed_error(payload: bytes) -> None:
+    _same_outcome(payload)  # and the fast codec decides as the reference codec does (below)
     try:
         msg = m.decode(payload)
     except DecodeError:
@@ -273,6 +274,8 @@ def test_envelopes_with_junk_fields_only_raise_decode_error(name: str, data: st.
     keys = sorted(d)
     for key in data.draw(st.lists(st.sampled_from(keys), max_size=3, unique=True)):
         d[key] = data.draw(MSGPACK_VALUES)
+    if data.draw(st.booleans()):  # and maybe one key missing
+        del d[data.draw(st.sampled_from(keys))]
     if data.draw(st.booleans()):
         d[data.draw(st.text(max_size=8))] = data.draw(MSGPACK_VALUES)
     _decode_or_typed_error(_pack(d))
@@ -286,3 +289,83 @@ def test_bit_flipped_payloads_only_raise_decode_error(name: str, data: st.DataOb
         i = data.draw(st.integers(0, len(wire) - 1))
         wire[i] = data.draw(st.integers(0, 255))
     _decode_or_typed_error(bytes(wire))
+
+
+# ----------------------------------------------------------------------------------------- fast codec = reference codec
+def _outcome(fn: Any, payload: bytes) -> tuple[str, Any]:
+    try:
+        return "ok", fn(payload)
+    except DecodeError as exc:
+        return "error", exc.field
+
+
+def _same_outcome(payload: bytes) -> None:
+    """The msgspec codec accepts exactly what the reference codec accepts, builds the same message (same
+    bytes again) and names the same field when it rejects."""
+    new, ref = _outcome(m.decode, payload), _outcome(m.reference_decode, payload)
+    assert new[0] == ref[0], (new, ref)
+    if new[0] == "ok":
+        assert type(new[1]) is type(ref[1])
+        assert m.encode(new[1]) == m.reference_encode(ref[1])
+    else:
+        assert new[1] == ref[1]
+
+
+@pytest.mark.parametrize(("name", "cls"), TYPES, ids=[n for n, _ in TYPES])
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_encode_gives_the_reference_bytes(name: str, cls: type[m.Message], data: st.DataObject) -> None:
+    msg = data.draw(message_strategy(cls))
+    assert m.encode(msg) == m.reference_encode(msg) == msgpack.packb(m.to_dict(msg), use_bin_type=True)
+
+
+def test_encode_takes_float_subclasses_as_plain_msgpack_does() -> None:
+    class F(float):
+        pass
+
+    msg = dataclasses.replace(example(m.SimTruth), foot_x_m=F(0.25))
+    assert m.encode(msg) == m.reference_encode(msg)
+    assert m.decode(m.encode(msg), m.SimTruth).foot_x_m == 0.25
+    with pytest.raises(TypeError):
+        m.encode(dataclasses.replace(example(m.SimTruth), foot_x_m=object()))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("case", "payload", "field"), MALFORMED, ids=[c[0] for c in MALFORMED])
+def test_malformed_corpus_same_as_reference(case: str, payload: bytes, field: str | None) -> None:
+    _same_outcome(payload)
+
+
+def test_edge_values_same_as_reference() -> None:
+    """Ints where floats go, floats where ints go, duplicate keys, keys in another order, float32."""
+    st_wire = _wire(m.SimTruth)
+    for payload in (
+        _pack(_wire(m.SimTruth, foot_x_m=3)),  # int for float: accepted as 3.0
+        _pack(_wire(m.SimTruth, foot_x_m=(1 << 64) - 1)),
+        _pack(_wire(m.SimTick, tick=1.0)),  # float for int: rejected
+        _pack(_wire(m.SimTick, tick=-(1 << 63))),
+        _pack(dict(reversed(list(st_wire.items())))),  # another key order
+        msgpack.packb(st_wire, use_single_float=True),  # float32 on the wire
+        _pack(_wire(m.JointState, hip_pos_rad=float("nan"))),
+        _pack(_wire(m.ControllerEvent, values={"a": 1, "b": float("-inf")})),
+        _pack(_wire(m.ControllerEvent, values={})),
+        _pack(_wire(m.Plan, jumps=[])),
+        _pack(_wire(m.StopRequest, reason="x" * m.MAX_STR_LEN)),
+        _pack(_wire(m.StopRequest, reason="x" * (m.MAX_STR_LEN + 1))),
+        _pack(_wire(m.StopRequest, reason="\u00e9" * 40)),
+        _pack(_wire(m.StopRequest, reason="\u00e9" * (m.MAX_STR_LEN // 2 + 1))),  # too many bytes, few enough chars
+        _pack({**_wire(m.StopRequest), **{f"k{i}": 1 for i in range(20)}}),
+        b"\x86\xa4type\xabStopRequest\xa1v\x01\xa8stamp_ns\x01\xa3seq\x02\xa6reason\xa1x\xa3seq\x05",  # dup key
+        b"\x85\xa4type\xabStopRequest\xa1v\x01\xa8stamp_ns\x01\xa3seq\x02\xa6reason\xa2\xff\xfe",  # bad utf-8
+    ):
+        _same_outcome(payload)
+
+
+def test_unknown_field_in_place_of_a_missing_optional_one_is_rejected() -> None:
+    """Same key count as a full Plan, but ``request_id`` (has a default) is missing and ``bogus`` is there."""
+    d = m.to_dict(example(m.Plan))
+    del d["request_id"]
+    d["bogus"] = 1
+    for decode in (m.decode, m.reference_decode):
+        with pytest.raises(DecodeError) as ei:
+            decode(_pack(d))
+        assert ei.value.field == "bogus"
