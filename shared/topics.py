@@ -145,6 +145,7 @@ ACCESS: dict[str, Access] = {
     PLAN.name: Access(("planner", "replay"), ("controller", "estimator", "motor_bridge")),
     COURSE.name: Access(("operator", "replay"), ("planner", "sim")),  # only the operator changes the course
     REPLAN_REQUEST.name: Access(("controller", "replay"), ("planner",)),
+    ARM.name: Access(("operator",), ("motor_bridge", "controller")),  # only the operator arms (hopper run does)
     STOP.name: Access(("operator", "replay"), ("controller", "motor_bridge", "sim", "planner", "estimator")),
     PLAN_QUERY.name: Access(("planner",), ("controller", "estimator")),
     CONTROLLER_STATE_QUERY.name: Access(("controller",), ()),
