@@ -1,7 +1,9 @@
 """Real time under load: a SCHED_FIFO loop keeps its deadlines beside CPU hogs at normal priority on every core.
 
-Asserts missed-deadline counts (behaviour), never wall-clock speed.  The hogs are bounded (they exit by themselves)
-and stopped by the test.  Skipped, with the reason, where the OS refuses SCHED_FIFO.
+Asserts the thread's policy and its missed-deadline count (behaviour), never wall-clock speed.  The same loop at
+normal priority is measured beside the same hogs and printed for the report, not asserted (on a quiet machine it may
+keep a 10 ms deadline too).  The hogs are bounded (they exit by themselves) and stopped by the test.  Skipped, with
+the reason, where the OS refuses SCHED_FIFO.
 """
 
 from __future__ import annotations
@@ -15,13 +17,16 @@ from hogs import cpu_hogs
 from shared import realtime
 from shared.realtime import RateKeeper
 
-RATE_HZ = 500.0
-TICKS = 500  # 1 s of a 500 Hz loop
+# 100 Hz: a 10 ms slot.  This 2-vCPU VM stalls even a SCHED_FIFO thread now and then (1-7.3 ms measured with a load
+# average of 11-17 from other jobs, partly host steal): at 500 Hz one run in five missed a slot that way, hogs or
+# not (bench/realtime.py shows the 500 Hz / 1 kHz figures).  A normal-priority loop beside the hogs stalls 4-43 ms.
+RATE_HZ = 100.0
+TICKS = 200  # 2 s
 RT_PRIORITY = 60  # above the services' (52-54), so a hopper stack running beside this test does not preempt it
 
 
 def _loop(priority: int | None, out: dict[str, object]) -> None:
-    """A 500 Hz rate-kept loop on this thread (SCHED_FIFO at ``priority``, or normal when None)."""
+    """A rate-kept loop on this thread (SCHED_FIFO at ``priority``, or normal when None)."""
     try:
         if priority is not None:
             realtime.LinuxSched().set_fifo(threading.get_native_id(), priority)
