@@ -61,14 +61,14 @@ def udp_echo(port: int, count: int) -> None:
             s.sendto(data, addr)
 
 
-def bus_pong(endpoint: str) -> None:
+def bus_pong(endpoint: str, inline: bool) -> None:
     """Answer every JointState with a JointCommand (source_seq = the state's seq) until SIGTERM."""
     with Service("bench_pong", ZenohSettings(connect=(endpoint,))) as svc:
         svc.install_signal_handlers()
         pub = svc.publisher(t.JOINT_COMMAND)
         zero = m.JointTarget(0.0, 0.0, 0.0, 0.0, 0.0)
         svc.subscribe(t.JOINT_STATE, lambda s: pub.put(
-            m.JointCommand(time.monotonic_ns(), pub.next_seq(), zero, zero, "staging", 0, s.seq)))
+            m.JointCommand(time.monotonic_ns(), pub.next_seq(), zero, zero, "staging", 0, s.seq)), inline=inline)
         svc.wait(120.0)
 
 
@@ -136,13 +136,16 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
     terminate(proc, 10.0)
 
 
-def bench_bus_rtt(endpoint: str, count: int, warmup: int) -> tuple[list[int], int]:
-    """Round trips JointState -> pong -> JointCommand; returns (RTTs in ns, payload bytes)."""
-    pong = _child("--role", "bus-pong", "--endpoint", endpoint)
+def bench_bus_rtt(endpoint: str, count: int, warmup: int, inline: bool = False) -> tuple[list[int], int]:
+    """Round trips JointState -> pong -> JointCommand; returns (RTTs in ns, payload bytes).
+
+    ``inline``: both ends' subscriptions run on zenoh's receive thread (``Service.subscribe(inline=True)``).
+    """
+    pong = _child("--role", "bus-pong", "--endpoint", endpoint, *(["--inline"] if inline else []))
     rtts: list[int] = []
     try:
         with Service("bench_ping", ZenohSettings(connect=(endpoint,))) as svc:
-            replies: queue.Queue[m.JointCommand] = svc.fifo(t.JOINT_COMMAND)
+            replies: queue.Queue[m.JointCommand] = svc.fifo(t.JOINT_COMMAND, inline=inline)
             pub = svc.publisher(t.JOINT_STATE)
             deadline = time.monotonic() + 30.0
             while True:  # handshake: pong's subscription and our reply path are both routed
@@ -250,15 +253,16 @@ def main() -> int:
                    help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--endpoint", default="", help=argparse.SUPPRESS)
+    p.add_argument("--inline", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--count", type=int, default=5000, help="round trips per transport (default %(default)s)")
     p.add_argument("--warmup", type=int, default=200, help="round trips not counted (default %(default)s)")
-    p.add_argument("--recorder-count", type=int, default=200_000, help="messages in the recorder run")
+    p.add_argument("--recorder-count", type=int, default=200_000, help="messages in the recorder run (0: skip it)")
     args = p.parse_args()
     if args.role == "udp-echo":
         udp_echo(args.port, args.count)
         return 0
     if args.role == "bus-pong":
-        bus_pong(args.endpoint)
+        bus_pong(args.endpoint, args.inline)
         return 0
     if args.role == "raw-pong":
         raw_pong(args.endpoint)
@@ -271,14 +275,16 @@ def main() -> int:
     try:
         bus, size = bench_bus_rtt(endpoint, args.count, args.warmup)
         raw = bench_raw_rtt(endpoint, args.count, args.warmup, size)
+        inline, _ = bench_bus_rtt(endpoint, args.count, args.warmup, inline=True)
         rows = [(f"raw UDP ping-pong, {UDP_SIZE} B", udp),
                 (f"plain zenoh client -> router -> client and back, {size} B", raw),
-                (f"hopper Service -> router -> Service and back, {size} B msgpack", bus)]
+                (f"hopper Service -> router -> Service and back, {size} B msgpack", bus),
+                ("  same, subscriptions inline (zenoh's receive thread)", inline)]
         print(f"{'transport':<62} {'p50 µs':>8} {'p99 µs':>8}")
         for label, rtt in rows:
             print(f"{label:<62} {percentiles(rtt)[0]:8.1f} {percentiles(rtt)[1]:8.1f}")
         with tempfile.TemporaryDirectory() as tmp:
-            for express in (True, False):
+            for express in (True, False) if args.recorder_count else ():
                 r = bench_recorder(endpoint, args.recorder_count, express, Path(tmp) / f"rec{express}.mcap")
                 print(f"recorder, {args.recorder_count} JointStates, sender express={express}: "
                       f"sent {r['sent_per_s']:,.0f} msg/s, recorded {r['recorded_per_s']:,.0f} msg/s sustained, "

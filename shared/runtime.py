@@ -259,10 +259,14 @@ class Service:
         return msg
 
     def subscribe(self, topic: t.Topic, callback: Callable[[Any], None], key: str | None = None,
-                  **params: str) -> None:
-        """FIFO subscription: ``callback(msg)`` for every valid message, in order (own thread).
+                  inline: bool = False, **params: str) -> None:
+        """FIFO subscription: ``callback(msg)`` for every valid message, in order.
 
-        Exceptions in the callback are logged and counted, never propagated.
+        By default the callback runs on a thread of its own, fed by zenoh through a queue.  ``inline=True``
+        runs it on zenoh's receive thread (``Callback(indirect=False)``): no thread hand-off, for the
+        control path.  An inline callback must return quickly and never block: while it runs, nothing
+        else arrives on this session.  Bad messages are dropped, counted and logged either way;
+        exceptions in the callback are logged and counted, never propagated.
         """
 
         def _cb(sample: zenoh.Sample) -> None:
@@ -276,7 +280,8 @@ class Service:
                 self.log.exception("handler error on %s", topic.name)
 
         k = key or (topic.pattern(self.ns) if "{" in topic.suffix and not params else topic.key(self.ns, **params))
-        self._declared.append(self.session.declare_subscriber(k, _cb))
+        handler: Any = zenoh.handlers.Callback(_cb, indirect=False) if inline else _cb
+        self._declared.append(self.session.declare_subscriber(k, handler))
 
     def subscribe_raw(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         """Undecoded subscription on any key expression (recorder, echo): ``callback(sample)`` in order.
@@ -293,16 +298,22 @@ class Service:
 
         self._declared.append(self.session.declare_subscriber(key, _cb))
 
-    def latest(self, topic: t.Topic, **params: str) -> Latest[Any]:
-        """Latest-value subscription for a state topic."""
+    def latest(self, topic: t.Topic, inline: bool = False, **params: str) -> Latest[Any]:
+        """Latest-value subscription for a state topic (``inline``: see :meth:`subscribe`)."""
         holder: Latest[Any] = Latest()
-        self.subscribe(topic, holder._set, **params)
+        self.subscribe(topic, holder._set, inline=inline, **params)
         return holder
 
-    def fifo(self, topic: t.Topic, maxsize: int = 0, **params: str) -> queue.Queue[Any]:
-        """FIFO queue subscription for commands and events."""
+    def fifo(self, topic: t.Topic, maxsize: int = 0, inline: bool = False, **params: str) -> queue.Queue[Any]:
+        """FIFO queue subscription for commands and events.
+
+        ``inline`` (see :meth:`subscribe`) needs an unbounded queue (``maxsize`` 0): a full queue would
+        block zenoh's receive thread.
+        """
+        if inline and maxsize:
+            raise ValueError("an inline fifo must be unbounded (maxsize=0): a full queue would block zenoh")
         q: queue.Queue[Any] = queue.Queue(maxsize)
-        self.subscribe(topic, q.put, **params)
+        self.subscribe(topic, q.put, inline=inline, **params)
         return q
 
     def queryable(self, topic: t.Topic, handler: Callable[[zenoh.Query], m.Message | None], **params: str) -> None:

@@ -6,9 +6,12 @@ from __future__ import annotations
 import json
 import queue
 import signal
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import pytest
 
 from shared import messages as m
 from shared import topics as t
@@ -56,17 +59,22 @@ def test_two_processes_through_router_third_sees_tokens(spawn: Any, router_proce
     assert spawn.procs[0].poll() is None  # the router survived it all
 
 
-def test_bad_payloads_and_failing_handlers_are_counted(router: ZenohSettings, wait_until: Callable[..., Any]) -> None:
-    """In one process: garbage, wrong types and a raising callback are dropped+counted; good messages flow on."""
+@pytest.mark.parametrize("inline", [False, True], ids=["thread", "inline"])
+def test_bad_payloads_and_failing_handlers_are_counted(router: ZenohSettings, wait_until: Callable[..., Any],
+                                                       inline: bool) -> None:
+    """In one process: garbage, wrong types and a raising callback are dropped+counted; good messages flow on
+    (also when the callback runs inline on zenoh's receive thread)."""
     got: queue.Queue[m.StopRequest] = queue.Queue()
+    threads: list[str] = []
 
     def handler(msg: m.StopRequest) -> None:
+        threads.append(type(threading.current_thread()).__name__)
         if msg.reason == "boom":
             raise RuntimeError("handler failure")
         got.put(msg)
 
     with Service("sink", router) as sink, Service("source", router) as source:
-        sink.subscribe(t.STOP, handler)
+        sink.subscribe(t.STOP, handler, inline=inline)
         pub = source.publisher(t.STOP)
         wait_until(pub.has_subscribers, timeout=20.0, what="the subscription")
         for payload in (b"", b"\x00\x01", m.encode(m.SimTick(1, 1, 5, 5)), b"\x81\xa4type\xa4Nope"):
@@ -81,12 +89,15 @@ def test_bad_payloads_and_failing_handlers_are_counted(router: ZenohSettings, wa
 
         replies = {s.service: s for s in query_status(source.session, timeout=2.0)}
         assert replies["sink"].dropped_bad == 5 and "router" in replies
+    # inline: zenoh's own receive thread (Python did not start it); else the subscriber's Python thread
+    assert threads == (["_DummyThread"] * 2 if inline else ["Thread"] * 2)
 
 
-def test_latest_and_fifo_subscriptions(router: ZenohSettings, wait_until: Callable[..., Any]) -> None:
+@pytest.mark.parametrize("inline", [False, True], ids=["thread", "inline"])
+def test_latest_and_fifo_subscriptions(router: ZenohSettings, wait_until: Callable[..., Any], inline: bool) -> None:
     with Service("a", router) as a, Service("b", router) as b:
-        latest = b.latest(t.SIM_TICK)
-        fifo = b.fifo(t.SIM_TICK)
+        latest = b.latest(t.SIM_TICK, inline=inline)
+        fifo = b.fifo(t.SIM_TICK, inline=inline)
         pub = a.publisher(t.SIM_TICK)
         wait_until(pub.has_subscribers, timeout=20.0, what="the subscriptions")
         for i in range(50):
@@ -95,3 +106,8 @@ def test_latest_and_fifo_subscriptions(router: ZenohSettings, wait_until: Callab
         msg = latest.wait(timeout=20.0, after=49)
         assert msg is not None and msg.tick == 49 and latest.count == 50
         assert latest.age_s() < float("inf")
+
+
+def test_an_inline_fifo_must_be_unbounded(router: ZenohSettings) -> None:
+    with Service("a", router) as a, pytest.raises(ValueError, match="unbounded"):
+        a.fifo(t.SIM_TICK, maxsize=4, inline=True)
