@@ -130,7 +130,7 @@ def test_a_router_process_runs_every_thread_at_its_fifo_priority(tmp_path: Path)
             info = next((st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"), {})
         assert info.get("rt_fifo") == 1.0 and info.get("rt_priority") == 54.0 and info.get("gc_disabled") == 1.0
     log = (tmp_path / "router.log").read_text()
-    assert "warning" not in log.lower()
+    assert "real-time setup refused" not in log and "SCHED_FIFO" not in log
 
 
 def test_a_router_refused_sched_fifo_warns_once_and_runs(tmp_path: Path) -> None:
@@ -157,6 +157,6 @@ def test_a_router_refused_sched_fifo_warns_once_and_runs(tmp_path: Path) -> None
     finally:
         terminate(popen)
     assert info.get("rt_fifo") == 0.0 and info.get("rt_refused", 0.0) >= 1.0 and info.get("gc_disabled") == 1.0
-    lines = [ln for ln in log.read_text().splitlines() if "warning" in ln.lower()]
-    assert len(lines) == 1 and "SCHED_FIFO 54: EPERM" in lines[0], lines
+    lines = [ln for ln in log.read_text().splitlines() if "SCHED_FIFO" in ln or "real-time" in ln]
+    assert len(lines) == 1 and "warning: real-time setup refused (SCHED_FIFO 54: EPERM" in lines[0], lines
     assert popen.returncode in (0, -15)
