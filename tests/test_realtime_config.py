@@ -127,7 +127,8 @@ def test_a_router_process_runs_every_thread_at_its_fifo_priority(tmp_path: Path)
             assert os.sched_getscheduler(tid) == os.SCHED_FIFO, tid
             assert os.sched_getparam(tid).sched_priority == 54
         with Service("probe", ZenohSettings.client(port)) as probe:  # and its status says so
-            info = next((st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"), {})
+            info: dict[str, float] = next(
+                (st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"), {})
         assert info.get("rt_fifo") == 1.0 and info.get("rt_priority") == 54.0 and info.get("gc_disabled") == 1.0
     log = (tmp_path / "router.log").read_text()
     assert "real-time setup refused" not in log and "SCHED_FIFO" not in log
@@ -151,8 +152,8 @@ def test_a_router_refused_sched_fifo_warns_once_and_runs(tmp_path: Path) -> None
             pg.procs.append(Proc("router", argv, popen))  # so wait_router sees an early exit
             wait_router(port, pg)
             with Service("probe", ZenohSettings.client(port)) as probe:
-                info = next((st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"),
-                            {})
+                info: dict[str, float] = next(
+                    (st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"), {})
             assert popen.poll() is None
     finally:
         terminate(popen)
