@@ -73,7 +73,7 @@ def test_apply_realtime_obeys_enabled_and_lockstep(clean_state: object) -> None:
     robot = load_robot(resolve_robot_path("sim_tuned"))
     sched = FakeSched()
     rep = apply_realtime("controller", robot, sched=sched)
-    assert rep is not None and rep.fifo and {c[2] for c in sched.calls if c[0] == "fifo"} == {52}
+    assert rep is not None and rep.fifo and {c[2] for c in sched.calls if c[0] == "fifo"} == {53}
     sched.calls.clear()
     rep = apply_realtime("controller", robot, lockstep=True, sched=sched)
     assert rep is not None and rep.skipped and sched.calls == []
