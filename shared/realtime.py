@@ -154,8 +154,26 @@ def configure_process(service: str, settings: ProcessSettings, sched: SchedOS | 
                       warn: Callable[[str], None] | None = None) -> SetupReport:
     """Apply ``settings`` to every thread of this process; warn in ONE line about what the OS refused; never raise
     for a refusal.  The garbage collector is disabled now (policy ``frozen``); :func:`finish_startup` freezes it."""
-    osapi: SchedOS = sched or LinuxSched()
     report = SetupReport(service, settings)
+    if sched is None and not hasattr(os, "sched_setscheduler"):  # not Linux: only the gc policy applies
+        report.refused.append(f"{'SCHED_FIFO' if settings.policy == 'fifo' else 'scheduling'}: "
+                              f"not available on {sys.platform}")
+    else:
+        _schedule(report, sched or LinuxSched())
+    if settings.gc == "frozen":
+        gc.disable()
+        report.gc_disabled = True
+        report.applied.append("gc disabled")
+    line = report.warning()
+    if line:
+        (warn or _stderr)(line)
+    _state["report"] = report
+    return report
+
+
+def _schedule(report: SetupReport, osapi: SchedOS) -> None:
+    """Affinity and policy for every thread of this process, into ``report``."""
+    settings = report.settings
     tids = osapi.threads()
     report.threads = len(tids)
 
@@ -184,15 +202,6 @@ def configure_process(service: str, settings: ProcessSettings, sched: SchedOS | 
         each(f"SCHED_FIFO {settings.priority}", lambda tid: osapi.set_fifo(tid, settings.priority))
     else:
         each(f"nice {settings.nice}", lambda tid: osapi.set_normal(tid, settings.nice))
-    if settings.gc == "frozen":
-        gc.disable()
-        report.gc_disabled = True
-        report.applied.append("gc disabled")
-    line = report.warning()
-    if line:
-        (warn or _stderr)(line)
-    _state["report"] = report
-    return report
 
 
 def skip_process_setup(service: str, why: str) -> SetupReport:

@@ -257,6 +257,16 @@ def test_normal_policy_sets_nice_and_keeps_gc(gc_restored: object) -> None:
     assert rep.refused == ["cpus [7]: none available (this machine has [0, 1])"]
 
 
+def test_an_os_without_sched_calls_warns_once_and_keeps_the_gc_policy(gc_restored: object,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    monkeypatch.delattr(os, "sched_setscheduler")
+    warnings: list[str] = []
+    rep = configure_process("sim", ProcessSettings(policy="fifo", priority=53, gc="frozen"), warn=warnings.append)
+    assert len(warnings) == 1 and "SCHED_FIFO: not available" in warnings[0]
+    assert not rep.fifo and rep.gc_disabled and not gc.isenabled() and rep.applied == ["gc disabled"]
+
+
 def test_process_settings_validation_names_the_field() -> None:
     with pytest.raises(ConfigError, match="priority"):
         build(ProcessSettings, {"policy": "fifo", "priority": 0})
