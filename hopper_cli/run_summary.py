@@ -90,6 +90,7 @@ class RunSummary:
     missed_ticks: int = 0  # over every loop that reports deadlines
     loop_p50_ms: float = math.nan  # the worst loop's lateness p50 / p99 (ms)
     loop_p99_ms: float = math.nan
+    loop_p99_of: str = ""  # the loop that p99 is from ("service/loop")
     no_status: list[str] = field(default_factory=list)  # services started but silent at the end (figures unknown)
 
     def to_json(self) -> dict[str, Any]:
@@ -102,9 +103,11 @@ class RunSummary:
         self.loops = loop_timings(statuses)
         self.missed_ticks = sum(lt.missed for lt in self.loops)
         p50s = [lt.p50_ms for lt in self.loops if math.isfinite(lt.p50_ms)]
-        p99s = [lt.p99_ms for lt in self.loops if math.isfinite(lt.p99_ms)]
+        timed = [lt for lt in self.loops if math.isfinite(lt.p99_ms)]
         self.loop_p50_ms = max(p50s) if p50s else math.nan
-        self.loop_p99_ms = max(p99s) if p99s else math.nan
+        self.loop_p99_ms = max(lt.p99_ms for lt in timed) if timed else math.nan
+        worst = max(timed, key=lambda lt: lt.p99_ms) if timed else None
+        self.loop_p99_of = f"{worst.service}/{worst.loop}" if worst else ""
         self.no_status = sorted(set(started) - set(statuses))
 
     def timing_lines(self) -> list[str]:
@@ -127,7 +130,7 @@ class RunSummary:
         missed = f"{self.missed_ticks} missed ticks" if self.loops else "missed ticks not reported"
         words = f"{self.safe_state_events} safe-state events, {missed}"
         if math.isfinite(self.loop_p99_ms):
-            words += f", loop p50 {self.loop_p50_ms:.2f} ms, p99 {self.loop_p99_ms:.2f} ms"
+            words += f", loop p50 {self.loop_p50_ms:.2f} ms, p99 {self.loop_p99_ms:.2f} ms ({self.loop_p99_of})"
         return words
 
 
