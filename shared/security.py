@@ -69,13 +69,13 @@ def role_of(name: str) -> str | None:
 
 
 def _check_private(path: Path) -> None:
-    """Refuse a secret (or its folder) that group or others can read, as ssh does."""
+    """Refuse a secret that group or others can read (as ssh does), or a folder they can write to."""
     try:
         mode = path.stat().st_mode
     except FileNotFoundError:
         raise HopperError(f"missing {path}: make the credentials with `hopper security init --dir "
                           f"{path.parent}`") from None
-    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+    if mode & ((stat.S_IWGRP | stat.S_IWOTH) if stat.S_ISDIR(mode) else (stat.S_IRWXG | stat.S_IRWXO)):
         raise HopperError(f"{path} is open to other users (mode {stat.S_IMODE(mode):04o}): "
                           f"chmod {'700' if path.is_dir() else '600'} it")
 

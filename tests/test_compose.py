@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from hopper_cli.procs import SCRIPTS
+from shared.security import DEFAULT_TLS_HOSTS, Security
 from shared.zenoh_config import ZenohSettings
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,16 +71,33 @@ def test_endpoints_agree() -> None:
     listen = _router_listen()
     proto, _, addr = listen.partition("/")
     host, _, port = addr.rpartition(":")
-    assert proto == "tcp" and host == "0.0.0.0" and port.isdigit()
-    ZenohSettings(mode="router", connect=(), listen=(listen,))  # a valid router config
-    expected = f"tcp/router:{port}"
+    assert proto == "tls" and host == "0.0.0.0" and port.isdigit()  # between containers: TLS (docs/security.md)
+    sec = Security(Path("/run/secrets"))
+    ZenohSettings(mode="router", connect=(), listen=(listen,), security=sec, user="router")  # a valid router config
+    expected = f"tls/router:{port}"
     for name, svc in SERVICES.items():
         if name == "router":
             continue
         assert _flag(svc["command"], "--connect") == [expected], name
         assert "--listen" not in svc["command"] and "--mode" not in svc["command"], name
         assert "router" in svc.get("depends_on", []), name
-        ZenohSettings(connect=(expected,))
+        ZenohSettings(connect=(expected,), security=sec, user=name)
+    assert "router" in DEFAULT_TLS_HOSTS  # the name the services dial is in the router's certificate
+
+
+def test_each_service_gets_only_its_own_credentials() -> None:
+    """Every container logs in as its own role with its own password; only the router holds the dictionary."""
+    files = {name: spec["file"] for name, spec in COMPOSE["secrets"].items()}
+    assert all(f.startswith("${HOPPER_SECURITY_DIR:?") for f in files.values())  # from outside the repo
+    for name, svc in SERVICES.items():
+        env = svc["environment"]
+        assert env["HOPPER_SECURITY_DIR"] == "/run/secrets" and env["HOPPER_ZENOH_USER"] == name, name
+        targets = {s["target"]: files[s["source"]].rsplit("/", 1)[1] for s in svc["secrets"]}
+        assert all(target == f for target, f in targets.items()), name  # as hopper security init names them
+        want = {f"{name}.password", "ca.pem"} | ({"router.users", "router.key", "router.pem"} if name == "router"
+                                                  else set())
+        assert set(targets) == want, name
+
 
 
 def test_nothing_scouts_or_uses_host_network() -> None:

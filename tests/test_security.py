@@ -296,20 +296,31 @@ def test_listening_peer_enforces_the_policy(creds: security.Security, wait_until
 
 
 def test_tls_on_loopback_with_the_deployment_ca(creds: security.Security, wait_until: Callable[..., Any]) -> None:
-    port = free_loopback_port()
-    tls_ep = f"tls/localhost:{port}"
-    router = ZenohSettings(mode="router", connect=(), listen=(tls_ep,), security=creds, user="router")
+    """The two-machine layout on loopback: the router listens on tcp for the control path and on tls for the
+    laptop; the controller (the laptop side here) connects over tls, the bridge over tcp."""
+    port, tcp_port = free_loopback_port(), free_loopback_port()
+    tls_ep, tcp_ep = f"tls/localhost:{port}", f"tcp/127.0.0.1:{tcp_port}"
+    router = ZenohSettings(mode="router", connect=(), listen=(tcp_ep, tls_ep), security=creds, user="router")
+    # as in a compose container: a folder with only the service's own password and the CA
+    own = creds.dir.parent / f"controller-only-{time.monotonic_ns()}"
+    own.mkdir(mode=0o700)
+    for f in ("controller.password", "ca.pem"):
+        (own / f).write_bytes((creds.dir / f).read_bytes())
+        os.chmod(own / f, 0o600)
     with Service("router", router):
-        client = ZenohSettings(connect=(tls_ep,), security=creds)
-        with Service("controller", client) as ctl, Service("motor_bridge", client) as bridge:
+        client = ZenohSettings(connect=(tls_ep,), security=security.Security(own))
+        local = ZenohSettings(connect=(tcp_ep,), security=creds)
+        with Service("controller", client) as ctl, Service("motor_bridge", local) as bridge:
             commands = bridge.fifo(t.JOINT_COMMAND)
             pub = ctl.publisher(t.JOINT_COMMAND)
             wait_until(pub.has_subscribers, timeout=10.0, what="the bridge's subscription")
             pub.put(replace(example(m.JointCommand), seq=7))
             assert commands.get(timeout=10.0).seq == 7
-        assert client.connect == (tls_ep,)
+        with pytest.raises(HopperError, match="missing"):  # the folder holds no other role's password
+            open_session(client, "motor_bridge")
         with pytest.raises(HopperError):  # plain TCP to the TLS port
             open_session(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), security=creds), "controller")
-        other = security.init(creds.dir.parent / f"other-{time.monotonic_ns()}")  # another deployment's CA
-        with pytest.raises(HopperError):
+        other = security.init(creds.dir.parent / f"other-{time.monotonic_ns()}")  # the right password, but
+        (other.dir / "controller.password").write_bytes((own / "controller.password").read_bytes())  # the CA
+        with pytest.raises(HopperError):                                          # of another deployment
             open_session(ZenohSettings(connect=(tls_ep,), security=other), "controller")
