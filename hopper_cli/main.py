@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("hopper_cli.export", "export a log, e.g. --foxglove for JSON channels"),
     "foxglove": ("hopper_cli.foxglove_server", "serve the live bus to Foxglove over WebSocket"),
     "security": ("hopper_cli.security", "bus credentials and access-control policy: 'hopper security init'"),
+    "servo": ("hopper_cli.servo", "bring-up: 'hopper servo check' (servos vs robot file), 'hopper servo watch'"),
+    "stop": ("hopper_cli.stop", "the e-stop: publish a StopRequest to the running stack"),
 }
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from hopper_cli import hardware
 from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
+from hopper_cli.stop import send_stop
 from shared import messages as m
 from shared import security as bus_security
 from shared import topics as t
@@ -265,14 +266,18 @@ def run(args: argparse.Namespace) -> int:
             (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in pg.procs}))
             say("all services up; running")
             printed = 0
-            while not mon.finished.wait(0.2):
-                printed = _flush_lines(mon, printed, say)
-                dead = pg.dead()
-                if dead:
-                    mon.fail(f"service {dead[0].exit_message()}")
-                elif time.monotonic() - t0 > args.timeout_s:
-                    mon.fail(f"timed out after {args.timeout_s:.0f} s in state {mon.state}, "
-                             f"jump {mon.jump}/{mon.n_jumps}")
+            try:
+                while not mon.finished.wait(0.2):
+                    printed = _flush_lines(mon, printed, say)
+                    dead = pg.dead()
+                    if dead:
+                        mon.fail(f"service {dead[0].exit_message()}")
+                    elif time.monotonic() - t0 > args.timeout_s:
+                        mon.fail(f"timed out after {args.timeout_s:.0f} s in state {mon.state}, "
+                                 f"jump {mon.jump}/{mon.n_jumps}")
+            except KeyboardInterrupt:  # Ctrl-C: the e-stop first, then the normal shutdown (bridge stops servos)
+                send_stop(svc, "Ctrl-C in hopper run", timeout_s=0.5)
+                mon.fail("interrupted (Ctrl-C): StopRequest sent, services stopped")
             _explain_death(mon, pg, out)
             _flush_lines(mon, printed, say)
             mon.finished.set()
