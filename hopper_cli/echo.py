@@ -8,6 +8,7 @@ One line per message: ``<key> <message as JSON>``.  Payloads that do not decode 
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import queue
 import sys
@@ -36,10 +37,17 @@ def resolve_key(key: str, namespace: str | None) -> str:
     if topic is not None and topic.kind != "liveliness":
         return topic.pattern(namespace)
     try:
-        return str(zenoh.KeyExpr(key))
+        expr = zenoh.KeyExpr(key)
     except zenoh.ZError as exc:
         raise ConfigError("KEY", f"not a topic name or valid key expression ({str(exc).split(' at /')[0]})", key,
                           source="cli") from None
+    patterns = [zenoh.KeyExpr(tp.pattern(namespace)) for tp in t.BY_NAME.values()]
+    namespaced = [zenoh.KeyExpr(tp.pattern("*")) for tp in t.BY_NAME.values()]  # another robot's namespace
+    if not any(expr.intersects(p) for p in (*patterns, *namespaced)):  # a typo would print nothing for ever
+        close = difflib.get_close_matches(key, [*t.BY_NAME, *(str(p) for p in patterns)], n=3, cutoff=0.5)
+        hint = f"; did you mean {' or '.join(close)}?" if close else f" (topic names: {', '.join(sorted(t.BY_NAME))})"
+        raise ConfigError("KEY", f"matches no hopper topic{hint}", key, source="cli")
+    return str(expr)
 
 
 def _json_default(obj: Any) -> Any:

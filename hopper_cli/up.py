@@ -30,7 +30,7 @@ from shared.runtime import alive_services
 from shared.service_cli import apply_overrides, describe_realtime
 from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, open_session
 
-DEFAULT_SERVICES = ("router", "recorder", "planner", "estimator", "controller", "sim")
+DEFAULT_SERVICES = ("router", "recorder", "planner", "estimator", "controller", "sim", "motor_bridge")
 POLL_S = 0.1  # how often running children are checked for an unexpected exit
 
 
