@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.timeout > 0:
         raise ConfigError("--timeout", "must be > 0", args.timeout, source="cli")
     settings = settings_from_args(args)
-    with Service("estop", settings) as svc:
+    with Service("stop", settings) as svc:  # the operator role's e-stop session on a secure bus
         delivered = send_stop(svc, args.reason, args.timeout, args.repeat)
     if delivered:
         print(f"hopper stop: StopRequest sent on {t.STOP.key(settings.namespace)} ({args.reason})")

@@ -53,7 +53,7 @@ def test_default_up_set_runs_a_lockstep_sim_that_advances(tmp_path: Path, spawn:
     assert "motor_bridge" in DEFAULT_SERVICES and "sim" in DEFAULT_SERVICES
     ep = f"tcp/127.0.0.1:{free_port}"
     up = spawn("hopper", "up", "--connect", ep, "-o", str(tmp_path / "up.mcap"), "--log-dir", str(tmp_path / "logs"),
-               "--timeout", "120")
+               "--timeout", "120", "--insecure")  # an open bus, so that this test can look at it
     wait_until(lambda: "alive" in up.stdout() or up.poll() is not None, timeout=150.0, what="hopper up")
     assert up.poll() is None, up.stderr()
 
@@ -61,6 +61,8 @@ def test_default_up_set_runs_a_lockstep_sim_that_advances(tmp_path: Path, spawn:
         with open_session(ZenohSettings(connect=(ep,))) as s:
             return next((st.info.get("tick", 0.0) for st in query_status(s, timeout=1.0) if st.service == "sim"), 0.0)
 
+    assert sim_tick() < 50  # a disarmed bridge holds the lockstep clock (the operator's go comes first)
+    assert hopper(["arm", "--connect", ep, "--insecure", "--timeout-s", "90", "--reason", "test"]) == 0
     wait_until(lambda: sim_tick() >= 50, timeout=60.0, what="the lockstep sim to advance 50 ticks")
     up.signal(signal.SIGINT)
     assert up.wait(60.0) == 0, up.stderr()
