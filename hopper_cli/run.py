@@ -282,8 +282,8 @@ def run(args: argparse.Namespace) -> int:
             _flush_lines(mon, printed, say)
             mon.finished.set()
             # every service's status (deadline accounting) while all still run, before any is stopped
-            statuses = {st.service: st.info for st in query_status(svc.session, svc.ns, timeout=3.0)}
             started = [p.name for p in pg.procs]
+            statuses = _collect_statuses(svc, set(started))
         codes = pg.stop_all()
     log_path = out / "run.mcap"
     summary = _summarize(log_path, course.goal_x_m, mon, codes)
@@ -335,6 +335,18 @@ def _explain_death(mon: Monitor, pg: ProcessGroup, out: Path, wait_s: float = 3.
     except subprocess.TimeoutExpired:
         return  # still running: it hung or lost its session; the liveliness message stands
     mon.failure = f"service {procs[0].exit_message()}"
+
+
+def _collect_statuses(svc: Service, names: set[str],
+                      timeouts_s: tuple[float, ...] = (3.0, 5.0)) -> dict[str, dict[str, float]]:
+    """Each started service's status info; a service that is slow to answer (a busy recorder) is asked again."""
+    out: dict[str, dict[str, float]] = {}
+    for timeout in timeouts_s:
+        out.update({st.service: st.info for st in query_status(svc.session, svc.ns, timeout=timeout)
+                    if st.service in names})
+        if names <= set(out):
+            break
+    return out
 
 
 def _flush_lines(mon: Monitor, printed: int, say: object) -> int:

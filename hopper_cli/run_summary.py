@@ -118,7 +118,8 @@ class RunSummary:
                    if math.isfinite(lt.p99_ms) else "")
             lines.append(f"loop {lt.service}/{lt.loop}: {lt.ticks} ticks, {lt.missed} missed{pct}")
         if self.no_status:
-            lines.append(f"no status at the end from: {', '.join(self.no_status)} (their missed ticks are unknown)")
+            lines.append(f"no status at the end from: {', '.join(self.no_status)} (their figures are not in this "
+                         "report)")
         return lines
 
     def clean(self) -> bool:

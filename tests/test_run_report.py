@@ -98,7 +98,7 @@ def test_a_run_without_deadline_figures_does_not_claim_zero_missed_ticks() -> No
     s.add_statuses({}, started=["motor_bridge"])
     line, _ = final_line(s, 1.0, "s.json", "r.mcap")
     assert "missed ticks not reported" in line and "0 missed ticks" not in line
-    assert s.timing_lines() == ["no status at the end from: motor_bridge (their missed ticks are unknown)"]
+    assert s.timing_lines() == ["no status at the end from: motor_bridge (their figures are not in this report)"]
     assert LoopTiming("a", "b", 1, 0).missed == 0
 
 
@@ -136,3 +136,13 @@ def test_viewers_come_and_go_on_the_bus_without_failing_the_run(router: ZenohSet
         controller.close()
         wait_until(lambda: ("controller", False) in seen, timeout=10.0, what="the controller's token gone")
     assert mon.finished.is_set() and mon.failure == "service controller died (its liveliness token is gone)"
+
+
+def test_statuses_are_collected_from_the_started_services_only(router: ZenohSettings) -> None:
+    from hopper_cli.run import _collect_statuses
+
+    with Service("run", router) as run_svc, Service("estimator", router) as est, Service("foxglove", router):
+        est.track(DeadlineStats(0.002))
+        got = _collect_statuses(run_svc, {"estimator", "controller"}, timeouts_s=(1.0, 1.0))
+    assert set(got) == {"estimator"}  # the viewer is not reported; the silent controller is simply missing
+    assert got["estimator"]["deadline_ticks"] == 0.0
