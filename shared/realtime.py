@@ -248,9 +248,10 @@ def finish_startup() -> None:
 def process_info() -> dict[str, float]:
     """This process's scheduling for its ServiceStatus info: ``rt_fifo`` (1 = SCHED_FIFO in force),
     ``rt_priority``, ``rt_refused`` (refusals at start-up), ``gc_disabled``, ``gc_pending`` (objects allocated and
-    not freed since the last collection: a leak shows as growth)."""
+    not freed since the last collection: a leak shows as growth), ``gc_frozen`` (objects frozen after start-up)."""
     report = _state.get("report")
-    out = {"gc_disabled": float(not gc.isenabled()), "gc_pending": float(gc.get_count()[0])}
+    out = {"gc_disabled": float(not gc.isenabled()), "gc_pending": float(gc.get_count()[0]),
+           "gc_frozen": float(gc.get_freeze_count())}
     if report is not None:
         out.update(rt_fifo=float(report.fifo), rt_priority=float(report.settings.priority if report.fifo else 0),
                    rt_refused=float(len(report.refused)))

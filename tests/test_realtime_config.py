@@ -130,6 +130,7 @@ def test_a_router_process_runs_every_thread_at_its_fifo_priority(tmp_path: Path)
             info: dict[str, float] = next(
                 (st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"), {})
         assert info.get("rt_fifo") == 1.0 and info.get("rt_priority") == 54.0 and info.get("gc_disabled") == 1.0
+        assert info.get("gc_frozen", 0.0) > 1000.0  # the start-up heap, frozen once the session was up
     log = (tmp_path / "router.log").read_text()
     assert "real-time setup refused" not in log and "SCHED_FIFO" not in log
 
