@@ -144,6 +144,14 @@ class Servos:
     # shows its plan-wait token (topics.PLAN_WAIT: it holds its answer until the planner's reply, at most
     # control.lockstep_plan_wait_s); without the token the wait is lockstep_wait_s
     lockstep_answer_wait_s: float = field(default=20.0, metadata=_within(0.0, 600.0, "s", gt=True))
+    # where the controller's joint PD runs (issue 14): "bridge" evaluates it on the last measured state once per
+    # tick and sends pure torque; "servo" sends the targets with kp_scale / kd_scale and the servo runs the PD at
+    # its own rate on its own measurement (moteus position mode), independent of the loop's rate and latency
+    pd_in: Literal["bridge", "servo"] = "bridge"
+    # the servos' configured position-loop gains (moteus servo.pid_position.kp / kd, servo side), which the
+    # kp_scale / kd_scale of pd_in = "servo" multiply; the sim's are sim.servo_kp_nm_per_rev / servo_kd_nms_per_rev
+    pid_kp_nm_per_rev: float = field(default=50.0, metadata=_pos("Nm/rev"))
+    pid_kd_nms_per_rev: float = field(default=1.0, metadata=_pos("Nm s/rev"))
 
     def validate(self) -> None:
         if self.hip.id == self.knee.id:

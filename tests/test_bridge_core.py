@@ -10,6 +10,7 @@ import pytest
 from moteus.protocol import Mode, Register
 
 from services.motor_bridge.core import (
+    SERVO_NAMES,
     STOP,
     AuxEncoderSource,
     BoomReading,
@@ -17,6 +18,7 @@ from services.motor_bridge.core import (
     BridgeState,
     JointMap,
     NoEncoderSource,
+    ServoCommand,
     ServoReply,
     make_encoder_source,
 )
@@ -201,6 +203,45 @@ def run_until_safe(rig: Rig, ticks: int = 30) -> int:
         if rig.core.state is not BridgeState.ACTIVE:
             return rig.k - 1
     raise AssertionError("never left ACTIVE")
+
+
+def _servo_law(cmd: ServoCommand, kp_per_rev: float, kd_per_rev: float, pos_rev: float, vel_rps: float) -> float:
+    """moteus position mode at the instant of the command (services/sim/servos.py implements the same law)."""
+    target_rev = cmd.position_rev if math.isfinite(cmd.position_rev) else pos_rev  # NaN: hold where it is
+    return (kp_per_rev * cmd.kp_scale * (target_rev - pos_rev) + kd_per_rev * cmd.kd_scale
+            * (cmd.velocity_rps - vel_rps) + cmd.torque_nm)
+
+
+def test_pd_in_servo_sends_targets_and_scales_that_give_the_joint_pd(servos: Servos) -> None:
+    """servos.pd_in = "servo": the same joint PD, evaluated by the servo's own loop on its own measurement, gives
+    the torque the bridge would have computed (servo side), for a geared and a direct joint."""
+    rig = Rig(servos, pd_in="servo")
+    rig.core.on_controller_alive(True)
+    hip_t, knee_t = target(q=0.3, qd=0.2, kp=20.0, kd=0.3, ff=0.25), target(q=-2.1, kp=9.0, kd=0.5, ff=-0.5)
+    rig.tick(cmd_for_last=True, hip=hip_t, knee=knee_t)
+    out = rig.tick()
+    for name, t_, (q, qd) in (("hip", hip_t, (0.1, 0.5)), ("knee", knee_t, (-2.0, -1.0))):
+        jm, cmd = JointMap.from_config(getattr(servos, name)), out[name]
+        assert not cmd.stop and math.isfinite(cmd.position_rev)
+        assert cmd.position_rev == pytest.approx(jm.servo_rev(t_.q_des_rad))
+        servo_nm = _servo_law(cmd, servos.pid_kp_nm_per_rev, servos.pid_kd_nms_per_rev, jm.servo_rev(q),
+                              jm.servo_rps(qd))
+        joint_nm = t_.kp_nm_per_rad * (t_.q_des_rad - q) + t_.kd_nms_per_rad * (t_.qd_des_radps - qd) + t_.tau_ff_nm
+        assert jm.joint_torque(servo_nm) == pytest.approx(joint_nm)
+        assert cmd.max_torque_nm == pytest.approx(servos.torque_limit_nm / jm.gear_ratio)
+
+
+def test_pd_in_servo_safe_state_damps_in_the_servo(servos: Servos) -> None:
+    rig = Rig(servos, pd_in="servo")
+    rig.core.on_controller_alive(True)
+    rig.tick(cmd_for_last=True, hip=target(ff=2.0))
+    run_until_safe(rig)
+    out = rig.tick()
+    for name in SERVO_NAMES:
+        jm, cmd = JointMap.from_config(getattr(servos, name)), out[name]
+        assert cmd.kp_scale == 0.0 and cmd.torque_nm == 0.0 and cmd.velocity_rps == 0.0
+        servo_nm = _servo_law(cmd, servos.pid_kp_nm_per_rev, servos.pid_kd_nms_per_rev, 0.0, jm.servo_rps(1.5))
+        assert jm.joint_torque(servo_nm) == pytest.approx(-servos.damping_kd * 1.5)
 
 
 def test_stale_command_enters_damping_within_the_staleness(servos: Servos) -> None:

@@ -841,18 +841,22 @@ class ControllerCore:
                 kp: tuple[float, float], kd: tuple[float, float]) -> Command:
         """Build the command; limit the torque it gives at the measured state to ``servos.torque_limit_nm``.
 
-        Limiting moves the feedforward so that PD + feedforward equals the limit at this sample.
+        Limiting moves the feedforward so that PD + feedforward equals the limit at this sample -- when the PD is
+        evaluated at this sample (``servos.pd_in = "bridge"``).  A PD running in the servo (``"servo"``) moves on
+        from this sample, so a moved feedforward would stay on as a bias: there the servo's own torque limit
+        (``maximum_torque``) limits, and the clip is only counted.
         """
         th = kp[0] * (q_des[0] - inp.hip_pos_rad) + kd[0] * (0.0 - inp.hip_vel_radps) + tau_ff[0]
         tk = kp[1] * (q_des[1] - inp.knee_pos_rad) + kd[1] * (0.0 - inp.knee_vel_radps) + tau_ff[1]
         ff_h, ff_k = tau_ff
         lim = self._limit
+        fold = self.robot.servos.pd_in == "bridge"
         clipped = False
         if abs(th) > lim:  # False for NaN: an unusable measurement has nothing to limit against
-            ff_h += math.copysign(lim, th) - th
+            ff_h += (math.copysign(lim, th) - th) if fold else 0.0
             clipped = True
         if abs(tk) > lim:
-            ff_k += math.copysign(lim, tk) - tk
+            ff_k += (math.copysign(lim, tk) - tk) if fold else 0.0
             clipped = True
         if clipped:
             self.clip_count += 1

@@ -96,6 +96,20 @@ class JointMap:
         """Joint torque (Nm) -> servo output torque (Nm)."""
         return self.sign * joint_nm / self.gear_ratio
 
+    def servo_rev(self, q_rad: float) -> float:
+        """Joint angle (rad) -> servo output position (rev)."""
+        return (self.sign * self.gear_ratio * q_rad + self.zero_offset_rad) / TAU
+
+    def servo_rps(self, qd_radps: float) -> float:
+        """Joint velocity (rad/s) -> servo output velocity (rev/s)."""
+        return self.sign * self.gear_ratio * qd_radps / TAU
+
+    def gain_scale(self, joint_gain: float, servo_gain_per_rev: float) -> float:
+        """A joint-side PD gain (Nm/rad or Nm s/rad) as the scale of a servo-side gain (Nm/rev or Nm s/rev):
+        tau_servo = s tau_joint / g and a joint error dq is s g dq / 2 pi rev, so the scale is
+        joint_gain 2 pi / (g^2 servo_gain)."""
+        return joint_gain * TAU / (self.gear_ratio ** 2 * servo_gain_per_rev)
+
 
 # ------------------------------------------------------------------------------------------- replies
 def _num(values: Mapping[int, object], reg: int) -> float:
@@ -217,11 +231,16 @@ def make_encoder_source(spec: str, servos: config.Servos) -> EncoderSource:
 # ------------------------------------------------------------------------------------------- commands
 @dataclass(frozen=True)
 class ServoCommand:
-    """One servo's command this tick, servo side: moteus stop, or pure torque with a torque limit."""
+    """One servo's command this tick, servo side: moteus stop, or position mode with a torque limit: pure torque
+    (the defaults: ``position_rev`` NaN, scales 0) or, with ``servos.pd_in = "servo"``, the PD targets and gains."""
 
     stop: bool
     torque_nm: float = 0.0
     max_torque_nm: float = 0.0
+    position_rev: float = math.nan
+    velocity_rps: float = 0.0
+    kp_scale: float = 0.0
+    kd_scale: float = 0.0
 
 
 STOP = ServoCommand(stop=True)
@@ -520,13 +539,31 @@ class BridgeCore:
             meas = self._measured[name]
             tau = (target.kp_nm_per_rad * (q_des - meas.q_rad) + target.kd_nms_per_rad * (target.qd_des_radps
                    - meas.qd_radps) + target.tau_ff_nm)
-            out[name] = self._torque_command(name, tau)
+            cmd = self._torque_command(name, tau)  # counts a clamp of the PD torque at the last measured state
+            if self.cfg.pd_in == "servo":
+                cmd = self._servo_pd_command(name, target, q_des, cmd.max_torque_nm)
+            out[name] = cmd
         return out
+
+    def _servo_pd_command(self, name: str, target: m.JointTarget, q_des: float, max_torque_nm: float
+                          ) -> ServoCommand:
+        """The PD targets and gains for the servo's own position loop (``servos.pd_in = "servo"``)."""
+        jm, cfg = self.maps[name], self.cfg
+        lim = cfg.torque_limit_nm
+        ff = min(max(target.tau_ff_nm, -lim), lim)
+        return ServoCommand(stop=False, torque_nm=jm.servo_torque(ff), max_torque_nm=max_torque_nm,
+                            position_rev=jm.servo_rev(q_des), velocity_rps=jm.servo_rps(target.qd_des_radps),
+                            kp_scale=jm.gain_scale(target.kp_nm_per_rad, cfg.pid_kp_nm_per_rev),
+                            kd_scale=jm.gain_scale(target.kd_nms_per_rad, cfg.pid_kd_nms_per_rev))
 
     def _safe_commands(self) -> dict[str, ServoCommand]:
         if self.cfg.safe_mode == "stop":
             return dict.fromkeys(SERVO_NAMES, STOP)
         self._clamps_this_tick = 0
+        if self.cfg.pd_in == "servo":  # damping in the servo's own loop: zero-velocity target, no position term
+            return {name: ServoCommand(stop=False, max_torque_nm=self.cfg.torque_limit_nm / jm.gear_ratio,
+                                       kd_scale=jm.gain_scale(self.cfg.damping_kd, self.cfg.pid_kd_nms_per_rev))
+                    for name, jm in self.maps.items()}
         return {name: self._torque_command(name, -self.cfg.damping_kd * self._measured[name].qd_radps)
                 for name in SERVO_NAMES}
 

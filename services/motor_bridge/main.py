@@ -28,7 +28,6 @@ import argparse
 import asyncio
 import collections
 import logging
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -56,6 +55,7 @@ from shared import topics
 from shared.config import RobotConfig, Servos
 from shared.errors import ConfigError, HopperError
 from shared.kinematics import RigKinematics
+from shared.realtime import RateKeeper
 from shared.runtime import Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
 from shared.zenoh_config import ZenohSettings
@@ -66,19 +66,9 @@ STOP_POLL_S = 0.1  # a long wait checks the stop event this often
 STOP_ALL = dict.fromkeys(SERVO_NAMES, STOP)
 ALIVE_QUERY_TIMEOUT_S = 1.0  # bound of the start-up liveliness query (it returns as soon as the router answered)
 TIMING_WINDOW = 4096  # durations kept per phase for the status percentiles
-FINE_SLEEP_NS = 1_500_000  # asyncio timers fire up to ~1 ms late; the last 1.5 ms of a wait is a blocking sleep
 log = logging.getLogger(f"hopper.{SERVICE}")
 
 
-async def _sleep_until(t_ns: int) -> None:
-    """Sleep until monotonic ``t_ns``: asyncio's ~1 ms timer for the bulk, a blocking sleep for the rest."""
-    delay = t_ns - time.monotonic_ns()
-    if delay > FINE_SLEEP_NS:
-        await asyncio.sleep((delay - FINE_SLEEP_NS) * 1e-9)
-    delay = t_ns - time.monotonic_ns()
-    if delay > 0:
-        time.sleep(delay * 1e-9)
-    await asyncio.sleep(0)  # run the bus callbacks that queued up meanwhile
 
 
 def make_controllers(servos: Servos, encoders: EncoderSource, transport: moteus.Transport
@@ -216,8 +206,9 @@ class BridgeService:
     def _frame(self, controller: moteus.Controller, cmd: ServoCommand) -> Any:
         if cmd.stop:
             return controller.make_stop(query=True)
-        return controller.make_position(position=math.nan, velocity=0.0, feedforward_torque=cmd.torque_nm,
-                                        kp_scale=0.0, kd_scale=0.0, maximum_torque=cmd.max_torque_nm,
+        return controller.make_position(position=cmd.position_rev, velocity=cmd.velocity_rps,
+                                        feedforward_torque=cmd.torque_nm, kp_scale=cmd.kp_scale,
+                                        kd_scale=cmd.kd_scale, maximum_torque=cmd.max_torque_nm,
                                         watchdog_timeout=self.servos.watchdog_timeout_s, query=True)
 
     async def _cycle(self, commands: dict[str, ServoCommand]) -> dict[str, ServoReply] | None:
@@ -342,17 +333,14 @@ class BridgeService:
         return lambda: self.core.command_source_seq >= seq or not self.core.controller_alive
 
     async def _run_realtime(self) -> None:
-        period = self.period_ns
-        slot = time.monotonic_ns()
+        """One tick per slot of ``control.rate_hz`` (shared.realtime.RateKeeper: missed slots are counted and
+        skipped, never made up in a burst)."""
+        rate = RateKeeper(1e9 / self.period_ns, stop=self.svc.stop_event)
+        self.svc.track(rate)
         while not self.svc.stop_event.is_set():
-            await _sleep_until(slot)
-            now = time.monotonic_ns()
-            behind = (now - slot) // period
-            if behind > 0:  # whole slots passed: skip them, do not burst
-                self.missed_ticks += behind
-                slot += behind * period
-            await self._tick(now)
-            slot += period
+            self.missed_ticks += rate.wait()
+            await asyncio.sleep(0)  # run the bus callbacks (commands) that queued up while it slept
+            await self._tick(time.monotonic_ns())
 
     async def run(self) -> None:
         """Start-up, the tick loop until SIGINT/SIGTERM, then stop both servos."""

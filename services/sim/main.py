@@ -159,30 +159,28 @@ class SimShell:
                     next_free = max(next_free + period_s, time.monotonic() - period_s)
 
     def run_realtime(self, stop: threading.Event) -> None:
-        """Step on a monotonic timer in a thread; answer frames here as they come."""
-        stepper = threading.Thread(target=self._step_on_timer, args=(stop,), name="sim-clock", daemon=True)
-        stepper.start()
-        try:
-            while not stop.is_set():
-                msg = self.bus.recv(RECV_POLL_S)
-                if msg is not None:
-                    with self.lock:
-                        self.on_frame(msg)
-        finally:
-            stop.set()
-            stepper.join(timeout=1.0)
-
-    def _step_on_timer(self, stop: threading.Event) -> None:
+        """Answer frames as they come and step on the monotonic clock, in this one thread (no GIL hand-off between
+        a stepping and a receiving thread); the clock starts at the first frame (as in lockstep, the rig stands
+        still until the bridge talks to it).  A step more than a period late re-anchors the clock (no burst)."""
         period_s = self.core.period_ns * 1e-9
-        deadline = time.monotonic() + period_s
-        while not stop.wait(max(0.0, deadline - time.monotonic())):
-            with self.lock:
-                if not self.paused:
-                    self.advance()
-            deadline += period_s
-            if time.monotonic() - deadline > period_s:  # more than a period late: re-anchor, don't burst
-                self.counts["overruns"] += 1
-                deadline = time.monotonic() + period_s
+        deadline: float | None = None
+        while not stop.is_set():
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                with self.lock:
+                    if not self.paused:
+                        self.advance()
+                deadline += period_s
+                if time.monotonic() - deadline > period_s:
+                    self.counts["overruns"] += 1
+                    deadline = time.monotonic() + period_s
+                continue
+            msg = self.bus.recv(RECV_POLL_S if deadline is None else min(RECV_POLL_S, deadline - now))
+            if msg is not None:
+                with self.lock:
+                    self.on_frame(msg)
+                if deadline is None:
+                    deadline = time.monotonic() + period_s
 
 
 # ------------------------------------------------------------------------------------------- CLI
