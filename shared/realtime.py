@@ -8,7 +8,7 @@ Process setup (:func:`configure_process`), applied once at start-up by the servi
 from the robot file's ``[realtime.<service>]`` table, to every thread the process has (Linux scheduling policy,
 nice and affinity are per thread; threads started later, such as zenoh's, inherit them)::
 
-    report = configure_process("controller", ProcessSettings(policy="fifo", priority=51, gc="frozen"))
+    report = configure_process("controller", ProcessSettings(policy="fifo", priority=53, gc="frozen"))
     ...                      # imports, session, model loading
     finish_startup()         # gc.freeze(): the start-up heap is never scanned again
 
@@ -16,10 +16,13 @@ Where the OS refuses (not root, no RT budget: EPERM) it prints ONE warning line 
 
 A periodic loop::
 
-    rate = RateKeeper(500.0)               # svc.track(rate.stats) puts its figures into the ServiceStatus info
-    while not stop.is_set():
+    rate = RateKeeper(500.0, stop=svc.stop_event)  # svc.track(rate) puts its figures into the ServiceStatus info
+    while not svc.stop_event.is_set():
         rate.wait()                        # sleeps to the next slot; counts the slots it missed
         tick()
+
+(an asyncio loop awaits ``rate.wait_async()``; a loop that sleeps its own way calls ``rate.remaining_ns()`` and then
+``rate.tick()``).
 
 An event-driven loop (one tick per incoming message; its deadline is a latency budget)::
 
@@ -51,9 +54,6 @@ from shared.stats import Histogram
 
 __all__ = ["DeadlineStats", "ProcessSettings", "RateKeeper", "SetupReport", "configure_process", "finish_startup",
            "probe_fifo", "process_info"]
-
-DEADLINE_KEYS = ("deadline_ticks", "deadline_missed", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms")
-
 
 # --------------------------------------------------------------------------------------- settings
 @dataclass(frozen=True)
