@@ -88,9 +88,9 @@ class RunSummary:
     safe_state_events: int = 0  # logged SafetyEvents of kind safe_state (the bridge fell back to its safe state)
     loops: list[LoopTiming] = field(default_factory=list)  # each loop's deadline accounting, from its status
     missed_ticks: int = 0  # over every loop that reports deadlines
-    loop_p50_ms: float = math.nan  # the worst loop's lateness p50 / p99 (ms)
+    loop_p50_ms: float = math.nan  # lateness p50 / p99 (ms) of the loop with the worst p99
     loop_p99_ms: float = math.nan
-    loop_p99_of: str = ""  # the loop that p99 is from ("service/loop")
+    loop_p99_of: str = ""  # that loop ("service/loop")
     no_status: list[str] = field(default_factory=list)  # services started but silent at the end (figures unknown)
 
     def to_json(self) -> dict[str, Any]:
@@ -102,11 +102,10 @@ class RunSummary:
         self.services = statuses
         self.loops = loop_timings(statuses)
         self.missed_ticks = sum(lt.missed for lt in self.loops)
-        p50s = [lt.p50_ms for lt in self.loops if math.isfinite(lt.p50_ms)]
         timed = [lt for lt in self.loops if math.isfinite(lt.p99_ms)]
-        self.loop_p50_ms = max(p50s) if p50s else math.nan
-        self.loop_p99_ms = max(lt.p99_ms for lt in timed) if timed else math.nan
-        worst = max(timed, key=lambda lt: lt.p99_ms) if timed else None
+        worst = max(timed, key=lambda lt: lt.p99_ms) if timed else None  # the loop with the worst p99
+        self.loop_p50_ms = worst.p50_ms if worst else math.nan
+        self.loop_p99_ms = worst.p99_ms if worst else math.nan
         self.loop_p99_of = f"{worst.service}/{worst.loop}" if worst else ""
         self.no_status = sorted(set(started) - set(statuses))
 

@@ -58,6 +58,7 @@ def test_loop_timings_read_every_loop_of_every_service() -> None:
     assert s.missed_ticks == 5 and s.no_status == ["estimator", "router"]
     assert s.loop_p99_ms == max(lt.p99_ms for lt in loops if math.isfinite(lt.p99_ms))
     assert s.loop_p99_of == "motor_bridge/loop" and "(motor_bridge/loop)" in s.realtime_words()
+    assert s.loop_p50_ms == by[("motor_bridge", "loop")].p50_ms  # both figures from that one loop
     lines = s.timing_lines()
     assert any(line.startswith("loop motor_bridge/loop: 3 ticks, 1 missed, lateness p50") for line in lines)
     assert lines[-1].startswith("no status at the end from: estimator, router")
