@@ -110,6 +110,9 @@ class Security:
 
     def password(self, user: str) -> str:
         path = self.password_file(user)
+        if user == "replay" and not path.exists():
+            raise HopperError(f"no replay login in {self.dir}: a robot deployment has none (replay re-publishes "
+                              "recorded sensor data); a bench's: hopper security init --with-replay")
         _check_private(self.dir)
         _check_private(path)
         pw = path.read_text().strip()
