@@ -31,6 +31,7 @@ from matplotlib.transforms import blended_transform_factory
 from hopper_cli.logtools import log_keys, split_key
 from shared import kinematics as kin
 from shared import messages as m
+from shared import run_info
 from shared import topics as t
 from shared.config import (
     Course,
@@ -573,9 +574,15 @@ def _check_arcs(run: RunData, pm: PlannerModel) -> None:
 
 def plot_log(path: str | Path, out_dir: str | Path | None = None, course: Course | None = None,
              robot: RobotConfig | None = None) -> PlotResult:
-    """Draw the three figures of a log into ``out_dir`` (default: the log's folder)."""
-    robot = robot or load_robot()
+    """Draw the three figures of a log into ``out_dir`` (default: the log's folder).  The robot and course default
+    to the ones the run recorded in its log (:mod:`shared.run_info`), else the thesis robot and the log's
+    CourseSpec."""
+    logged_robot = robot or run_info.robot_from_log(path)
+    course = course or run_info.course_from_log(path)
+    robot = logged_robot or load_robot()
     run = load_run(path, robot, course)
+    if logged_robot is None:
+        run.warnings.append(f"the log carries no robot config: drawn with {robot.name} (pass --robot)")
     out = Path(out_dir) if out_dir is not None else Path(path).resolve().parent
     out.mkdir(parents=True, exist_ok=True)
     _check_arcs(run, robot.planner)
@@ -603,12 +610,13 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", type=Path, default=None, metavar="DIR",
                         help="output folder for the PNGs (default: the log's folder)")
     parser.add_argument("--course", default=None, metavar="FILE",
-                        help="course TOML (name or path) to draw instead of the log's CourseSpec")
-    parser.add_argument("--robot", default="thesis_leg_v2", help="robot config name or TOML path (default %(default)s)")
+                        help="course TOML (name or path) to draw instead of the one the log carries")
+    parser.add_argument("--robot", default=None,
+                        help="robot config name or TOML path (default: the one the log carries, else thesis_leg_v2)")
 
 
 def run(args: argparse.Namespace) -> int:
-    robot = load_robot(resolve_robot_path(args.robot))
+    robot = load_robot(resolve_robot_path(args.robot)) if args.robot else None
     course = load_course(resolve_course_path(args.course)) if args.course else None
     result = plot_log(args.log, args.out, course, robot)
     for w in result.warnings:

@@ -28,6 +28,7 @@ from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
 from hopper_cli.stop import send_stop
 from shared import messages as m
+from shared import run_info
 from shared import security as bus_security
 from shared import topics as t
 from shared.arming import ArmWatch, arm_bridge
@@ -225,6 +226,12 @@ def run(args: argparse.Namespace) -> int:
         hardware.check(robot, args.overrides, rehearsal=args.rehearsal)
         args.realtime = True  # real servos run on the wall clock; lockstep needs the sim's ticks
     out.mkdir(parents=True, exist_ok=True)
+    mode = ("hardware rehearsal" if args.rehearsal else "hardware" if args.hardware
+            else "sim real-time" if args.realtime else "sim lockstep")
+    run_info.write_description(run_info.describe(robot, course, robot_file=robot_path, course_file=course_path,
+                                                 overrides=args.overrides, mode=mode), out / "run_info.json")
+    extra_args = {name: list(a) for name, a in (rig.extra_args.items() if rig is not None else ())}
+    extra_args.setdefault("recorder", []).extend(["--describe", str(out / "run_info.json")])  # what ran, in run.mcap
     port = args.port or free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
     sec, sec_note = _security(args)
@@ -244,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
             pg.start(name, [*_service_args(name, ep, robot_path=robot_path, course_path=course_path,
                                            overrides=args.overrides, realtime=args.realtime, out=out,
                                            rt_in_lockstep=robot.realtime.in_lockstep),
-                            *(rig.extra_args.get(name, []) if rig is not None else [])])
+                            *extra_args.get(name, [])])
 
         start("router")
         wait_router(port, pg)

@@ -12,7 +12,7 @@ import struct
 import threading
 import time
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -20,6 +20,8 @@ from typing import IO, Any
 
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Attachment, Metadata
+from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -95,6 +97,21 @@ class McapLogWriter:
         """Append a message; ``log_time_ns`` defaults to the message stamp."""
         self.write(key, m.encode(msg), msg.stamp_ns if log_time_ns is None else log_time_ns, msg.stamp_ns, msg.seq)
 
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """An MCAP metadata record (``name`` -> string map), e.g. what ran: robot, course, code version."""
+        with self._lock:
+            if self._file is None:
+                raise HopperError(f"log {self.path} is closed")
+            self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/json",
+                       log_time_ns: int = 0) -> None:
+        """An MCAP attachment (a file carried in the log), e.g. the effective robot config as JSON."""
+        with self._lock:
+            if self._file is None:
+                raise HopperError(f"log {self.path} is closed")
+            self._writer.add_attachment(log_time_ns, log_time_ns, name, media_type, data)
+
     def _flush_locked(self) -> None:
         assert self._file is not None
         self._writer.flush()
@@ -151,6 +168,32 @@ def read_messages(path: str | Path, key: str) -> list[Any]:
     return [r.msg for r in read_log(path, [key]) if r.msg is not None]
 
 
+def _extras(path: Path) -> tuple[dict[str, dict[str, str]], dict[str, Attachment]]:
+    """Metadata and attachment records in file order, also from a truncated file (what came before the cut)."""
+    meta: dict[str, dict[str, str]] = {}
+    attachments: dict[str, Attachment] = {}
+    try:
+        with path.open("rb") as f:
+            for record in StreamReader(f, emit_chunks=True).records:  # chunks stay compressed, skipped
+                if isinstance(record, Metadata):
+                    meta[record.name] = dict(record.metadata)
+                elif isinstance(record, Attachment):
+                    attachments[record.name] = record
+    except (McapError, OSError, ValueError, EOFError, struct.error):
+        pass  # a truncated tail
+    return meta, attachments
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """The log's MCAP metadata records, name -> string map (empty for logs that carry none)."""
+    return _extras(Path(path))[0]
+
+
+def read_attachments(path: str | Path) -> dict[str, bytes]:
+    """The log's MCAP attachments, name -> data."""
+    return {name: bytes(a.data) for name, a in _extras(Path(path))[1].items()}
+
+
 def repair(src: str | Path, dst: str | Path) -> int:
     """Copy every complete record of a (possibly truncated) MCAP into a valid indexed file.
 
@@ -173,5 +216,10 @@ def repair(src: str | Path, dst: str | Path) -> int:
                 count += 1
         except (McapError, EOFError, ValueError, struct.error):
             pass  # the truncated tail: everything complete before it was copied
+        meta, attachments = _extras(Path(src))  # what ran: kept in the repaired file
+        for name, data in meta.items():
+            w.add_metadata(name, data)
+        for name, a in attachments.items():
+            w.add_attachment(a.create_time, a.log_time, name, a.media_type, a.data)
         w.finish()
     return count

@@ -14,6 +14,7 @@ from pathlib import Path
 import zenoh
 
 from services.recorder.core import Recorder
+from shared import run_info
 from shared import topics as t
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import McapLogWriter
@@ -31,6 +32,9 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                         help=f"seconds between flushes, at most {MAX_FLUSH_INTERVAL_S} (default %(default)s)")
     parser.add_argument("--key", default=None, metavar="KEYEXPR",
                         help="key expression to record (default hopper/** or hopper/<namespace>/**)")
+    parser.add_argument("--describe", default=None, metavar="FILE.json",
+                        help="write this run description (shared/run_info.py: robot, course, versions) into the "
+                             "log's MCAP metadata and attachments first")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     add_robot_args(parser)  # the robot file's [realtime.recorder] scheduling (applied by run_main)
     add_zenoh_args(parser)
@@ -71,6 +75,13 @@ def run(args: argparse.Namespace) -> int:
         writer = McapLogWriter(path, flush_interval_s=args.flush_interval)
     except OSError as exc:
         raise ConfigError("--output", f"cannot open: {exc.strerror}", str(path), source="cli") from None
+    if args.describe:
+        try:
+            run_info.apply_description(writer, args.describe)
+        except ConfigError:
+            writer.close()
+            path.unlink(missing_ok=True)
+            raise
     recorder = Recorder(writer)
 
     def on_sample(sample: zenoh.Sample) -> None:
