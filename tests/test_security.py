@@ -9,6 +9,7 @@ unknown user, a session cannot even connect.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import stat
@@ -324,3 +325,31 @@ def test_tls_on_loopback_with_the_deployment_ca(creds: security.Security, wait_u
         (other.dir / "controller.password").write_bytes((own / "controller.password").read_bytes())  # the CA
         with pytest.raises(HopperError):                                          # of another deployment
             open_session(ZenohSettings(connect=(tls_ep,), security=other), "controller")
+
+
+def test_hopper_run_picks_its_credentials(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--insecure, --security-dir, $HOPPER_SECURITY_DIR, the deployment's folder if it holds credentials, else
+    ephemeral ones in a private temp folder."""
+    from hopper_cli import run as run_cmd
+
+    monkeypatch.delenv(security.ENV_DIR, raising=False)
+    monkeypatch.setattr(security, "DEFAULT_DIR", tmp_path / "nothing-here")
+    cleanups: list[Any] = []
+    monkeypatch.setattr(run_cmd.atexit, "register", lambda f, *a: cleanups.append((f, a)))
+
+    def pick(**kw: Any) -> tuple[security.Security | None, str]:
+        return run_cmd._security(argparse.Namespace(**({"insecure": False, "security_dir": None} | kw)))
+
+    assert pick(insecure=True) == (None, "open bus (--insecure)")
+    given = security.init(tmp_path / "given")
+    assert pick(security_dir=given.dir)[0] == given
+    monkeypatch.setenv(security.ENV_DIR, str(given.dir))
+    assert pick()[0] == given
+    monkeypatch.delenv(security.ENV_DIR)
+    sec, note = pick()
+    assert note == "ephemeral credentials" and sec is not None and sec.password("controller")
+    tmp = sec.dir.parent
+    assert stat.S_IMODE(tmp.stat().st_mode) == 0o700 and REPO not in tmp.parents
+    (f, a), = cleanups
+    f(*a)  # what runs when hopper run exits
+    assert not tmp.exists()
