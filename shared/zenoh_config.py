@@ -10,7 +10,7 @@ Security (:mod:`shared.security`, docs/security.md): with a credentials folder e
 with its role's username and password; a session that listens (the router, a listening peer) also
 checks the others against the dictionary and enforces the access-control policy generated from the
 topic registry; ``tls/`` endpoints use the deployment's CA.  A non-loopback ``tcp/`` endpoint is refused
-on a secure bus (it would carry the bus unencrypted between machines).
+on a secure bus, as is any other non-loopback endpoint that is not ``tls/`` (unencrypted between machines).
 """
 
 from __future__ import annotations
@@ -92,9 +92,9 @@ class ZenohSettings:
                                   [*self.connect, *self.listen])
         else:
             for ep in self.connect + self.listen:
-                if ep.startswith("tcp/") and not is_loopback(ep):
+                if not ep.startswith("tls/") and not is_loopback(ep):
                     raise ConfigError("zenoh.connect", "a secure bus leaves the machine only over tls/ "
-                                      "(tcp/ would carry it unencrypted)", ep)
+                                      "(this would carry it unencrypted)", ep)
         if self.user is not None:
             bus_security.check_role(self.user)
 

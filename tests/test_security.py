@@ -265,8 +265,10 @@ def test_builder_puts_login_everywhere_and_policy_on_listeners(creds: security.S
     assert peer["access_control"] == security.acl_config(None)
     with pytest.raises(ConfigError, match="role"):
         config_dict(ZenohSettings(security=creds, user=None))
-    with pytest.raises(ConfigError, match="tls"):
-        ZenohSettings(connect=("tcp/192.0.2.2:7447",), security=creds, user="viewer")
+    for ep in ("tcp/192.0.2.2:7447", "tcp/0.0.0.0:7447", "ws/192.0.2.2:7447"):
+        with pytest.raises(ConfigError, match="tls"):
+            ZenohSettings(connect=(ep,), security=creds, user="viewer")
+    ZenohSettings(connect=("tls/192.0.2.2:7447", "unixsock-stream//tmp/h.sock"), security=creds, user="viewer")
     with pytest.raises(ConfigError, match="credentials"):
         ZenohSettings(connect=("tls/localhost:7447",), security=None)
     for path in ("access_control/enabled", "transport/auth/usrpwd/user", "transport/link/tls", "transport",
