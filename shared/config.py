@@ -318,6 +318,9 @@ class Control:
     # before the first plan), wait up to this long (wall s) for the plan that answers it, so that the plan takes effect
     # at the same sim time however long the planner takes.  On timeout the tick goes on (counted, logged)
     lockstep_plan_wait_s: float = field(default=15.0, metadata=_within(0.0, 300.0, "s", gt=True))
+    # a fresh (restarted) controller flies its first plan from the jump whose take-off point the foot is within this
+    # distance of (m), and holds if none (services/controller/resume.py)
+    resume_tol_m: float = field(default=0.15, metadata=_within(0.0, 1.0, "m", gt=True))
 
     def validate(self) -> None:
         if self.launch_model == "map":

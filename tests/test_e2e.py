@@ -115,8 +115,13 @@ def test_lockstep_runs_repeat_exactly(tmp_path: Path) -> None:
     last_touchdown_ns = max(ev.stamp_ns for ev in read_messages(logs[0], t.CONTROLLER_EVENTS.key())
                             if ev.event == "transition" and ev.to_state == "TOUCHDOWN")
     # up to the final landing: each run is stopped at its own pace after the goal
-    streams = [[r.payload for r in read_log(log, keys=[t.JOINT_COMMAND.key()]) if r.msg.stamp_ns <= last_touchdown_ns]
-               for log in logs]
+    commands = [[r.msg for r in read_log(log, keys=[t.JOINT_COMMAND.key()]) if r.msg.stamp_ns <= last_touchdown_ns]
+                for log in logs]
+    # each controller process has its own session id (the bridge's arm holds for it, issue 16): one per run, and
+    # apart from it the commands are the same bit for bit
+    sessions = [{c.session for c in cmds} for cmds in commands]
+    assert all(len(s) == 1 and "" not in s for s in sessions) and sessions[0] != sessions[1], sessions
+    streams = [[m.encode(dataclasses.replace(c, session="")) for c in cmds] for cmds in commands]
     assert len(streams[0]) > 2000 and streams[0] == streams[1]
 
 

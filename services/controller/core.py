@@ -43,6 +43,7 @@ from enum import Enum
 
 import numpy as np
 
+from services.controller import resume
 from shared.config import RobotConfig, StateGains
 from shared.errors import ConfigError
 from shared.kinematics import LegGeometry, leg_ik
@@ -504,6 +505,8 @@ class ControllerCore:
         self._last_q: tuple[float, float] | None = None
         self._clipping = False
         self._events: list[Event] = []
+        self._joining: Plan | None = None  # a fresh core's first plan, until the foot is at one of its take-offs
+        self._join_refused = ""
         if plan is not None:
             self._offer_plan(plan, 0.0)
 
@@ -533,7 +536,11 @@ class ControllerCore:
         """Run one tick: returns the command for this tick and the events it produced."""
         events: list[Event] = []
         self._events = events
-        if inp.plan is not None:
+        if inp.plan is not None and self.plan_id < 0:  # a fresh core (a restarted controller): join where the foot is
+            self._joining = inp.plan
+        if self._joining is not None:
+            self._join(inp)
+        elif inp.plan is not None:
             self._offer_plan(inp.plan, inp.t_s)
         if inp.stop and not self._stopped:
             self._stopped = True
@@ -613,6 +620,39 @@ class ControllerCore:
         if self.state is not State.EXERTION and self.state is not State.FLIGHT:
             self._set_target(self.state)
         self._event("plan_adopted", here, {**values, "n_jumps": float(len(self._jumps)), "t_s": t_s})
+
+    def _join(self, inp: Inputs) -> None:
+        """A fresh core's first plan: fly it from the jump the foot stands at, never the course again from jump 0
+        (services/controller/resume.py); hold while the foot is at no take-off point of it.  Inputs without a foot
+        position (a rig without boom encoders) cannot be judged: there a course plan is flown from its start."""
+        plan = self._joining
+        assert plan is not None
+        if not inp.valid:  # wait for an estimate to judge by
+            return
+        if not _finite(inp.foot_x_m, inp.foot_z_m):  # an input without the foot (no boom encoders): as before
+            self._joining = None
+            self._offer_plan(plan, inp.t_s)
+            return
+        d = resume.decide(plan, inp.foot_x_m, inp.foot_z_m, self.robot.control.resume_tol_m)
+        if d.action == "refuse":
+            if d.reason != self._join_refused:
+                self._join_refused = d.reason
+                self._event("resume_refused", HOLD_LABEL, {"plan_id": float(plan.plan_id)})
+            return
+        self._joining = None
+        if d.action == "start" and plan.first_jump == 0:
+            self._offer_plan(plan, inp.t_s)
+            return
+        if not self._plan_usable(plan):
+            self._event("plan_rejected", self.state.value, {"plan_id": float(plan.plan_id)})
+            return
+        built = self._build_jumps(plan, [])
+        self._jumps = [built[0]] * plan.first_jump + built  # earlier jumps are flown: never read again
+        self.k, self.plan_id = d.next_jump, plan.plan_id
+        self._set_target(self.state)
+        self._event("plan_adopted", self.state.value, {"plan_id": float(plan.plan_id),
+                    "first_jump": float(plan.first_jump), "n_jumps": float(len(self._jumps)), "t_s": inp.t_s,
+                    "resumed_at_jump": float(d.next_jump)})
 
     def _drifted(self, inp: Inputs) -> bool:
         """Ready to launch (called from the STAGING trigger) but the foot is more than

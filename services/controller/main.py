@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import math
 import sys
 import threading
@@ -42,6 +43,7 @@ from shared.typed_config import override
 from shared.zenoh_config import ZenohSettings
 
 RECENT_EVENTS = 32
+REPLAN_RESEND_S = 1.0  # lockstep: a replan request without an answer is sent again after this long (wall s)
 PLAN_RETRY_S = 1.0
 PLAN_QUERY_TIMEOUT_S = 0.5
 MIN_WAIT_NS = 1_000_000  # the stale watchdog never spins faster than 1 kHz
@@ -111,6 +113,8 @@ class ControllerService:
         self._last_seq = -1
         self._last_label = HOLD_LABEL
         self._fetcher: threading.Thread | None = None
+        self._last_request: m.ReplanRequest | None = None  # re-sent while its answer does not come (lockstep)
+        self.replan_resends = 0
         self.session_id = uuid.uuid4().hex  # this process's identity in its commands: the bridge's arm holds for it
 
     # lifecycle -------------------------------------------------------------------------------
@@ -216,20 +220,24 @@ class ControllerService:
             self._end_wait()
 
     def _wait_plan(self, key: int) -> bool:
-        def answer() -> m.Plan | None:  # what the core would adopt: any plan from jump 0 first, then the reply
+        def answer() -> m.Plan | None:  # what the core would adopt: any plan first, then the reply
             for p in self._plans:
-                if p.first_jump == 0 if key == FIRST_PLAN else p.request_id == key:
+                if key in (FIRST_PLAN, p.request_id):  # a restart joins any plan (controller/resume.py)
                     return p
             return None
 
         self._waited_for = key
         self.plan_waits += 1
         deadline = time.monotonic() + self.robot.control.lockstep_plan_wait_s
+        resend_at = time.monotonic() + REPLAN_RESEND_S
         with self._plans_cond:
             found = answer()
             while found is None and not self.svc.stop_event.is_set() and time.monotonic() < deadline:
                 self._plans_cond.wait(min(STOP_POLL_S, max(0.0, deadline - time.monotonic())))
                 found = answer()
+                if found is None and time.monotonic() >= resend_at:  # lost while the planner was down: ask again
+                    resend_at = time.monotonic() + REPLAN_RESEND_S
+                    self._resend(key)
             if found is not None:
                 self._plans.remove(found)
                 self._plans.appendleft(found)
@@ -240,6 +248,14 @@ class ControllerService:
             self.svc.log.warning("lockstep: no %s after %.1f s; ticking on without it", what,
                                  self.robot.control.lockstep_plan_wait_s)
         return False
+
+    def _resend(self, key: int) -> None:
+        """Publish the replan request ``key`` again (the same request id: its answer is still the one awaited)."""
+        req = self._last_request
+        if req is not None and req.request_id == key:
+            self.replan_resends += 1
+            self.svc.log.warning("no answer to replan request %d yet: sending it again", key)
+            self._replan_pub.put(dataclasses.replace(req, seq=self._replan_pub.next_seq()))
 
     def _run_on_estimates(self) -> None:
         """Estimates tick on arrival; this loop only re-ticks the last one when it went stale (or on stop)."""
@@ -291,9 +307,10 @@ class ControllerService:
             self._publish_event(ev, now)
         if cmd.replan is not None:
             r = cmd.replan
-            self._replan_pub.put(m.ReplanRequest(stamp_ns=now, seq=self._replan_pub.next_seq(),
+            self._last_request = m.ReplanRequest(stamp_ns=now, seq=self._replan_pub.next_seq(),
                                                  request_id=r.request_id, x_m=r.x_m, z_m=r.z_m,
-                                                 next_jump=r.next_jump))
+                                                 next_jump=r.next_jump)
+            self._replan_pub.put(self._last_request)
         self._last_label = cmd.state
         return cmd
 
@@ -313,6 +330,7 @@ class ControllerService:
         with self._tick_lock:
             core = self.core
             values = {**core.snapshot(), "commands": float(self._commands), "plan_waits": float(self.plan_waits),
+                      "replan_resends": float(self.replan_resends),
                       "plan_wait_timeouts": float(self.plan_wait_timeouts)}
             return m.ControllerEvent(stamp_ns=time.monotonic_ns(), seq=0, event="state",
                                      from_state=core.state.value, to_state=self._last_label, jump=core.k,

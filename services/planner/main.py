@@ -18,6 +18,7 @@ jumps with the proven bound and status (a new ``plan_id``, same ``first_jump``).
 from __future__ import annotations
 
 import argparse
+import collections
 import math
 import queue
 import sys
@@ -43,6 +44,8 @@ def _wire(v: float) -> float:
     """A total for the wire, which forbids inf/NaN: an infeasible report's (infinite) totals go out as 0."""
     return v if math.isfinite(v) else 0.0
 
+
+PLAN_ID_EPOCH_SCALE = 100_000  # plan ids per second of wall clock before the next restart could reuse one
 
 def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int, request_id: int = -1) -> m.Plan:
     """The core result as the bus message (``x/z_takeoff_m`` = the contact point each jump leaves from;
@@ -87,9 +90,13 @@ class PlannerShell:
         self.active: m.Plan | None = None
         self._jobs: queue.Queue[_Job] = queue.Queue()
         self._pub = svc.publisher(t.PLAN)
-        self._ids = 0
+        # plan ids count from an epoch of the wall clock (s x 1e5), so they stay unique across planner restarts
+        # (a restarted planner's plan 1 was taken for the old plan 1); exact as a float up to 2^53
+        self._ids = int(time.time()) * PLAN_ID_EPOCH_SCALE
         self._lock = threading.Lock()
         self._planner: Planner | None = None
+        self._seen_requests: collections.deque[tuple[int, int, int]] = collections.deque(maxlen=64)
+        self.duplicate_requests = 0
 
     # inputs -----------------------------------------------------------------------------------
     def on_course(self, spec: m.CourseSpec) -> None:
@@ -103,6 +110,11 @@ class PlannerShell:
         self._jobs.put(_Job(course, None, course.n_jumps, 0))
 
     def on_replan(self, req: m.ReplanRequest) -> None:
+        key = (req.request_id, req.stamp_ns, req.next_jump)
+        if key in self._seen_requests:  # the controller re-sent a request this planner already has (issue 16)
+            self.duplicate_requests += 1
+            return
+        self._seen_requests.append(key)
         self._jobs.put(self._replan_job(req))
 
     def _replan_job(self, req: m.ReplanRequest, reply: queue.Queue[m.Plan] | None = None) -> _Job:
@@ -221,7 +233,8 @@ class PlannerShell:
 
     def info(self) -> dict[str, Any]:
         a = self.active
-        return {"plans": float(self._ids), "objective_s": a.objective_s if a else float("nan"),
+        return {"plans": float(self._ids % PLAN_ID_EPOCH_SCALE), "duplicate_requests": float(self.duplicate_requests),
+                "objective_s": a.objective_s if a else float("nan"),
                 "gap": a.gap if a else float("nan")}
 
 
