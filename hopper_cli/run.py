@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import json
 import math
 import shutil
@@ -270,15 +271,17 @@ def run(args: argparse.Namespace) -> int:
             mon.watched = {p.name for p in pg.procs}  # watch only what we started
             svc.watch_alive(mon.on_alive)
             _arm(svc, mon, pg, say)
-            (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in pg.procs}))
+            with contextlib.suppress(OSError):  # a full disk: the run goes on (its summary finds room elsewhere)
+                (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in pg.procs}))
             say("all services up; running")
             printed = 0
             try:
                 while not mon.finished.wait(0.2):
                     printed = _flush_lines(mon, printed, say)
-                    dead = pg.dead()
+                    dead = sorted(pg.dead(), key=lambda p: p.name != "router")  # a dead router explains the rest
                     if dead:
-                        mon.fail(f"service {dead[0].exit_message()}")
+                        mon.fail(f"the router died, and the bus with it: {dead[0].exit_message()}"
+                                 if dead[0].name == "router" else f"service {dead[0].exit_message()}")
                     elif time.monotonic() - t0 > args.timeout_s:
                         mon.fail(f"timed out after {args.timeout_s:.0f} s in state {mon.state}, "
                                  f"jump {mon.jump}/{mon.n_jumps}")
@@ -292,16 +295,22 @@ def run(args: argparse.Namespace) -> int:
             started = [p.name for p in pg.procs]
             statuses = _collect_statuses(svc, set(started))
         codes = pg.stop_all()
-    log_path = out / "run.mcap"
-    summary = _summarize(log_path, course.goal_x_m, mon, codes)
+    rec = statuses.get("recorder", {})
+    if rec.get("write_failed"):  # a full disk: the stack ran on, the log stops where the disk filled
+        mon.fail(f"the recorder could not write {out / 'run.mcap'} (disk full?) after {rec.get('recorded', 0):.0f} "
+                 f"messages, {rec.get('dropped_unwritten', 0):.0f} not written (see {out / 'logs' / 'recorder.log'})")
+    log_path, summary = _summarize(out / "run.mcap", course.goal_x_m, mon, codes)
     summary.add_statuses({k: v for k, v in statuses.items() if k in started}, started)
-    (out / "summary.json").write_text(json.dumps(summary.to_json(), indent=2))
+    summary_path = _write_where_room(out / "summary.json", json.dumps(summary.to_json(), indent=2))
     if not args.no_plots:
-        _plots(log_path, out, course_path, robot, say)
+        try:
+            _plots(log_path, out, course_path, robot, say)
+        except OSError as exc:
+            say(f"plots skipped: {exc.strerror or exc}")
     wall = time.monotonic() - t0
     for line in summary.timing_lines():
         say(line)
-    last, failed = final_line(summary, wall, str(out / "summary.json"), str(log_path))
+    last, failed = final_line(summary, wall, str(summary_path), str(log_path))
     print(last, file=sys.stderr if failed else sys.stdout, flush=True)
     if failed:
         return 1
@@ -333,6 +342,14 @@ def _explain_death(mon: Monitor, pg: ProcessGroup, out: Path, wait_s: float = 3.
     """A liveliness token vanished: if that process has exited, say so with its exit code (the clearer message)."""
     if "liveliness token is gone" not in mon.failure:
         return
+    for p in pg.procs:  # a dead router takes every token with it: name it, not whichever token went first
+        if p.name == "router":
+            try:
+                p.popen.wait(min(1.0, wait_s))
+            except subprocess.TimeoutExpired:
+                break
+            mon.failure = f"the router died, and the bus with it: {p.exit_message()}"
+            return
     name = mon.failure.split()[1]
     procs = [p for p in pg.procs if p.name == name]
     if not procs:
@@ -375,13 +392,41 @@ def _require_alive(svc: Service, pg: ProcessGroup, names: set[str], timeout_s: f
         raise HopperError(f"service(s) {', '.join(sorted(missing))} did not come up within {timeout_s:.0f} s")
 
 
-def _summarize(log_path: Path, goal_x_m: float, mon: Monitor, codes: dict[str, int | None]) -> RunSummary:
+def _write_where_room(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path``, or (a full disk) to a new temporary folder, said on stderr; the path written."""
+    try:
+        path.write_text(text)
+        return path
+    except OSError as exc:
+        path.unlink(missing_ok=True)
+        spare = Path(tempfile.mkdtemp(prefix="hopper-run-")) / path.name
+        spare.write_text(text)
+        print(f"hopper run: {path}: {exc.strerror or exc}; written to {spare} instead", file=sys.stderr, flush=True)
+        return spare
+
+
+def _repaired(log_path: Path) -> Path:
+    """A truncated log made whole: beside it (replacing it), or in a temporary folder when its disk is full."""
+    repaired = log_path.with_suffix(".repaired.mcap")
+    try:
+        repair(log_path, repaired)
+        repaired.replace(log_path)
+        return log_path
+    except OSError:
+        repaired.unlink(missing_ok=True)
+    spare = Path(tempfile.mkdtemp(prefix="hopper-run-")) / log_path.name
+    repair(log_path, spare)
+    print(f"hopper run: no room to repair {log_path} beside it; repaired into {spare}", file=sys.stderr, flush=True)
+    return spare
+
+
+def _summarize(log_path: Path, goal_x_m: float, mon: Monitor, codes: dict[str, int | None]
+               ) -> tuple[Path, RunSummary]:
+    """The run's summary from its log (repaired if truncated); the log read and the summary."""
     try:
         summary = summarize(read_log(log_path), goal_x_m)
     except HopperError:
-        repaired = log_path.with_suffix(".repaired.mcap")
-        repair(log_path, repaired)
-        repaired.replace(log_path)
+        log_path = _repaired(log_path)
         summary = summarize(read_log(log_path), goal_x_m)
     summary.failure = mon.failure
     if not summary.failure and not summary.reached_goal:
@@ -389,7 +434,7 @@ def _summarize(log_path: Path, goal_x_m: float, mon: Monitor, codes: dict[str, i
     bad = {k: v for k, v in codes.items() if v not in (0, None)}
     if bad and not summary.failure:
         summary.failure = "unclean shutdown: " + ", ".join(f"{k} exited {v}" for k, v in bad.items())
-    return summary
+    return log_path, summary
 
 
 def _plots(log_path: Path, out: Path, course_path: Path, robot: RobotConfig, say: object) -> None:

@@ -8,6 +8,7 @@ most one flush interval; :func:`repair` turns such a truncated file into a valid
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import threading
 import time
@@ -132,6 +133,14 @@ class McapLogWriter:
             self._writer.finish()
             self._file.close()
             self._file = None
+
+    def abandon(self) -> None:
+        """Close the file as it is, without summary or footer (after a write error; ``repair`` reads it)."""
+        with self._lock:
+            f, self._file = self._file, None
+        if f is not None:
+            with contextlib.suppress(OSError):  # its buffered tail is lost; what reached the disk stays
+                f.close()
 
 
 def _decode(payload: bytes) -> Any:

@@ -28,6 +28,7 @@ from shared.errors import DecodeError
 from shared.zenoh_config import ZenohSettings, open_session
 
 M = TypeVar("M", bound=m.Message)
+TRACEBACK_INTERVAL_S = 1.0  # a handler's exception tracebacks are logged at most this often
 log = logging.getLogger("hopper")
 
 
@@ -162,6 +163,9 @@ class Service:
         self._declared: list[Any] = []
         self._session: zenoh.Session | None = None
         self._bad_log_next = 0.0
+        self._drop_sources: list[Callable[[], int]] = []  # drops counted outside the Service (a CAN bus)
+        self._tb_lock = threading.Lock()
+        self._tb_next: dict[str, tuple[float, int]] = {}  # handler -> (monotonic s of its next traceback, held back)
         self._tracked: list[Callable[[], dict[str, float]]] = [realtime.process_info]
 
     def track(self, stats: realtime.DeadlineStats | realtime.RateKeeper) -> None:
@@ -229,8 +233,14 @@ class Service:
                                uptime_s=time.monotonic() - self._t0,
                                received={k: float(v) for k, v in c.received.items()},
                                published={k: float(v) for k, v in c.published.items()},
-                               dropped_bad=c.dropped_bad, last_error=c.last_error,
+                               dropped_bad=c.dropped_bad + sum(f() for f in self._drop_sources),
+                               last_error=c.last_error,
                                info={k: float(v) for k, v in info.items()})
+
+    def add_drop_source(self, count: Callable[[], int]) -> None:
+        """Count ``count()`` (bad input dropped elsewhere in this process, e.g. its CAN bus) in the status's
+        ``dropped_bad``."""
+        self._drop_sources.append(count)
 
     def _on_status(self, query: zenoh.Query) -> None:
         with query:
@@ -258,6 +268,19 @@ class Service:
         self.counters.rx(topic.name)
         return msg
 
+    def _handler_error(self, what: str) -> None:
+        """Log the exception being handled with its traceback, at most once per second per handler (``what``);
+        the lines it held back are counted in the next one (issue 16: 659 tracebacks of one handler, 460 KB)."""
+        now = time.monotonic()
+        with self._tb_lock:
+            next_s, held = self._tb_next.get(what, (0.0, 0))
+            if now < next_s:
+                self._tb_next[what] = (next_s, held + 1)
+                return
+            self._tb_next[what] = (now + TRACEBACK_INTERVAL_S, 0)
+        more = f" ({held} more since the last one, not shown)" if held else ""
+        self.log.exception("%s%s", what, more)
+
     def subscribe(self, topic: t.Topic, callback: Callable[[Any], None], key: str | None = None,
                   inline: bool = False, **params: str) -> None:
         """FIFO subscription: ``callback(msg)`` for every valid message, in order.
@@ -277,7 +300,7 @@ class Service:
                 callback(msg)
             except Exception as exc:
                 self.counters.bad(f"handler error on {topic.name}: {exc!r}")
-                self.log.exception("handler error on %s", topic.name)
+                self._handler_error(f"handler error on {topic.name}")
 
         k = key or (topic.pattern(self.ns) if "{" in topic.suffix and not params else topic.key(self.ns, **params))
         handler: Any = zenoh.handlers.Callback(_cb, indirect=False) if inline else _cb
@@ -294,7 +317,7 @@ class Service:
                 callback(sample)
             except Exception as exc:
                 self.counters.bad(f"handler error on {key}: {exc!r}")
-                self.log.exception("handler error on %s", key)
+                self._handler_error(f"handler error on {key}")
 
         self._declared.append(self.session.declare_subscriber(key, _cb))
 
@@ -325,7 +348,7 @@ class Service:
                     reply = handler(query)
                 except Exception as exc:
                     self.counters.bad(f"query handler error on {topic.name}: {exc!r}")
-                    self.log.exception("query handler error on %s", topic.name)
+                    self._handler_error(f"query handler error on {topic.name}")
                     query.reply_err(f"{type(exc).__name__}: {exc}")
                     return
                 if reply is not None:

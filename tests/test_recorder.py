@@ -59,7 +59,8 @@ def test_recorder_core_keeps_every_payload() -> None:
     assert sink.rows[0][:2] == ("hopper/a", good) and sink.rows[0][2] == 1_000 and sink.rows[0][4] == 3
     assert sink.rows[0][3] == m.decode(good).stamp_ns
     assert sink.rows[1] == ("hopper/b", b"\x00garbage", 2_000, 2_000, 0)
-    assert rec.info() == {"recorded": 2.0, "unstamped": 1.0, "payload_bytes": float(len(good) + 8), "keys": 2.0}
+    assert rec.info() == {"recorded": 2.0, "unstamped": 1.0, "payload_bytes": float(len(good) + 8), "keys": 2.0,
+                          "write_failed": 0.0, "dropped_unwritten": 0.0}
 
 
 # ------------------------------------------------------------------------------------------ process

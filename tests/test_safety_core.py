@@ -263,3 +263,24 @@ def test_guard_trips_on_a_foot_far_from_every_plan(robot: RobotConfig) -> None:
     rig.yaw_rad = (-robot.safety.plan_margin_m - 0.3 - foot0) / rig.radius_m  # 0.8 m behind every plan
     rig.ticks(round(robot.safety.guard_persist_s * 1e9 / rig.period_ns) + 2)
     assert not rig.core.armed and "outside every plan" in rig.core.latch_reason
+
+
+def test_a_command_flood_from_a_foreign_session_latches_and_never_reaches_the_servos(robot: RobotConfig) -> None:
+    """Issue 16's intruder put JointCommands with the source_seq copied from the joint state it read.  Now its
+    first command latches the safe state; 10,000 more between two ticks change nothing."""
+    rig = Rig(robot)
+    rig.core.on_arm(arm_request())
+    rig.ticks(10)
+    seq = rig.core.command_source_seq
+    forged = m.JointCommand(stamp_ns=0, seq=0, hip=target(2.0), knee=target(2.0), state="x", jump=0,
+                            source_seq=seq, session="intruder")
+    assert not rig.core.on_command(forged)
+    for _ in range(10_000):
+        rig.core.on_command(forged)
+    assert not rig.core.armed and "intruder" in rig.core.latch_reason and rig.core.counters.latches == 1
+    out = rig.tick()
+    assert rig.core.state is BridgeState.SAFE and out["hip"].torque_nm == 0.0  # damping of a leg at rest
+    assert set(rig.ticks(100)) == {BridgeState.SAFE}
+    rig.core.on_arm(arm_request("A"))  # the operator re-arms for the real controller's session
+    assert rig.ticks(3)[-1] is BridgeState.ACTIVE
+    assert not rig.core.on_command(forged) and not rig.core.armed  # and the intruder latches it again

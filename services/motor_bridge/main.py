@@ -142,11 +142,20 @@ class BridgeService:
                    command_wait_timeouts=float(self.command_wait_timeouts),
                    cycles=float(self.cycles), lockstep=float(self.lockstep), rate_hz=1e9 / self.period_ns,
                    controller_plan_wait=float(self.controller_name in self._plan_waits))
+        for bus in self._can_buses():  # bad frames its CAN bus dropped (hopper_zenoh)
+            out["can_dropped_bad"] = out.get("can_dropped_bad", 0.0) + bus.dropped_bad
+            out["can_dropped_rx"] = out.get("can_dropped_rx", 0.0) + getattr(bus, "dropped_rx", 0)
         for phase, samples in self._timings.items():
             window = sorted(samples)
             for name, q in (("p50", 0.5), ("p99", 0.99), ("max", 1.0)) if window else ():
                 out[f"{phase}_{name}_us"] = window[min(len(window) - 1, int(q * len(window)))] * 1e-3
         return out
+
+    def _can_buses(self) -> list[Any]:
+        """The python-can buses under the moteus transport that count dropped frames (shared/can_zenoh.py)."""
+        inner = getattr(getattr(self, "transport", None), "_transport", None)
+        buses = [getattr(d, "_can", None) for d in getattr(inner, "_devices", [])]
+        return [b for b in buses if hasattr(b, "dropped_bad")]
 
     # ------------------------------------------------------------------------------ bus -> loop
     def _post(self, fn: Callable[..., None], *args: Any) -> None:
@@ -354,6 +363,7 @@ class BridgeService:
             self.svc.subscribe(topics.SIM_TICK, lambda msg: self._post(self._on_sim_tick, msg))
             self.svc.watch_tokens(topics.PLAN_WAIT, lambda name, present: self._post(self._on_plan_wait, name, present))
         self.transport = moteus_transport.make_transport(self.servos, self.zenoh, self.transport_args)
+        self.svc.add_drop_source(lambda: sum(b.dropped_bad for b in self._can_buses()))
         try:
             self.controllers = make_controllers(self.servos, self.encoders, self.transport)
             if not await self._startup():

@@ -3,10 +3,15 @@
 Every payload is recorded, whether or not it decodes: the stamp and sequence number are read
 leniently from the msgpack envelope (``stamp_ns``, ``seq``).  A payload without a usable stamp is
 stored with ``publish_time`` = receive time and counted as unstamped.
+
+A write that fails (``OSError``: a full disk, ENOSPC) stops the recording, never the recorder: the error is kept
+in :attr:`Recorder.failure` (one line), what was written stays in the file (``hopper log repair`` makes it whole),
+and every later sample is counted as ``dropped_unwritten``.
 """
 
 from __future__ import annotations
 
+import errno
 import threading
 from typing import Any, Protocol
 
@@ -62,23 +67,48 @@ class Recorder:
         self.unstamped = 0
         self.payload_bytes = 0
         self.keys: set[str] = set()
+        self.failure = ""  # the write error that stopped the recording ("" while it runs)
+        self.dropped_unwritten = 0
 
-    def record(self, key: str, payload: bytes, rx_ns: int) -> None:
-        """Record one payload received at ``rx_ns`` (ns, the log's time base) on ``key``."""
+    def fail(self, exc: OSError, doing: str) -> bool:
+        """Note a write error; True the first time (the caller logs :attr:`failure` once)."""
+        with self._lock:
+            if self.failure:
+                return False
+            name = errno.errorcode.get(exc.errno or 0, "error")
+            self.failure = (f"{doing} failed ({name}: {exc.strerror or exc}): recording stopped, the "
+                            f"{self.recorded} messages written so far are kept")
+            return True
+
+    def record(self, key: str, payload: bytes, rx_ns: int) -> bool:
+        """Record one payload received at ``rx_ns`` (ns, the log's time base) on ``key``; False once a write
+        failed (see :attr:`failure`; the first failing call returns False too)."""
+        if self.failure:
+            with self._lock:
+                self.dropped_unwritten += 1
+            return False
         stamp = envelope_stamp(payload)
         if stamp is None:
             publish_ns, seq = rx_ns, 0
         else:
             publish_ns, seq = stamp
-        self._sink.write(key, payload, rx_ns, publish_ns, seq)
+        try:
+            self._sink.write(key, payload, rx_ns, publish_ns, seq)
+        except OSError as exc:
+            self.fail(exc, "writing the log")
+            with self._lock:
+                self.dropped_unwritten += 1
+            return False
         with self._lock:
             self.recorded += 1
             self.unstamped += stamp is None
             self.payload_bytes += len(payload)
             self.keys.add(key)
+        return True
 
     def info(self) -> dict[str, float]:
-        """Counters for ``hopper status``: recorded, unstamped, bytes, keys."""
+        """Counters for ``hopper status``: recorded, unstamped, bytes, keys; write_failed and dropped_unwritten."""
         with self._lock:
             return {"recorded": float(self.recorded), "unstamped": float(self.unstamped),
-                    "payload_bytes": float(self.payload_bytes), "keys": float(len(self.keys))}
+                    "payload_bytes": float(self.payload_bytes), "keys": float(len(self.keys)),
+                    "write_failed": float(bool(self.failure)), "dropped_unwritten": float(self.dropped_unwritten)}

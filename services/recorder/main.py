@@ -3,6 +3,10 @@
 One channel per key (message encoding ``msgpack``), log_time = receive time (CLOCK_MONOTONIC ns),
 publish_time = the message stamp, zstd chunks.  The file is flushed every ``--flush-interval``
 seconds, so a SIGKILL loses at most that much; SIGTERM/SIGINT write a complete indexed file.
+
+A full disk (any write error) is reported in one line; the recorder stays on the bus (its status says
+``write_failed``, and counts what it could not write), keeps what it wrote, and exits 1 at the end with one line
+naming the file to repair (``hopper log repair``).
 """
 
 from __future__ import annotations
@@ -84,24 +88,52 @@ def run(args: argparse.Namespace) -> int:
             raise
     recorder = Recorder(writer)
 
-    def on_sample(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            recorder.record(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns())
+    def report(svc: Service) -> None:
+        log.error("%s: %s", path, recorder.failure)
+        svc.counters.last_error = recorder.failure
 
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT and not recorder.record(
+                str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()) and not reported:
+            reported.append(True)
+            report(svc)
+
+    reported: list[bool] = []
     try:
         # exit order: the session closes (no more samples) before the writer writes summary and index
-        with writer, Service("recorder", settings, info=recorder.info) as svc:
+        with Service("recorder", settings, info=recorder.info) as svc:
             svc.install_signal_handlers()
             svc.subscribe_raw(key, on_sample)
             log.info("recording %s to %s", key, path)
             while not svc.wait(args.flush_interval):
-                writer.flush()
+                if recorder.failure:
+                    continue
+                try:
+                    writer.flush()
+                except OSError as exc:
+                    if recorder.fail(exc, "flushing the log") and not reported:
+                        reported.append(True)
+                        report(svc)
     except HopperError:
+        _close(writer, recorder)
         if recorder.recorded == 0:  # never got on the bus: leave no empty log behind
             path.unlink(missing_ok=True)
         raise
+    _close(writer, recorder)
+    if recorder.failure:
+        raise HopperError(f"{path}: {recorder.failure}; {recorder.dropped_unwritten} not written "
+                          f"(make the file whole with: hopper log repair {path} -o ELSEWHERE.mcap)")
     log.info("wrote %d messages on %d keys to %s", recorder.recorded, len(recorder.keys), path)
     return 0
+
+
+def _close(writer: McapLogWriter, recorder: Recorder) -> None:
+    """Finish the file; on a write error (a full disk) leave it as written: it repairs."""
+    try:
+        writer.close()
+    except OSError as exc:
+        recorder.fail(exc, "finishing the log")
+        writer.abandon()
 
 
 def main(argv: list[str] | None = None) -> int:

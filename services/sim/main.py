@@ -125,6 +125,7 @@ class SimShell:
         with self.lock:
             out = {k: float(v) for k, v in self.counts.items()}
             out.update(tick=float(self.core.tick), sim_time_s=self.core.time_s, paused=float(self.paused))
+            out["can_dropped_bad"] = float(getattr(self.bus, "dropped_bad", 0))  # undecodable CanFrames (the bus's)
             for sid, servo in self.core.servos.items():
                 out[f"servo{sid}_mode"] = float(servo.mode)
                 out[f"servo{sid}_fault"] = float(servo.fault)
@@ -222,6 +223,7 @@ def run(args: argparse.Namespace) -> int:
         with Service("sim", common.zenoh, info=info) as svc:
             svc.install_signal_handlers()
             shell = SimShell(core, svc, bus)
+            svc.add_drop_source(lambda: getattr(bus, "dropped_bad", 0) + shell.counts["bad_frames"])
             with shell.lock:
                 shell.publish_truth()
             log.info("ready: %s mode, %.0f Hz x %d substeps, servos %s on %s", args.time_mode, robot.sim.rate_hz,
