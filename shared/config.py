@@ -150,8 +150,8 @@ class Servos:
     pd_in: Literal["bridge", "servo"] = "bridge"
     # the servos' configured position-loop gains (moteus servo.pid_position.kp / kd, servo side), which the
     # kp_scale / kd_scale of pd_in = "servo" multiply; the sim's are sim.servo_kp_nm_per_rev / servo_kd_nms_per_rev
-    pid_kp_nm_per_rev: float = field(default=50.0, metadata=_pos("Nm/rev"))
-    pid_kd_nms_per_rev: float = field(default=1.0, metadata=_pos("Nm s/rev"))
+    pid_kp_nm_per_rev: float = field(default=50.0, metadata=_within(0.0, 1000.0, "Nm/rev", gt=True))
+    pid_kd_nms_per_rev: float = field(default=1.0, metadata=_within(0.0, 50.0, "Nm s/rev", gt=True))
 
     def validate(self) -> None:
         if self.hip.id == self.knee.id:
