@@ -30,6 +30,7 @@ from typing import Any
 
 import can
 import moteus
+import zenoh
 from moteus.protocol import Register, parse_registers
 from moteus.transport_device import Frame, TransportDevice
 
@@ -40,12 +41,14 @@ from services.sim.model import default_start_pose
 from services.sim.servos import decode_request, encode_reply
 from shared import messages as m
 from shared import stats, topics
+from shared.can_cycle import CycleServerBus, ZenohCycleDevice
 from shared.config import RobotConfig, load_robot
 from shared.runtime import Service, query_status
-from shared.zenoh_config import ZenohSettings, free_loopback_port
+from shared.zenoh_config import ZenohSettings, free_loopback_port, open_session
 
 BIN = Path(sys.executable).parent
 START_TIMEOUT_S = 60.0
+RAW_PING, RAW_PONG = "bench/raw/ping", "bench/raw/pong"  # outside hopper/**: not recorded
 
 
 
@@ -170,8 +173,12 @@ def echo_servos(endpoint: str, robot: RobotConfig) -> None:
     ids = frozenset((robot.servos.hip.id, robot.servos.knee.id))
     values = {int(Register.MODE): 0, int(Register.POSITION): 0.1, int(Register.VELOCITY): 0.0,
               int(Register.TORQUE): 0.0, int(Register.FAULT): 0}
-    with can.Bus(interface="hopper_zenoh", channel=robot.servos.channel, zenoh_connect=endpoint,
-                 sender="echo") as bus:
+    inner = can.Bus(interface="hopper_zenoh", channel=robot.servos.channel, zenoh_connect=endpoint, sender="echo")
+    with CycleServerBus(robot.servos.channel, ZenohSettings(connect=(endpoint,)), inner=inner) as bus, \
+            open_session(ZenohSettings(connect=(endpoint,)), "echo") as raw:
+        pong = raw.declare_publisher(RAW_PONG, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     priority=zenoh.Priority.REAL_TIME, express=True)
+        raw.declare_subscriber(RAW_PING, zenoh.handlers.Callback(lambda smp: pong.put(smp.payload), indirect=False))
         while (msg := bus.recv(5.0)) is not None:
             req = decode_request(msg.arbitration_id, bytes(msg.data), ids)
             if req is None:
@@ -207,13 +214,44 @@ def frame_ping_pong(endpoint: str, channel: str, n: int, gap_s: float) -> tuple[
     return percentiles_us(samples)
 
 
-def moteus_cycles(endpoint: str, robot: RobotConfig, n: int) -> tuple[float, float]:
-    """2-servo ``transport.cycle`` (command + query each) as the bridge sends it, without the bridge shell."""
+def raw_zenoh_rtt(endpoint: str, n: int, size: int = 64) -> tuple[float, float]:
+    """Plain zenoh ping-pong through the same router with the echo child (no codec, no Service)."""
+    with open_session(ZenohSettings(connect=(endpoint,)), "bench") as s:
+        sub = s.declare_subscriber(RAW_PONG, zenoh.handlers.FifoChannel(16))
+        pub = s.declare_publisher(RAW_PING, congestion_control=zenoh.CongestionControl.BLOCK,
+                                  priority=zenoh.Priority.REAL_TIME, express=True)
+        payload = bytes(size)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:  # until the echo path is routed
+            pub.put(payload)
+            if sub.try_recv() is not None:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError("no raw echo")
+            time.sleep(0.01)  # poll interval of the handshake, bounded by the deadline
+        while sub.try_recv() is not None:
+            pass
+        samples = []
+        for _ in range(n):
+            t0 = time.perf_counter_ns()
+            pub.put(payload)
+            sub.recv()
+            samples.append(time.perf_counter_ns() - t0)
+    return percentiles_us(samples)
+
+
+def moteus_cycles(endpoint: str, robot: RobotConfig, n: int, cycle_link: bool = False) -> tuple[float, float]:
+    """2-servo ``transport.cycle`` (command + query each) as the bridge sends it, without the bridge shell.
+
+    ``cycle_link``: over shared/can_cycle.py (one message per cycle each way) instead of ``hopper_zenoh``.
+    """
     servos = robot.servos
 
     async def run() -> list[int]:
-        transport = moteus.PythonCan(interface="hopper_zenoh", channel=servos.channel, zenoh_connect=endpoint,
-                                     sender="bench")
+        transport = (moteus.Transport(ZenohCycleDevice(ZenohSettings(connect=(endpoint,)), servos.channel))
+                     if cycle_link else
+                     moteus.PythonCan(interface="hopper_zenoh", channel=servos.channel, zenoh_connect=endpoint,
+                                      sender="bench"))
         try:
             ctl = make_controllers(servos, AuxEncoderSource(servos.pitch_encoder, servos.yaw_encoder), transport)
 
@@ -316,12 +354,12 @@ class Bench:
         return {}
 
 
-def realtime_sweep(bench: Bench, rates: list[float], seconds: float) -> list[dict[str, Any]]:
+def realtime_sweep(bench: Bench, rates: list[float], seconds: float, link: str) -> list[dict[str, Any]]:
     bench.sim("realtime")
     bench.hold()
     rows = []
     for rate in rates:
-        bench.bridge("realtime", "--set", f"control.rate_hz={rate}")
+        bench.bridge("realtime", "--set", f"control.rate_hz={rate}", "--set", f"servos.interface={link}")
         time.sleep(seconds)  # the measurement window itself, not a synchronisation
         st = bench.status("motor_bridge")
         bench.stop("bridge")
@@ -339,21 +377,25 @@ def realtime_sweep(bench: Bench, rates: list[float], seconds: float) -> list[dic
 def transport_breakdown(bench: Bench, n: int) -> None:
     channel = bench.robot.servos.channel
     bench.start("echo", [sys.executable, __file__, "--echo-servos", bench.endpoint])
-    rows = [("hopper_zenoh frame ping-pong, back to back", frame_ping_pong(bench.endpoint, channel, n, 0.0)),
+    rows = [("plain zenoh ping-pong (64 B, no codec), back to back", raw_zenoh_rtt(bench.endpoint, n)),
+            ("hopper_zenoh frame ping-pong, back to back", frame_ping_pong(bench.endpoint, channel, n, 0.0)),
             ("hopper_zenoh frame ping-pong, 1 ms idle between", frame_ping_pong(bench.endpoint, channel, n, 1e-3)),
-            ("moteus 2-servo cycle vs physics-free responder", moteus_cycles(bench.endpoint, bench.robot, n))]
+            ("moteus 2-servo cycle vs physics-free responder", moteus_cycles(bench.endpoint, bench.robot, n)),
+            ("  same, one message per cycle (hopper_zenoh_cycle)", moteus_cycles(bench.endpoint, bench.robot, n, True))]
     bench.stop("echo")
     bench.sim("lockstep")
     rows.append(("moteus 2-servo cycle vs hopper-sim (lockstep)", moteus_cycles(bench.endpoint, bench.robot, n)))
+    rows.append(("  same, one message per cycle (hopper_zenoh_cycle)",
+                 moteus_cycles(bench.endpoint, bench.robot, n, True)))
     bench.stop("sim")
     for name, (p50, p99) in rows:
         print(f"  {name:50s} p50 {p50:6.0f} us  p99 {p99:6.0f} us", flush=True)
 
 
-def lockstep_run(bench: Bench, robot_seconds: float) -> tuple[float, dict[str, float]]:
+def lockstep_run(bench: Bench, robot_seconds: float, link: str) -> tuple[float, dict[str, float]]:
     bench.sim("lockstep")
     bench.hold()
-    t_ready = bench.bridge("lockstep")
+    t_ready = bench.bridge("lockstep", "--set", f"servos.interface={link}")
     bench.last_stamp_ns = 0  # forget earlier runs' (monotonic) stamps
     target_ns = round(robot_seconds * 1e9)
     deadline = t_ready + 20 * robot_seconds
@@ -368,20 +410,7 @@ def lockstep_run(bench: Bench, robot_seconds: float) -> tuple[float, dict[str, f
     return wall, st
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rates", type=float, nargs="+", default=[130, 250, 500, 750, 1000],
-                   help="real-time control rates to try, Hz (default: the thesis rig's 130 Hz up to 1 kHz)")
-    p.add_argument("--seconds", type=float, default=5.0, help="measurement window per rate (default 5)")
-    p.add_argument("--robot-seconds", type=float, default=22.0, help="lockstep run length in sim time (default 22)")
-    p.add_argument("--samples", type=int, default=2000, help="round trips per transport measurement (default 2000)")
-    p.add_argument("--echo-servos", metavar="ENDPOINT", help=argparse.SUPPRESS)  # child role
-    args = p.parse_args(argv)
-    robot = load_robot()
-    if args.echo_servos:
-        echo_servos(args.echo_servos, robot)
-        return 0
-
+def cpu_section(robot: RobotConfig) -> None:
     print("1. CPU cost per call, in this process (µs)")
     costs = cpu_costs(robot)
     for name, us in costs.items():
@@ -392,23 +421,47 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  => bridge-side CPU per 2-servo tick (builders, parsers, frame codec, core, state encode): "
           f"{per_tick:.0f} µs", flush=True)
 
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rates", type=float, nargs="+", default=[130, 250, 500, 750, 1000],
+                   help="real-time control rates to try, Hz (default: the thesis rig's 130 Hz up to 1 kHz)")
+    p.add_argument("--seconds", type=float, default=5.0, help="measurement window per rate (default 5)")
+    p.add_argument("--robot-seconds", type=float, default=22.0, help="lockstep run length in sim time (default 22)")
+    p.add_argument("--samples", type=int, default=2000, help="round trips per transport measurement (default 2000)")
+    p.add_argument("--links", nargs="+", default=["hopper_zenoh", "hopper_zenoh_cycle"],
+                   help="the bridge's servos.interface values to compare in 3. and 4. (default: both sim links)")
+    p.add_argument("--skip-cpu", action="store_true", help="skip 1. (the CPU cost per call)")
+    p.add_argument("--echo-servos", metavar="ENDPOINT", help=argparse.SUPPRESS)  # child role
+    args = p.parse_args(argv)
+    robot = load_robot()
+    if args.echo_servos:
+        echo_servos(args.echo_servos, robot)
+        return 0
+
+    if not args.skip_cpu:
+        cpu_section(robot)
+
     bench = Bench(robot)
     try:
         print(f"2. transport, {args.samples} round trips each", flush=True)
         transport_breakdown(bench, args.samples)
-        print("2./3. real time: bridge cycle and missed ticks per control rate "
-              f"({args.seconds:.0f} s each; sim realtime at {robot.sim.rate_hz:.0f} Hz)", flush=True)
-        rows = realtime_sweep(bench, args.rates, args.seconds)
-        ok = [r["rate_hz"] for r in rows if r["missed"] == 0 and r["ticks"] > 0]
-        print(f"  => highest rate with zero missed ticks: {max(ok):.0f} Hz" if ok else "  => none without misses")
-        print(f"4. lockstep: {args.robot_seconds:.0f} s of robot time at {robot.sim.rate_hz:.0f} Hz", flush=True)
-        wall, st = lockstep_run(bench, args.robot_seconds)
-        print(f"  wall time {wall:.1f} s ({args.robot_seconds / wall:.2f}x real time), "
-              f"{wall / args.robot_seconds * 1e6 / robot.sim.rate_hz:.0f} us per tick; "
-              f"{st.get('command_wait_timeouts', math.nan):.0f} command wait timeouts")
-        for phase in ("cycle", "tick_wait", "command_wait"):
-            print(f"    {phase:13s} p50 {st.get(f'{phase}_p50_us', math.nan):6.0f} us  "
-                  f"p99 {st.get(f'{phase}_p99_us', math.nan):6.0f} us")
+        for link in args.links:
+            print(f"2./3. real time, bridge on {link}: bridge cycle and missed ticks per control rate "
+                  f"({args.seconds:.0f} s each; sim realtime at {robot.sim.rate_hz:.0f} Hz)", flush=True)
+            rows = realtime_sweep(bench, args.rates, args.seconds, link)
+            ok = [r["rate_hz"] for r in rows if r["missed"] == 0 and r["ticks"] > 0]
+            print(f"  => highest rate with zero missed ticks: {max(ok):.0f} Hz" if ok else "  => none without misses")
+        for link in args.links:
+            print(f"4. lockstep, bridge on {link}: {args.robot_seconds:.0f} s of robot time at "
+                  f"{robot.sim.rate_hz:.0f} Hz", flush=True)
+            wall, st = lockstep_run(bench, args.robot_seconds, link)
+            print(f"  wall time {wall:.1f} s ({args.robot_seconds / wall:.2f}x real time), "
+                  f"{wall / args.robot_seconds * 1e6 / robot.sim.rate_hz:.0f} us per tick; "
+                  f"{st.get('command_wait_timeouts', math.nan):.0f} command wait timeouts")
+            for phase in ("cycle", "tick_wait", "command_wait"):
+                print(f"    {phase:13s} p50 {st.get(f'{phase}_p50_us', math.nan):6.0f} us  "
+                      f"p99 {st.get(f'{phase}_p99_us', math.nan):6.0f} us")
     finally:
         bench.close()
     return 0

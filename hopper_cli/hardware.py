@@ -20,6 +20,7 @@ from shared.errors import ConfigError
 SIM_ROBOT = "sim_tuned"
 HARDWARE_ROBOT = "thesis_leg_v2"
 SIM_LINK = "hopper_zenoh"  # the simulator's python-can interface (shared/can_zenoh.py)
+SIM_LINKS = (SIM_LINK, "hopper_zenoh_cycle")  # and its one-message-per-cycle variant (shared/can_cycle.py)
 PTY_LINK_NAME = "fdcanusb"  # the rehearsal's device symlink, in the run's output folder
 
 
@@ -63,10 +64,10 @@ def check(robot: RobotConfig, overrides: list[str], *, rehearsal: bool) -> None:
     """Refuse sim-only settings on hardware (raises ConfigError naming the setting)."""
     if rehearsal:
         return
-    if robot.servos.interface == SIM_LINK:
-        raise ConfigError("servos.interface", f"{SIM_LINK!r} is the simulator's CAN link; on the rig choose the "
-                          "servos' transport with --transport fdcanusb[:PATH] | pi3hat | socketcan:can0 | auto "
-                          "(or set it in the robot file), or rehearse with --rehearsal", robot.servos.interface)
+    if robot.servos.interface in SIM_LINKS:
+        raise ConfigError("servos.interface", f"{robot.servos.interface!r} is the simulator's CAN link; on the rig "
+                          "choose the servos' transport with --transport fdcanusb[:PATH] | pi3hat | socketcan:can0 | "
+                          "auto (or set it in the robot file), or rehearse with --rehearsal", robot.servos.interface)
     sim_sets = [o for o in overrides if o.strip().startswith("sim.")]
     if sim_sets:
         raise ConfigError("--set", "sim.* settings have no effect on hardware", sim_sets[0], source="cli")

@@ -182,6 +182,28 @@ class CanFrame(Message):
     bitrate_switch: bool
 
 
+@dataclass(frozen=True, slots=True)
+class CanFrameData(Part):
+    """One CAN(-FD) frame inside a :class:`CanCycle` (a real moteus frame: id, payload, flags)."""
+
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool
+    is_fd: bool
+    bitrate_switch: bool
+
+
+@dataclass(frozen=True, slots=True)
+class CanCycle(Message):
+    """Every frame of one moteus ``transport.cycle`` in one bus message (shared/can_cycle.py): the bridge's
+    requests, or the servos' replies to them.  ``cycle`` numbers the request; a reply carries the ``cycle`` of
+    the request it answers."""
+
+    sender: str
+    cycle: int
+    frames: tuple[CanFrameData, ...]
+
+
 # ----------------------------------------------------------------------------------- estimator
 @dataclass(frozen=True, slots=True)
 class FootState(Message):
@@ -324,7 +346,7 @@ class ServiceStatus(Message):
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (JointState, JointCommand, SafetyEvent, SimTruth, SimTick, SimControl, CanFrame, FootState, Plan,
-                CourseSpec, ReplanRequest, ControllerEvent, StopRequest, ServiceStatus, ArmRequest)
+                CourseSpec, ReplanRequest, ControllerEvent, StopRequest, ServiceStatus, ArmRequest, CanCycle)
 }
 
 

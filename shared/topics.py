@@ -58,6 +58,8 @@ JOINT_STATE = _rt("joint_state", "bridge/joint_state", m.JointState, 500.0, "sta
 JOINT_COMMAND = _rt("joint_command", "controller/command", m.JointCommand, 500.0, "command")
 FOOT_STATE = _rt("foot_state", "estimator/foot_state", m.FootState, 500.0, "state")
 CAN_FRAMES = _rt("can_frames", "can/{channel}", m.CanFrame, 2000.0, "command")
+# all frames of one moteus cycle in one message, both directions (shared/can_cycle.py)
+CAN_CYCLE = _rt("can_cycle", "can/{channel}/cycle", m.CanCycle, 1000.0, "command")
 SIM_TICK = _rt("sim_tick", "sim/tick", m.SimTick, 500.0, "event")
 # SIM_TRUTH is batched (express off): ground truth is off the control path
 SIM_TRUTH = Topic("sim_truth", "sim/truth", m.SimTruth, 500.0, "state", priority="DATA_HIGH")
@@ -83,7 +85,7 @@ PLAN_WAIT = Topic("plan_wait", "lockstep/plan_wait/{service}", None, None, "live
 
 ALL: tuple[Topic, ...] = (JOINT_STATE, JOINT_COMMAND, FOOT_STATE, CAN_FRAMES, SIM_TICK, SIM_TRUTH, SIM_CONTROL,
                           BRIDGE_EVENTS, CONTROLLER_EVENTS, PLAN, COURSE, REPLAN_REQUEST, STOP, ARM, PLAN_QUERY,
-                          CONTROLLER_STATE_QUERY, STATUS, ALIVE, PLAN_WAIT)
+                          CONTROLLER_STATE_QUERY, STATUS, ALIVE, PLAN_WAIT, CAN_CYCLE)
 BY_NAME = {t.name: t for t in ALL}
 
 
@@ -137,6 +139,7 @@ ACCESS: dict[str, Access] = {
     FOOT_STATE.name: Access(("estimator", "replay"), ("controller",)),
     # one key per channel carries both directions: the bridge's requests and the simulated servos' answers
     CAN_FRAMES.name: Access(("motor_bridge", "sim"), ("motor_bridge", "sim")),
+    CAN_CYCLE.name: Access(("motor_bridge", "sim"), ("motor_bridge", "sim")),  # the same, a cycle per message
     SIM_TICK.name: Access(("sim",), ("motor_bridge", "controller", "estimator")),
     SIM_TRUTH.name: Access(("sim", "replay"), ("estimator", "controller")),
     SIM_CONTROL.name: Access(("operator",), ("sim",)),  # fault injection is the operator's

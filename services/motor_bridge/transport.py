@@ -10,6 +10,8 @@ The robot file names the transport in ``servos.interface`` (with ``servos.channe
     pi3hat        pi3hat cfg ("" = bus_id:ids)  the ``moteus-pi3hat`` plugin's ``Pi3HatRouter`` (install that package
                                                 on the Raspberry Pi; its cfg is ``BUS=ID,ID;BUS=ID``)
     hopper_zenoh  CAN channel                   ``moteus.PythonCan`` on the simulator's CAN-over-zenoh link
+    hopper_zenoh_cycle  CAN channel             the simulator's link with one bus message per moteus cycle
+                                                (``shared.can_cycle.ZenohCycleDevice``; the frames stay moteus frames)
     <any other>   CAN channel                   ``moteus.PythonCan(interface=..., channel=...)``: any python-can
                                                 interface (socketcan, pcan, kvaser, gs_usb, slcan, ...)
 
@@ -33,6 +35,7 @@ from typing import Any
 import moteus
 from moteus import transport_factory
 
+from shared.can_cycle import ZenohCycleDevice
 from shared.config import Servos
 from shared.errors import ConfigError, HopperError
 from shared.zenoh_config import ZenohSettings
@@ -41,6 +44,7 @@ log = logging.getLogger("hopper.motor_bridge.transport")
 
 AUTO = "auto"
 SIM_LINK = "hopper_zenoh"  # the simulator's python-can interface (shared/can_zenoh.py)
+SIM_CYCLE_LINK = "hopper_zenoh_cycle"  # the simulator's link with one bus message per moteus cycle
 MOTEUS_KINDS = ("fdcanusb", "pi3hat")  # servos.interface values that name a moteus transport factory
 PI3HAT_PACKAGE = "moteus-pi3hat"
 
@@ -56,8 +60,18 @@ def _sim_link(servos: Servos, zenoh: ZenohSettings) -> moteus.Transport:
                        zenoh_security=str(zenoh.security.dir) if zenoh.security else None)
 
 
+def _sim_cycle_link(servos: Servos, zenoh: ZenohSettings) -> moteus.Transport:
+    """The simulator's CAN link with one bus message per moteus cycle (shared/can_cycle.py)."""
+    if not zenoh.connect and not zenoh.listen:
+        raise ConfigError("--connect", f"the {SIM_CYCLE_LINK} CAN link needs a zenoh endpoint", [], source="cli")
+    try:
+        return moteus.Transport(ZenohCycleDevice(zenoh, servos.channel))
+    except HopperError as exc:
+        raise HopperError(f"cannot open the {SIM_CYCLE_LINK} CAN link on channel {servos.channel!r}: {exc}") from None
+
+
 # transports built here rather than by a moteus factory: name -> builder.  Other helpers add theirs here.
-DEVICES: dict[str, Builder] = {SIM_LINK: _sim_link}
+DEVICES: dict[str, Builder] = {SIM_LINK: _sim_link, SIM_CYCLE_LINK: _sim_cycle_link}
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:

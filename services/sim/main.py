@@ -29,6 +29,7 @@ from services.sim import fdcanusb_pty
 from services.sim.core import SimCore
 from shared import messages as m
 from shared import topics as t
+from shared.can_cycle import CycleServerBus
 from shared.errors import ConfigError
 from shared.runtime import Publisher, Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
@@ -219,6 +220,8 @@ def run(args: argparse.Namespace) -> int:
     bus = pty_bus if pty_bus is not None else _open_bus(channel, common.zenoh.connect[0], common.zenoh.namespace,
                                                         str(common.zenoh.security.dir) if common.zenoh.security
                                                         else None)
+    if pty_bus is None:  # answer the bridge on either link: a message per frame, or one per moteus cycle
+        bus = CycleServerBus(channel, common.zenoh, inner=bus)
     try:
         with Service("sim", common.zenoh, info=info) as svc:
             svc.install_signal_handlers()
