@@ -86,6 +86,13 @@ async def first_cycle(transport: moteus.Transport, ctl: dict[int, moteus.Control
             assert loop.time() < deadline, "the cycle link did not come up"
 
 
+def run_then_close(transport: moteus.Transport, coro: Any) -> Any:
+    try:
+        return asyncio.run(coro)
+    finally:
+        transport.close()
+
+
 def cycle_messages(router: ZenohSettings) -> tuple[zenoh.Session, list[m.CanCycle]]:
     """A third session that records every CanCycle on the link."""
     seen: list[m.CanCycle] = []
@@ -113,9 +120,8 @@ def test_a_cycle_is_one_message_each_way_with_real_moteus_frames(router: ZenohSe
         return results
 
     try:
-        results = asyncio.run(run())
+        results = run_then_close(transport, run())
     finally:
-        transport.close()
         probe.close()
     assert sorted(r.id for r in results) == [1, 2]
     for r in results:
@@ -137,10 +143,7 @@ def test_the_server_answers_the_per_frame_link_too(router: ZenohSettings,
     transport = moteus.PythonCan(interface="hopper_zenoh", channel="can0", zenoh_connect=router.connect[0],
                                  sender="bridge")
     ctl = {i: moteus.Controller(id=i, transport=transport) for i in sorted(IDS)}
-    try:
-        results = asyncio.run(first_cycle(transport, ctl))
-    finally:
-        transport.close()
+    results = run_then_close(transport, first_cycle(transport, ctl))
     assert sorted(r.id for r in results) == [1, 2]
     assert all(r.values[Register.POSITION] == pytest.approx(0.25) for r in results)
     assert server[0].cycles == 0  # it all went over the inner bus
@@ -159,10 +162,7 @@ def test_a_missing_servo_times_out_and_the_next_cycle_works(router: ZenohSetting
             await asyncio.wait_for(transport.cycle(commands({**ctl, **ghost})), 0.3)
         return list(await asyncio.wait_for(transport.cycle(commands(ctl)), TIMEOUT_S))
 
-    try:
-        results = asyncio.run(run())
-    finally:
-        transport.close()
+    results = run_then_close(transport, run())
     assert sorted(r.id for r in results) == [1, 2]
 
 
@@ -187,9 +187,6 @@ def test_bad_messages_are_dropped_and_counted_at_both_ends(router: ZenohSettings
                        what="4 drops at each end")
             return list(await asyncio.wait_for(transport.cycle(commands(ctl)), TIMEOUT_S))
 
-        try:
-            results = asyncio.run(run())
-        finally:
-            transport.close()
+        results = run_then_close(transport, run())
     assert sorted(r.id for r in results) == [1, 2]
     assert bus.dropped_bad == 4 and device.dropped_bad == 4
