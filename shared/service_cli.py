@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from shared import realtime
 from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
-from shared.typed_config import override
+from shared.typed_config import override_many
 from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_args
 
 
@@ -52,12 +52,14 @@ def add_common_args(parser: argparse.ArgumentParser, course: bool = False) -> No
 
 
 def apply_overrides(robot: RobotConfig, overrides: list[str]) -> RobotConfig:
+    """The ``--set FIELD=VALUE`` overrides, validated together (values that must agree can change at once)."""
+    items = []
     for item in overrides:
         field, sep, value = item.partition("=")
         if not sep or not field:
             raise ConfigError("--set", "must look like FIELD=VALUE", item, source="cli")
-        robot = override(robot, field.strip(), value.strip())
-    return robot
+        items.append((field.strip(), value.strip()))
+    return override_many(robot, items) if items else robot
 
 
 @dataclass(frozen=True)

@@ -190,20 +190,27 @@ def override(obj: T, dotted: str, raw: str) -> T:
 
     The string is parsed as a TOML value, so ``500``, ``0.5``, ``true``, ``[1, 2]`` and ``"x"`` work.
     """
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
+    return override_many(obj, [(dotted, raw)])
+
+
+def override_many(obj: T, items: list[tuple[str, str]]) -> T:
+    """:func:`override` for several fields at once, validated together (so values that must agree, such as a
+    policy and its priority, can change in one go)."""
     data = to_dict(obj)
-    cur = data
-    parts = dotted.split(".")
-    for part in parts[:-1]:
-        if not isinstance(cur, dict) or part not in cur:
+    for dotted, raw in items:
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        cur = data
+        parts = dotted.split(".")
+        for part in parts[:-1]:
+            if not isinstance(cur, dict) or part not in cur:
+                raise ConfigError(dotted, "no such config field", raw, source="cli")
+            cur = cur[part]
+        if not isinstance(cur, dict) or parts[-1] not in cur:
             raise ConfigError(dotted, "no such config field", raw, source="cli")
-        cur = cur[part]
-    if not isinstance(cur, dict) or parts[-1] not in cur:
-        raise ConfigError(dotted, "no such config field", raw, source="cli")
-    cur[parts[-1]] = value
+        cur[parts[-1]] = value
     try:
         return build(type(obj), data)
     except ConfigError as exc:

@@ -31,9 +31,11 @@ def test_robot_files_put_the_control_path_above_planner_and_recorder(name: str) 
     for svc in CONTROL_PATH:
         ps = rt.for_service(svc)
         assert ps is not None and ps.policy == "fifo" and ps.priority >= 50 and ps.gc == "frozen", svc
-    for svc in ("planner", "recorder"):
-        ps = rt.for_service(svc)
-        assert ps is not None and ps.policy == "normal" and ps.nice > 0 and ps.gc == "enabled", svc
+    planner = rt.for_service("planner")  # certifies in the background: below everything
+    assert planner is not None and planner.policy == "normal" and planner.nice > 0 and planner.gc == "enabled"
+    recorder, loop = rt.for_service("recorder"), rt.for_service("motor_bridge")  # below the loop, above normal
+    assert recorder is not None and loop is not None and recorder.policy == "fifo"
+    assert 0 < recorder.priority < loop.priority and recorder.gc == "enabled"
     assert rt.for_service("foxglove") is None and rt.for_service("enabled") is None
 
 
@@ -156,9 +158,22 @@ def test_a_router_refused_sched_fifo_warns_once_and_runs(tmp_path: Path) -> None
                 info: dict[str, float] = next(
                     (st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"), {})
             assert popen.poll() is None
+            terminate(popen, grace_s=30.0)  # a clean SIGTERM stop, given time on a loaded box (the group's is 5 s)
     finally:
         terminate(popen)
     assert info.get("rt_fifo") == 0.0 and info.get("rt_refused", 0.0) >= 1.0 and info.get("gc_disabled") == 1.0
     lines = [ln for ln in log.read_text().splitlines() if "SCHED_FIFO" in ln or "real-time" in ln]
     assert len(lines) == 1 and "warning: real-time setup refused (SCHED_FIFO 54: EPERM" in lines[0], lines
     assert popen.returncode in (0, -15)
+
+
+def test_overrides_that_must_agree_change_together() -> None:
+    """``--set`` values are validated together: a normal process can become a fifo one in one command."""
+    robot = load_robot(resolve_robot_path("sim_tuned"))
+    changed = apply_overrides(robot, ['realtime.planner.policy="fifo"', "realtime.planner.priority=40",
+                                      "realtime.planner.nice=0"])
+    ps = changed.realtime.planner
+    assert (ps.policy, ps.priority, ps.nice) == ("fifo", 40, 0)
+    with pytest.raises(ConfigError, match=r"realtime\.planner\.priority"):  # the end state is still checked
+        apply_overrides(robot, ['realtime.planner.policy="fifo"', "realtime.planner.nice=0"])
+    assert apply_overrides(robot, ["control.rate_hz=400", "control.rate_hz=300"]).control.rate_hz == 300.0
