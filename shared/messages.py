@@ -273,6 +273,7 @@ class Plan(Message):
     jumps: tuple[PlanJump, ...]
     message: str
     request_id: int = -1  # the ReplanRequest this plan answers (-1: a plan of the course from its start)
+    backflip: bool = False  # the last jump is a backflip (control.backflip of the planning robot; False: older logs)
 
 
 @dataclass(frozen=True, slots=True)

@@ -129,8 +129,8 @@ def write_import_mcap(path: Path, run: ThesisRun, plan: m.Plan) -> None:
                 knee=target(float(rec.knee_tau_des[n + 1])), state=rec.phase[n], jump=0, source_seq=n))
 
 
-def replay_json(argv: list[str], capsys: pytest.CaptureFixture[str]) -> dict[str, Any]:
-    assert replay.main(argv) == 0
+def replay_json(argv: list[str], capsys: pytest.CaptureFixture[str], code: int = 0) -> dict[str, Any]:
+    assert replay.main(argv) == code  # 0: every row matches, 1: any mismatch (issue 17)
     out = capsys.readouterr().out
     assert out.count("\n") == 1  # one JSON object
     return dict(json.loads(out))
@@ -159,11 +159,11 @@ def test_replay_reports_each_mismatch(tmp_path: Path, capsys: pytest.CaptureFixt
     last_flight = max(i for i in range(1, len(phases)) if phases[i] == "FLIGHT" != phases[i - 1])
     log = tmp_path / "full_run.mcap"
     write_import_mcap(log, run, plan)
-    out = replay_json([str(log), "--json", "--no-backflip"], capsys)
+    out = replay_json([str(log), "--json", "--no-backflip"], capsys, code=1)
     assert out["phase_mismatches"] > 0 and out["max_torque_error_nm"] > 1.0
     assert min(mm["row"] for mm in out["mismatches"]) > last_flight
     assert out["worst_row"] >= last_flight
-    assert replay.main([str(log), "--no-backflip"]) == 0
+    assert replay.main([str(log), "--no-backflip"]) == 1  # a mismatch is a failure (issue 17)
     text = capsys.readouterr().out
     assert text.count("phase mismatch row") == min(out["phase_mismatches"], replay.MAX_LISTED_MISMATCHES)
 

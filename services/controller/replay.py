@@ -23,12 +23,13 @@ from typing import Any
 from services.controller.core import Command, ControllerCore, Inputs, inputs_from_estimate
 from services.controller.settings import add_mode_args, apply_modes
 from shared import messages as m
-from shared import topics
+from shared import run_info, topics
 from shared.config import RobotConfig, load_robot, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log
 from shared.recorded_runs import chain_contacts
 from shared.service_cli import apply_overrides, run_main
+from shared.typed_config import override
 
 MAX_LISTED_MISMATCHES = 100
 
@@ -55,12 +56,15 @@ class ReplayReport:
 def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", type=Path, metavar="RUN.mcap", help="log with JointState (or FootState), Plan, "
                         "JointCommand messages, e.g. from 'hopper import-csv'")
-    parser.add_argument("--robot", default="thesis_leg_v2", help="robot config name or TOML path (default %(default)s)")
+    parser.add_argument("--robot", default=None,
+                        help="robot config name or TOML path (default: the one the log carries, else thesis_leg_v2)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                         help="override a robot config field, e.g. control.feedback=off (repeatable)")
     add_mode_args(parser)
     parser.add_argument("--namespace", default=None, help="robot namespace of the log's keys")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--tolerance-nm", type=float, default=1e-6, metavar="NM",
+                        help="largest torque difference that still counts as a match (default %(default)g Nm)")
 
 
 def thesis_plan(course: dict[str, Any], robot: RobotConfig, plan_id: int = 1) -> m.Plan:
@@ -171,19 +175,38 @@ def _compare(report: ReplayReport, cmd: Command, st: Any, recorded: m.JointComma
                                       "logged": recorded.state})
 
 
+def robot_for(args: argparse.Namespace, log: _Log) -> RobotConfig:
+    """``--robot`` (else the log's own robot config, else thesis_leg_v2) with ``--set``; the backflip mode from
+    ``--backflip/--no-backflip``, else from the log's plans (their ``backflip`` flag)."""
+    logged = run_info.robot_from_log(args.log) if args.robot is None else None
+    robot = logged or load_robot(resolve_robot_path(args.robot or "thesis_leg_v2"))
+    robot = apply_overrides(robot, args.overrides)
+    if args.backflip is None and any(p.backflip for _, p in log.plans) != robot.control.backflip:
+        robot = override(robot, "control.backflip", "true" if any(p.backflip for _, p in log.plans) else "false")
+    return apply_modes(robot, args)
+
+
 def run(args: argparse.Namespace) -> int:
-    robot = apply_modes(apply_overrides(load_robot(resolve_robot_path(args.robot)), args.overrides), args)
-    report = replay(load(args.log, args.namespace), robot)
+    """Exit 0 when every compared row matches (state label, torque within ``--tolerance-nm``), 1 otherwise."""
+    if not args.tolerance_nm >= 0:
+        raise ConfigError("--tolerance-nm", "must be >= 0", args.tolerance_nm, source="cli")
+    log = load(args.log, args.namespace)
+    robot = robot_for(args, log)
+    report = replay(log, robot)
+    ok = report.rows > 0 and report.phase_mismatches == 0 and report.max_torque_error_nm <= args.tolerance_nm
     if args.json:
-        print(json.dumps(report.to_json()))
-        return 0
+        print(json.dumps({**report.to_json(), "match": ok, "robot": robot.name,
+                          "backflip": robot.control.backflip}))
+        return 0 if ok else 1
     for mm in report.mismatches:
         print(f"phase mismatch row {mm['row']} t={mm['t_s']:.4f} s: core {mm['core']}, logged {mm['logged']}")
     print(f"rows compared: {report.rows}; jumps: {report.jumps}")
     print(f"phase mismatches: {report.phase_mismatches}")
     print(f"max torque error: {report.max_torque_error_nm:.3e} Nm (row {report.worst_row})")
     print(f"rows over the torque limit (clipped live): {report.clipped_rows}")
-    return 0
+    print(f"robot {robot.name}, backflip {'on' if robot.control.backflip else 'off'}: "
+          + ("MATCH" if ok else f"MISMATCH (torque tolerance {args.tolerance_nm:g} Nm)"))
+    return 0 if ok else 1
 
 
 def main(argv: list[str] | None = None) -> int:

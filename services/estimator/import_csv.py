@@ -144,7 +144,7 @@ def plan_and_course(plans: dict[str, Any], course_id: str | None, run: str,
     message = f"thesis run {run}, plans.json course {cid}, robot {robot.name}" + (", backflip" if backflip else "")
     plan = Plan(stamp_ns=0, seq=0, plan_id=0, course_name=name, status=PLAN_STATUS, objective_s=sum(t[:n]),
                 bound_s=sum(t[:n]), gap=0.0, solve_time_s=0.0, start_x_m=xs[0], start_z_m=zs[0], first_jump=0,
-                jumps=jumps, message=message)
+                jumps=jumps, message=message, backflip=backflip)
     goal = float(c.get("x_goal", xs[n]))
     spec = CourseSpec(stamp_ns=0, seq=0, name=name, start_x_m=xs[0], goal_x_m=goal, n_jumps=n, edge_margin_m=0.0,
                       clearance_margin_m=0.0, obstacles=tuple(obstacles), restricted=())

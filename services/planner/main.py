@@ -47,7 +47,8 @@ def _wire(v: float) -> float:
 
 PLAN_ID_EPOCH_SCALE = 100_000  # plan ids per second of wall clock before the next restart could reuse one
 
-def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int, request_id: int = -1) -> m.Plan:
+def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int, request_id: int = -1, *,
+               backflip: bool = False) -> m.Plan:
     """The core result as the bus message (``x/z_takeoff_m`` = the contact point each jump leaves from;
     ``request_id``: the ReplanRequest answered, -1 for a plan of the course from its start)."""
     jumps = tuple(m.PlanJump(t_s=j.t_s, v_mps=j.v_mps, theta_deg=j.theta_deg, x_takeoff_m=j.x_takeoff_m,
@@ -58,7 +59,7 @@ def to_message(p: CorePlan, plan_id: int, first_jump: int, stamp_ns: int, reques
                   objective_s=_wire(p.objective_s), bound_s=_wire(p.bound_s), gap=_wire(p.gap),
                   solve_time_s=p.solve_time_s,
                   start_x_m=p.start_x_m, start_z_m=p.start_z_m, first_jump=first_jump, jumps=jumps,
-                  message=p.message, request_id=request_id)
+                  message=p.message, request_id=request_id, backflip=backflip)
 
 
 @dataclass(frozen=True)
@@ -229,7 +230,8 @@ class PlannerShell:
         """The bus message of a job's core result, with the next plan id."""
         with self._lock:
             self._ids += 1
-            return to_message(result, self._ids, job.first_jump, time.monotonic_ns(), job.request_id)
+            return to_message(result, self._ids, job.first_jump, time.monotonic_ns(), job.request_id,
+                              backflip=self.robot.control.backflip)
 
     def info(self) -> dict[str, Any]:
         a = self.active
