@@ -153,7 +153,8 @@ class Monitor:
             self.bridge_ready.set()
         if ev.kind == "fault":
             self.fail(f"servo fault reported by {ev.source}: {ev.reason}")
-        if ev.kind == "latched" and not self.finished.is_set():
+        # a latch for a vanished controller: the liveliness watch names the dead service (the clearer message)
+        if ev.kind == "latched" and not self.finished.is_set() and "liveliness token gone" not in ev.reason:
             self.fail(f"the motor bridge latched its safe state: {ev.reason}")
 
     def on_alive(self, name: str, alive: bool) -> None:

@@ -151,3 +151,21 @@ def test_hopper_run_on_a_full_disk_ends_failed_with_a_summary_elsewhere(tmp_path
         summary = json.loads(where.read_text())
         assert "recorder could not write" in summary["failure"]
         assert summary["jumps"], "the repaired log still holds the landings it recorded"
+
+
+def test_bad_can_payloads_count_in_the_sims_status(router: ZenohSettings, spawn: Any,
+                                                   wait_until: Callable[..., Any]) -> None:
+    """Issue 16: 20k bad CAN payloads showed only in the logs.  Now the process owning the bus counts them in its
+    status (dropped_bad, and info can_dropped_bad)."""
+    sim = spawn("hopper-sim", "--connect", router.connect[0], "--time-mode", "lockstep", "--flat")
+    with Service("intruder", router) as svc:
+        wait_until(lambda: "sim" in svc.alive(), 60.0, what="sim up")
+        key = t.CAN_FRAMES.key(channel="can0")
+        pub = svc.session.declare_publisher(key)
+        wait_until(lambda: pub.matching_status.matching, 10.0, what="the sim's CAN subscriber")
+        for i in range(500):  # bounded, loopback
+            pub.put(b"\xc1" if i % 2 else b"\x81\xa4type\xa8CanFrame")  # not msgpack / a CanFrame missing fields
+        st = wait_until(lambda: (s := _status(svc, "sim")) and s.info.get("can_dropped_bad", 0) >= 500 and s, 30.0,
+                        what="500 CAN drops in the sim's status")
+        assert st.dropped_bad >= 500
+    assert sim.poll() is None
