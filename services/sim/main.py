@@ -39,6 +39,12 @@ RECV_POLL_S = 0.05  # longest wait for a frame before checking the stop event
 BAD_LOG_INTERVAL_S = 1.0
 
 
+
+def can_drops(bus: can.BusABC) -> int:
+    """Bad CAN messages a bus dropped, with those of the bus it serves too (``CycleServerBus.inner``)."""
+    inner = getattr(bus, "inner", None)
+    return int(getattr(bus, "dropped_bad", 0)) + (can_drops(inner) if inner is not None else 0)
+
 class SimShell:
     """Owns the core, the CAN bus and the publishers; all core access is under :attr:`lock`."""
 
@@ -126,7 +132,7 @@ class SimShell:
         with self.lock:
             out = {k: float(v) for k, v in self.counts.items()}
             out.update(tick=float(self.core.tick), sim_time_s=self.core.time_s, paused=float(self.paused))
-            out["can_dropped_bad"] = float(getattr(self.bus, "dropped_bad", 0))  # undecodable CanFrames (the bus's)
+            out["can_dropped_bad"] = float(can_drops(self.bus))  # undecodable CAN messages (the buses')
             for sid, servo in self.core.servos.items():
                 out[f"servo{sid}_mode"] = float(servo.mode)
                 out[f"servo{sid}_fault"] = float(servo.fault)
@@ -226,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
         with Service("sim", common.zenoh, info=info) as svc:
             svc.install_signal_handlers()
             shell = SimShell(core, svc, bus)
-            svc.add_drop_source(lambda: getattr(bus, "dropped_bad", 0) + shell.counts["bad_frames"])
+            svc.add_drop_source(lambda: can_drops(bus) + shell.counts["bad_frames"])
             with shell.lock:
                 shell.publish_truth()
             log.info("ready: %s mode, %.0f Hz x %d substeps, servos %s on %s", args.time_mode, robot.sim.rate_hz,
