@@ -153,3 +153,29 @@ def test_torques_are_not_clipped(tiny_run: Path, tmp_path: Path) -> None:
     cmds = read_messages(out, topics.JOINT_COMMAND.key())
     assert [c.knee.tau_ff_nm for c in cmds] == [float(r["Knee_tau_des"]) for r in rows[1:]]
     assert all(math.isfinite(c.hip.tau_ff_nm) for c in cmds)
+
+
+def test_encoder_only_run_imports_with_phases_as_events(tiny_run: Path, tmp_path: Path) -> None:
+    """The nahaufnahmen runs have only the encoder CSV: states with NaN torques, the phases as transitions."""
+    (tiny_run / "record.csv").unlink()
+    out = tmp_path / "enc_only.mcap"
+    counts = import_run(tiny_run, out)
+    assert counts[topics.JOINT_STATE.name] == len(PHASES) and counts[topics.JOINT_COMMAND.name] == 0
+    states = read_messages(out, topics.JOINT_STATE.key())
+    assert all(math.isnan(s.hip_tau_nm) and math.isnan(s.knee_tau_nm) for s in states)
+    assert [s.hip_pos_rad for s in states] == pytest.approx([1.4 + 0.01 * i for i in range(len(PHASES))])
+    events = read_messages(out, topics.CONTROLLER_EVENTS.key())
+    changes = [(PHASES[i - 1], PHASES[i]) for i in range(1, len(PHASES)) if PHASES[i] != PHASES[i - 1]]
+    assert [(e.from_state, e.to_state) for e in events] == changes
+    assert counts[topics.CONTROLLER_EVENTS.name] == len(changes)
+    flights = [e.jump for e in events if e.to_state == "FLIGHT"]
+    assert flights == list(range(1, len(flights) + 1))
+
+
+def test_nahaufnahmen_imports_and_plots(shared_dir: Path, tmp_path: Path) -> None:
+    runs = shared_dir / "data" / "thesis_runs"
+    out = tmp_path / "nah.mcap"
+    counts = import_run(runs / "nahaufnahmen", out, plans_path=runs / "plans.json")
+    assert counts[topics.JOINT_STATE.name] > 2000 and counts[topics.PLAN.name] == 1
+    touchdowns = [e for e in read_messages(out, topics.CONTROLLER_EVENTS.key()) if e.to_state == "TOUCHDOWN"]
+    assert len(touchdowns) == 12

@@ -17,6 +17,10 @@ the project's own messages on the project's topics, as if the motor bridge had r
   :class:`~shared.messages.CourseSpec` on ``COURSE`` with the obstacles of plans.json (plans.json holds no
   margins or restricted areas: they are 0 / empty).  ``--course`` picks the plans.json course id;
   without it the course whose ``runs`` list names the run folder is used.
+
+A run with only the encoder CSV (the nahaufnahmen runs) imports too: its states carry NaN torques, there are
+no commands, and the CSV's phase column becomes :class:`~shared.messages.ControllerEvent` ``transition``
+events on ``CONTROLLER_EVENTS`` (``jump`` = FLIGHT entries so far), which ``hopper plot`` reads.
 """
 
 from __future__ import annotations
@@ -30,7 +34,16 @@ from shared import topics
 from shared.config import RobotConfig, load_robot, resolve_robot_path
 from shared.errors import ConfigError
 from shared.mcap_io import McapLogWriter
-from shared.messages import CourseSpec, JointCommand, JointState, JointTarget, ObstacleSpec, Plan, PlanJump
+from shared.messages import (
+    ControllerEvent,
+    CourseSpec,
+    JointCommand,
+    JointState,
+    JointTarget,
+    ObstacleSpec,
+    Plan,
+    PlanJump,
+)
 from shared.recorded_runs import EncoderLog, MotorRecord, chain_contacts, course_for_run, load_plans, load_run
 
 MODE_POSITION = 10  # moteus Mode.POSITION: the mode the servos run in (pure torque through kp = kd = 0)
@@ -51,25 +64,48 @@ def _ns(seconds: float) -> int:
     return round(seconds * 1e9)
 
 
-def joint_states(enc: EncoderLog, rec: MotorRecord) -> list[JointState]:
-    """One JointState per encoder row; torques from the same record.csv row."""
+def joint_states(enc: EncoderLog, rec: MotorRecord | None) -> list[JointState]:
+    """One JointState per encoder row; torques from the same record.csv row (NaN: a run without record.csv)."""
     n = len(enc.time)
+    if rec is None:
+        nan = [math.nan] * n
+        return _states(enc, nan, nan)
     if len(rec.t) < n:
         raise ConfigError("record.csv", f"has {len(rec.t)} rows, fewer than the encoder CSV's {n}")
     bad = [i for i in range(n) if rec.t[i] != enc.time[i]]
     if bad:
         raise ConfigError("record.csv", f"time differs from the encoder CSV at row {bad[0]}", float(rec.t[bad[0]]))
+    return _states(enc, [float(v) for v in rec.hip_tau[:n]], [float(v) for v in rec.knee_tau[:n]])
+
+
+def _states(enc: EncoderLog, hip_tau: list[float], knee_tau: list[float]) -> list[JointState]:
+    n = len(enc.time)
     zeros = [0.0] * n
     pitch_vel = zeros if enc.pitch_vel is None else enc.pitch_vel.tolist()
     yaw_vel = zeros if enc.yaw_vel is None else enc.yaw_vel.tolist()
     return [JointState(stamp_ns=_ns(enc.time[i]), seq=i,
                        hip_pos_rad=float(enc.hip[i]), hip_vel_radps=float(enc.hip_vel[i]),
-                       hip_tau_nm=float(rec.hip_tau[i]), knee_pos_rad=float(enc.knee[i]),
-                       knee_vel_radps=float(enc.knee_vel[i]), knee_tau_nm=float(rec.knee_tau[i]),
+                       hip_tau_nm=hip_tau[i], knee_pos_rad=float(enc.knee[i]),
+                       knee_vel_radps=float(enc.knee_vel[i]), knee_tau_nm=knee_tau[i],
                        pitch_pos_rad=float(enc.pitch_pos[i]), yaw_pos_rad=float(enc.yaw_pos[i]),
                        pitch_vel_radps=float(pitch_vel[i]), yaw_vel_radps=float(yaw_vel[i]),
                        hip_mode=MODE_POSITION, knee_mode=MODE_POSITION, hip_fault=0, knee_fault=0)
             for i in range(n)]
+
+
+def phase_events(enc: EncoderLog) -> list[ControllerEvent]:
+    """The encoder CSV's phase column as controller ``transition`` events (``jump`` = FLIGHT entries so far), stamped
+    with the row where the new phase first shows."""
+    out: list[ControllerEvent] = []
+    jump = 0
+    for i in range(1, len(enc.time)):
+        before, now = enc.phase[i - 1], enc.phase[i]
+        if not now or now == before:
+            continue
+        jump += now == FLIGHT
+        out.append(ControllerEvent(stamp_ns=_ns(enc.time[i]), seq=len(out), event="transition", from_state=before,
+                                   to_state=now, jump=jump, values={}))
+    return out
 
 
 def _torque_target(tau_nm: float) -> JointTarget:
@@ -156,10 +192,12 @@ def import_run(run_dir: str | Path, output: str | Path, *, plans_path: str | Pat
                namespace: str | None = None) -> dict[str, int]:
     """Write the MCAP; returns the number of messages per topic name."""
     run = load_run(run_dir)
-    if run.encoder is None or run.record is None:
-        raise ConfigError("RUN_DIR", "needs both the encoder CSV and record.csv", str(run_dir))
+    if run.encoder is None:
+        raise ConfigError("RUN_DIR", "needs the encoder CSV (record.csv alone has no boom angles)", str(run_dir))
     states = joint_states(run.encoder, run.record)
-    commands = joint_commands(run.record)
+    # without record.csv (the nahaufnahmen runs): no commands and no torques, the phases as controller events
+    commands = joint_commands(run.record) if run.record is not None else []
+    events = [] if run.record is not None else phase_events(run.encoder)
     robot = robot or load_robot()
     extra = plan_and_course(load_plans(plans_path), course_id, run.name, robot) if plans_path else None
     with McapLogWriter(output) as log:
@@ -175,7 +213,11 @@ def import_run(run_dir: str | Path, output: str | Path, *, plans_path: str | Pat
             log.write_msg(state_key, js)
         for cmd in commands[ci:]:
             log.write_msg(cmd_key, cmd)
+        for ev in events:
+            log.write_msg(topics.CONTROLLER_EVENTS.key(namespace), ev)
     counts = {topics.JOINT_STATE.name: len(states), topics.JOINT_COMMAND.name: len(commands)}
+    if events:
+        counts[topics.CONTROLLER_EVENTS.name] = len(events)
     if extra is not None:
         counts[topics.PLAN.name] = counts[topics.COURSE.name] = 1
     return counts
