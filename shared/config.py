@@ -137,8 +137,8 @@ class Servos:
     knee: Servo
     pitch_encoder: EncoderSource
     yaw_encoder: EncoderSource
-    # added by the motor bridge (issue 6): lockstep wall-time wait for SIM_TICK and for the command answering
-    # the last joint state, before ticking anyway
+    # added by the motor bridge (issue 6): lockstep wall-time wait for the command answering the last joint state,
+    # before ticking anyway (SIM_TICK and the sim's reply are awaited while the sim's liveliness token is there)
     lockstep_wait_s: float = field(default=0.25, metadata=_within(0.0, 60.0, "s", gt=True))
     # lockstep: the longest wall-time wait for the controller's answer to a joint state while the controller
     # shows its plan-wait token (topics.PLAN_WAIT: it holds its answer until the planner's reply, at most

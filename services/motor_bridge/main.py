@@ -5,15 +5,15 @@ One long-lived asyncio loop owns the moteus transport (:mod:`services.motor_brid
 interface; ``hopper_zenoh`` for the simulator).  Each tick
 is one ``transport.cycle`` carrying, for both servos, the command built by the library
 (``make_position`` / ``make_stop``, with ``watchdog_timeout`` on every position command) and the
-query; every call is bounded by ``servos.call_timeout_s`` (in lockstep by ``servos.lockstep_wait_s`` if that
-is longer: a late reply there must not cost a tick).  Decisions are made by
+query; every call is bounded by ``servos.call_timeout_s`` (in lockstep it lasts while the sim is on the bus: a
+late reply there must not cost a tick).  Decisions are made by
 :class:`~services.motor_bridge.core.BridgeCore`.
 
 Time modes (``--time-mode``):
 
 - ``lockstep`` (default, deterministic with the simulator): the sim advances one period per cycle and
-  publishes ``SIM_TICK``; joint states are stamped with sim time, the bridge waits for that tick (at most
-  ``servos.lockstep_wait_s`` wall time) and for the command answering the state it just published (as long,
+  publishes ``SIM_TICK``; joint states are stamped with sim time, the bridge waits for that tick (while the sim's
+  liveliness token is there) and for the command answering the state it just published (``servos.lockstep_wait_s``,
   or up to ``servos.lockstep_answer_wait_s`` while the controller shows its plan-wait token: a lockstep
   controller holds its answer while a replan is solved), and command age is measured in sim time.
 - ``realtime``: the bridge ticks at ``control.rate_hz`` on the monotonic clock; ages are wall time.
@@ -28,9 +28,10 @@ import argparse
 import asyncio
 import collections
 import logging
+import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 import can
@@ -103,8 +104,6 @@ class BridgeService:
         self.transport_args = transport_args  # moteus transport flags (services/motor_bridge/transport.py)
         rate_hz = robot.sim.rate_hz if self.lockstep else robot.control.rate_hz
         self.period_ns = round(1e9 / rate_hz)
-        self.cycle_timeout_s = (max(self.servos.call_timeout_s, self.servos.lockstep_wait_s) if self.lockstep
-                                else self.servos.call_timeout_s)
         self.core = BridgeCore(self.servos, encoders, self.period_ns, robot.safety,
                                RigKinematics.from_config(robot.geometry))
         self.svc = Service(SERVICE, zenoh, info=self._info)
@@ -226,7 +225,9 @@ class BridgeService:
         t0 = time.perf_counter_ns()
         frames = [self._frame(self.controllers[name], commands[name]) for name in SERVO_NAMES]
         try:
-            results = await asyncio.wait_for(self.transport.cycle(frames), self.cycle_timeout_s)
+            cycle = self.transport.cycle(frames)
+            results = await (self._while_sim_alive(cycle) if self.lockstep else asyncio.wait_for(
+                cycle, self.servos.call_timeout_s))
         except TimeoutError:
             return None
         except (can.CanError, OSError, RuntimeError) as exc:  # RuntimeError: moteus' fdcanusb/serial errors
@@ -249,12 +250,25 @@ class BridgeService:
     def _now_ns(self) -> int:
         return self._sim_time_ns if self.lockstep else time.monotonic_ns()
 
+    async def _while_sim_alive(self, aw: Awaitable[Any]) -> Any:
+        """Lockstep: ``await aw`` while the sim is on the bus (its liveliness token) -- a lockstep sim answers every
+        frame, so a wall-clock limit would only make a slow tick of a loaded box a different run.
+        :raises TimeoutError: the sim's token went away (or the bridge is stopping) first."""
+        task = asyncio.ensure_future(aw)
+        while not (await asyncio.wait({task}, timeout=STOP_POLL_S))[0]:
+            if self.sim_name not in self._alive or self.svc.stop_event.is_set():
+                task.cancel()
+                raise TimeoutError
+        return task.result()
+
     async def _await_sim(self, tick: int) -> bool:
-        """Lockstep: wait for the sim to publish a tick after ``tick``; False (counted) on timeout."""
+        """Lockstep: wait for the sim to publish a tick after ``tick`` (as long as it is on the bus); False (counted)
+        if its liveliness token went away first."""
         if not self.lockstep:
             return True
         t0 = time.perf_counter_ns()
-        ok = await self._wait_for(lambda: self._sim_tick > tick, self.servos.lockstep_wait_s)
+        ok = await self._wait_for(lambda: self._sim_tick > tick or self.sim_name not in self._alive, math.inf)
+        ok = ok and self._sim_tick > tick
         self._timings["tick_wait"].append(time.perf_counter_ns() - t0)
         self.tick_wait_timeouts += not ok
         return ok
