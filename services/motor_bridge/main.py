@@ -52,7 +52,7 @@ from services.motor_bridge.core import (
     make_encoder_source,
 )
 from shared import messages as m
-from shared import topics
+from shared import stats, topics
 from shared.config import RobotConfig, Servos
 from shared.errors import ConfigError, HopperError
 from shared.kinematics import RigKinematics
@@ -145,9 +145,9 @@ class BridgeService:
             out["can_dropped_bad"] = out.get("can_dropped_bad", 0.0) + bus.dropped_bad
             out["can_dropped_rx"] = out.get("can_dropped_rx", 0.0) + getattr(bus, "dropped_rx", 0)
         for phase, samples in self._timings.items():
-            window = sorted(samples)
-            for name, q in (("p50", 0.5), ("p99", 0.99), ("max", 1.0)) if window else ():
-                out[f"{phase}_{name}_us"] = window[min(len(window) - 1, int(q * len(window)))] * 1e-3
+            window = list(samples)
+            for name, v in zip(("p50", "p99", "max"), stats.percentiles(window, (0.5, 0.99, 1.0))) if window else ():
+                out[f"{phase}_{name}_us"] = v * 1e-3
         return out
 
     def _can_buses(self) -> list[Any]:
