@@ -93,6 +93,8 @@ def cpu_costs(robot: RobotConfig) -> dict[str, float]:
     period_ns = round(1e9 / robot.sim.rate_hz)
     core = BridgeCore(servos, encoders, period_ns)
     core.on_controller_alive(True)
+    core.on_arm(m.ArmRequest(stamp_ns=0, seq=0, operator="bench", controller_session="",
+                                reason="in-process loop"))  # the bridge moves only when armed (issue 16)
     parsed = ServoReply.from_values(parse_registers(reply).response)
     replies = dict.fromkeys(SERVO_NAMES, parsed)
     target = m.JointTarget(0.1, 0.0, 11.0, 0.3, 0.5)

@@ -101,6 +101,8 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
     sim = SimCore(robot, course)
     bridge = BridgeCore(robot.servos, make_encoder_source("aux", robot.servos), sim.period_ns)
     bridge.on_controller_alive(True)
+    bridge.on_arm(m.ArmRequest(stamp_ns=0, seq=0, operator="bench", controller_session="",
+                                reason="in-process loop"))  # the bridge moves only when armed (issue 16)
     est = EstimatorCore(robot)
     first = plan or to_message(solve_plan(course, robot, options=PlanOptions(n_jumps=course.n_jumps)), 1, 0, 0)
     est.set_plan(first)
