@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
-from hopper_cli import hardware
+from hopper_cli import hardware, progress
 from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
 from hopper_cli.stop import send_stop
@@ -237,7 +237,8 @@ def run(args: argparse.Namespace) -> int:
     port = args.port or free_loopback_port()
     ep = f"tcp/127.0.0.1:{port}"
     sec, sec_note = _security(args)
-    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    prog = progress.RunProgress(None, enabled=not args.quiet and sys.stderr.isatty(), lockstep=not args.realtime)
+    say = (lambda s: None) if args.quiet else prog.say
     say(f"hopper run: course {course.name} ({course_path}), robot {robot.name}, "
         f"{'real-time' if args.realtime else 'lockstep'}"
         f"{', hardware rehearsal (simulated fdcanusb)' if args.rehearsal else ', hardware' if args.hardware else ''}"
@@ -245,6 +246,8 @@ def run(args: argparse.Namespace) -> int:
         f"output {out}/; bus: {sec_note}")
     mon = Monitor(n_jumps=course.n_jumps or 0,
                   surface_tol_m=0.0 if args.keep_going else SURFACE_TOL_M)
+    prog.mon = mon
+    prog.start()  # planning time, then jumps done, sim time, ETA (a terminal only)
     services = ("planner", "estimator", "controller") if args.hardware and not args.rehearsal else SERVICES_SIM
     say(describe_realtime(robot, ("router", "recorder", *services, "motor_bridge"), lockstep=not args.realtime))
     t0 = time.monotonic()
@@ -295,6 +298,7 @@ def run(args: argparse.Namespace) -> int:
             # every service's status (deadline accounting) while all still run, before any is stopped
             started = [p.name for p in pg.procs]
             statuses = _collect_statuses(svc, set(started))
+        prog.close()
         codes = pg.stop_all()
     rec = statuses.get("recorder", {})
     if rec.get("write_failed"):  # a full disk: the stack ran on, the log stops where the disk filled
