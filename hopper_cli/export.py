@@ -21,7 +21,9 @@ from mcap.writer import CompressionType, Writer
 
 from hopper_cli.logtools import SCENE_TOPIC, SceneBuilder, json_schema, schema_name, to_json_dict
 from shared import messages as m
-from shared.config import load_robot, resolve_robot_path
+from shared import run_info
+from shared import topics as t
+from shared.config import course_to_spec, load_robot, resolve_robot_path
 from shared.errors import HopperError
 from shared.mcap_io import LIBRARY, read_log
 
@@ -87,6 +89,9 @@ def export_foxglove(src: str | Path, dst: str | Path, scene: SceneBuilder | None
     if dst.resolve() == src.resolve():
         raise HopperError(f"{dst}: the output must not overwrite the input log")
     copied = skipped = updates = 0
+    logged_course = run_info.course_from_log(src) if scene is not None else None  # what ran, from the log
+    course_drawn = False
+    joints_only = scene is not None and not _has_estimates(src)  # e.g. an imported real run: draw from joints
     with dst.open("wb") as f:
         out = _JsonMcap(f)
         for rec in read_log(src):
@@ -96,14 +101,28 @@ def export_foxglove(src: str | Path, dst: str | Path, scene: SceneBuilder | None
             out.writer.add_message(out.json_channel(rec.key, type(rec.msg)), rec.log_time_ns, _json_bytes(rec.msg),
                                    rec.publish_time_ns, rec.sequence)
             copied += 1
-            update = _scene_update(scene, rec.msg)
-            if update is not None:
+            pending = []
+            if logged_course is not None and not course_drawn and scene is not None:
+                pending.append(scene.course(course_to_spec(logged_course, stamp_ns=rec.publish_time_ns)))
+                course_drawn = True
+            if joints_only and isinstance(rec.msg, m.JointState) and scene is not None:
+                pending.append(scene.joints(rec.msg))
+            elif not (logged_course is not None and isinstance(rec.msg, m.CourseSpec)):
+                pending.append(_scene_update(scene, rec.msg))
+            for update in pending:
+                if update is None:
+                    continue
                 schema = update.get_schema()
                 ch = out.channel(SCENE_TOPIC, schema.name, schema.encoding, schema.data, MessageEncoding.Protobuf)
                 out.writer.add_message(ch, rec.log_time_ns, update.encode(), rec.publish_time_ns, updates)
                 updates += 1
         out.writer.finish()
     return ExportResult(copied, updates, skipped, out.n_json_channels)
+
+
+def _has_estimates(src: Path) -> bool:
+    """True if the log has any FootState (the leg is drawn from estimates then, else from joint states)."""
+    return any(True for _ in read_log(src, [t.FOOT_STATE.key()], decode=False))
 
 
 def _scene_update(scene: SceneBuilder | None, msg: m.Message) -> fm.SceneUpdate | None:
@@ -125,14 +144,16 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-scene", action="store_true", help="leave out the 3D scene of course and leg")
     parser.add_argument("--scene-rate", type=float, default=DEFAULT_SCENE_RATE_HZ, metavar="HZ",
                         help="leg scene updates per second of log time (default %(default)s)")
-    parser.add_argument("--robot", default="thesis_leg_v2", help="robot config (boom geometry for the scene)")
+    parser.add_argument("--robot", default=None,
+                        help="robot config for the scene's geometry (default: the log's own, else thesis_leg_v2)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.scene_rate <= 0:
         raise HopperError(f"--scene-rate must be > 0 (got {args.scene_rate})")
-    scene = None if args.no_scene else SceneBuilder(load_robot(resolve_robot_path(args.robot)).geometry,
-                                                    args.scene_rate)
+    robot = (load_robot(resolve_robot_path(args.robot)) if args.robot else
+             run_info.robot_from_log(args.log) or load_robot()) if not args.no_scene else None
+    scene = None if robot is None else SceneBuilder(robot.geometry, args.scene_rate)
     result = export_foxglove(args.log, args.out, scene)
     print(f"{args.out}: {result.messages} messages on {result.channels} JSON channels, "
           f"{result.scene_updates} scene updates, {result.skipped} undecodable skipped")

@@ -24,6 +24,7 @@ from shared import messages as m
 from shared import topics as t
 from shared.config import Geometry
 from shared.errors import HopperError
+from shared.kinematics import RigKinematics
 
 SCHEMA_PREFIX = "hopper."
 
@@ -150,6 +151,18 @@ def _p(x: float, y: float, z: float) -> fm.Point3:
     return fm.Point3(x=x, y=y, z=z)
 
 
+@dataclasses.dataclass(frozen=True)
+class _LegPoints:
+    stamp_ns: int
+    hip_x_m: float
+    hip_z_m: float
+    knee_x_m: float
+    knee_z_m: float
+    foot_x_m: float
+    foot_z_m: float
+    contact: bool
+
+
 class SceneBuilder:
     """Foxglove ``SceneUpdate``s of the course and of the leg on its boom, in the unrolled parkour frame.
 
@@ -163,6 +176,7 @@ class SceneBuilder:
     def __init__(self, geometry: Geometry, rate_hz: float) -> None:
         self._boom_m = geometry.boom_to_hip_m
         self._pivot_z_m = geometry.pitch_axis_height_m
+        self._kin = RigKinematics.from_config(geometry)
         self._period_ns = int(1e9 / rate_hz)
         self._next_ns: int | None = None
 
@@ -178,10 +192,24 @@ class SceneBuilder:
                                 lines=[goal])
         return fm.SceneUpdate(entities=[entity])
 
+    def joints(self, js: m.JointState) -> fm.SceneUpdate | None:
+        """The leg from a joint state (a log without estimates, e.g. an imported real run), by the rig's
+        kinematics; None when too soon after the last drawn or the state lacks a value."""
+        values = (js.pitch_pos_rad, js.yaw_pos_rad, js.hip_pos_rad, js.knee_pos_rad)
+        if not all(math.isfinite(v) for v in values) or (self._next_ns is not None and js.stamp_ns < self._next_ns):
+            return None
+        pose = self._kin.cylinder_pose(*values)
+        return self._leg(_LegPoints(js.stamp_ns, pose.hip_x_m, pose.hip_z_m, pose.knee_x_m, pose.knee_z_m,
+                                    pose.foot_x_m, pose.foot_z_m, pose.foot_z_m <= 0.005))
+
     def leg(self, foot: m.FootState) -> fm.SceneUpdate | None:
         """Thigh, shank and boom of one estimate, or None when it is too soon after the last one drawn."""
         if not foot.valid or (self._next_ns is not None and foot.stamp_ns < self._next_ns):
             return None
+        return self._leg(_LegPoints(foot.stamp_ns, foot.hip_x_m, foot.hip_z_m, foot.knee_x_m, foot.knee_z_m,
+                                    foot.foot_x_m, foot.foot_z_m, foot.contact))
+
+    def _leg(self, foot: _LegPoints) -> fm.SceneUpdate:
         self._next_ns = foot.stamp_ns + self._period_ns
         dz = self._pivot_z_m - foot.hip_z_m
         reach = math.sqrt(max(self._boom_m**2 - dz * dz, 0.0))

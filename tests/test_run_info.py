@@ -100,3 +100,40 @@ def test_plot_with_no_options_draws_what_the_run_drew(tmp_path: Path) -> None:
         assert (imread(a) == imread(b)).all(), a.name
     assert default.n_planned == as_run.n_planned > 0
     assert plot.load_run(log, SIM_TUNED, run_info.course_from_log(log)).name == "course0"
+
+
+def _scene_ids(path: Path) -> list[str]:
+    from foxglove import messages as fm  # noqa: F401  (the scene's schema: SceneUpdate protobuf)
+    from mcap.reader import make_reader
+
+    ids = []
+    with path.open("rb") as f:
+        for _s, _c, msg in make_reader(f).iter_messages(topics=["hopper/viz/scene"]):
+            ids.append("course" if b"course" in msg.data else "leg" if b"leg" in msg.data else "?")
+    return ids
+
+
+def test_foxglove_export_draws_the_logged_course_and_the_leg_from_joint_states(tmp_path: Path) -> None:
+    """A log with joint states only (an imported real run) and its description: the scene shows the course (from
+    the log's metadata) and the leg (by the rig's kinematics)."""
+    from hopper_cli.main import main as hopper
+    from services.sim.model import default_start_pose, encoders_from_pose
+    from shared import messages as m
+    from shared import topics as t
+
+    pose = default_start_pose(SIM_TUNED)
+    pitch, yaw = encoders_from_pose(SIM_TUNED, pose.yaw_rad, pose.pitch_rad)
+    log = tmp_path / "run.mcap"
+    with McapLogWriter(log) as w:
+        run_info.apply_description(w, _describe(tmp_path))
+        for i in range(50):
+            js = m.JointState(stamp_ns=i * 2_000_000, seq=i, hip_pos_rad=pose.hip_rad, hip_vel_radps=0.0,
+                              hip_tau_nm=0.0, knee_pos_rad=pose.knee_rad, knee_vel_radps=0.0, knee_tau_nm=0.0,
+                              pitch_pos_rad=pitch, yaw_pos_rad=yaw + 0.001 * i, pitch_vel_radps=0.0,
+                              yaw_vel_radps=0.0, hip_mode=10, knee_mode=10, hip_fault=0, knee_fault=0)
+            w.write_msg(t.JOINT_STATE.key(), js)
+    out = tmp_path / "fox.mcap"
+    assert hopper(["export", str(log), "--foxglove", "-o", str(out), "--scene-rate", "100"]) == 0
+    ids = _scene_ids(out)
+    assert ids[0] == "course" and ids.count("course") == 1
+    assert ids.count("leg") >= 5  # 50 states over 0.1 s at 100 Hz
