@@ -103,7 +103,6 @@ def test_plot_with_no_options_draws_what_the_run_drew(tmp_path: Path) -> None:
 
 
 def _scene_ids(path: Path) -> list[str]:
-    from foxglove import messages as fm  # noqa: F401  (the scene's schema: SceneUpdate protobuf)
     from mcap.reader import make_reader
 
     ids = []
