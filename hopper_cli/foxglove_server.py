@@ -15,6 +15,7 @@ import json
 import logging
 import threading
 import time
+from pathlib import Path
 from types import TracebackType
 from typing import Any
 
@@ -24,8 +25,9 @@ from foxglove.channels import SceneUpdateChannel
 
 from hopper_cli.logtools import SCENE_TOPIC, SceneBuilder, json_schema, schema_name, split_key, to_json_dict
 from shared import messages as m
+from shared import run_info
 from shared import topics as t
-from shared.config import load_robot, resolve_robot_path
+from shared.config import course_to_spec, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import DecodeError, HopperError
 from shared.runtime import Service, setup_logging
 from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_args
@@ -34,6 +36,7 @@ log = logging.getLogger("hopper.foxglove")
 DEFAULT_PORT = 8765
 DEFAULT_SCENE_RATE_HZ = 30.0
 SERVER_NAME = "hopper"
+COURSE_REPEAT_S = 1.0  # the course is re-sent this often (wall s) while estimates flow
 _BAD_LOG_PERIOD_S = 1.0
 
 
@@ -61,10 +64,13 @@ class FoxgloveServer:
     """
 
     def __init__(self, settings: ZenohSettings, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
-                 scene: SceneBuilder | None = None) -> None:
+                 scene: SceneBuilder | None = None, course: m.CourseSpec | None = None) -> None:
         self.service = Service("foxglove", settings, info=self._info)
         self._host, self._port = host, port
         self._scene = scene
+        # the course, re-sent every COURSE_REPEAT_S with the leg: a viewer that connects late still sees it
+        self._course = course
+        self._course_next = 0.0
         self._ctx = foxglove.Context()
         self._lock = threading.Lock()
         self._channels: dict[str, foxglove.Channel] = {}
@@ -147,11 +153,16 @@ class FoxgloveServer:
         if self._scene is None or self._scene_channel is None:
             return
         if isinstance(msg, m.CourseSpec):
-            self._scene_channel.log(self._scene.course(msg))
+            self._course = msg
+            self._course_next = 0.0
         elif isinstance(msg, m.FootState):
             update = self._scene.leg(msg)
             if update is not None:
                 self._scene_channel.log(update)
+        now = time.monotonic()
+        if self._course is not None and now >= self._course_next:
+            self._scene_channel.log(self._scene.course(self._course))
+            self._course_next = now + COURSE_REPEAT_S
 
 
 # ----------------------------------------------------------------------------------- CLI
@@ -163,7 +174,12 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-scene", action="store_true", help="do not publish the 3D scene of course and leg")
     parser.add_argument("--scene-rate", type=float, default=DEFAULT_SCENE_RATE_HZ, metavar="HZ",
                         help="leg scene updates per second of message time (default %(default)s)")
-    parser.add_argument("--robot", default="thesis_leg_v2", help="robot config (boom geometry for the scene)")
+    parser.add_argument("--log", type=Path, default=None, metavar="RUN.mcap",
+                        help="take the scene's course and robot from this run's log (also while it is written)")
+    parser.add_argument("--course", default=None,
+                        help="course name or TOML path to draw (default: the --log's, else the bus's CourseSpec)")
+    parser.add_argument("--robot", default=None,
+                        help="robot config for the scene's geometry (default: the --log's, else thesis_leg_v2)")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     add_zenoh_args(parser)
 
@@ -176,9 +192,16 @@ def run(args: argparse.Namespace) -> int:
     if args.scene_rate <= 0:
         raise HopperError(f"--scene-rate must be > 0 (got {args.scene_rate})")
     setup_logging("foxglove", args.log_level)
-    scene = None if args.no_scene else SceneBuilder(load_robot(resolve_robot_path(args.robot)).geometry,
-                                                    args.scene_rate)
-    server = FoxgloveServer(settings_from_args(args), args.host, args.port, scene)
+    robot = load_robot(resolve_robot_path(args.robot)) if args.robot else None
+    course = load_course(resolve_course_path(args.course)) if args.course else None
+    if args.log is not None:
+        if not args.log.is_file():
+            raise HopperError(f"--log {args.log}: no such file")
+        robot = robot or run_info.robot_from_log(args.log)
+        course = course or run_info.course_from_log(args.log)
+    scene = None if args.no_scene else SceneBuilder((robot or load_robot()).geometry, args.scene_rate)
+    server = FoxgloveServer(settings_from_args(args), args.host, args.port, scene,
+                            course_to_spec(course) if course is not None else None)
     server.service.install_signal_handlers()  # before the server answers: a SIGTERM right after start is clean too
     with server:
         log.info("serving the bus to Foxglove on ws://%s:%d", args.host, server.port)

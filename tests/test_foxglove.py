@@ -176,3 +176,24 @@ def test_cli_serves_until_sigterm(router_endpoint: str, free_port: int, spawn: A
     assert wait_until(server_info, timeout=30.0, interval=0.1, what="the Foxglove server")["op"] == "serverInfo"
     assert proc.stop() == 0
     assert f"ws://127.0.0.1:{free_port}" in proc.stderr()
+
+
+def test_a_late_viewer_gets_the_course_of_the_run(router: ZenohSettings) -> None:
+    """The course (from a run's log, or the bus) is re-sent while estimates flow: a viewer that connects after the
+    planner published its CourseSpec still sees it (issue 17: 852 scene updates, none with the course)."""
+    from shared.config import course_to_spec, load_course, resolve_course_path
+
+    course = load_course(resolve_course_path("course0"))
+    with FoxgloveServer(router, port=0, scene=SceneBuilder(load_robot().geometry, 30.0),
+                        course=course_to_spec(course)) as srv, \
+            connect(f"ws://127.0.0.1:{srv.port}", subprotocols=[SUBPROTOCOL], open_timeout=TIMEOUT_S) as ws:
+        ch = _channels(ws, {SCENE_TOPIC})[SCENE_TOPIC]
+        _subscribe(ws, 4, ch)
+        with Service("fox-test-course", router) as pub_svc:
+            pub = pub_svc.publisher(t.FOOT_STATE)
+            seq = iter(range(1, 10**6))
+            deadline = time.monotonic() + TIMEOUT_S
+            payload = b""
+            while b"course" not in payload and time.monotonic() < deadline:
+                payload = _next_data(ws, 4, lambda: pub.put(_foot(next(seq))))
+    assert b"course" in payload
