@@ -4,7 +4,7 @@ Cold-start solve time (median of ``--repeats``, a fresh ``Planner`` each time: g
 for courses 0, 1, 2 and random feasible courses of 12/6, 20/10 and 30/15 jumps/obstacles (fixed seed), then
 replan time p50/p99 over every landing of the seed plan perturbed by 0, ±2.5 and ±5 cm, with one ``Planner``
 kept for the course (as the service does): quick cached bound, and the budgeted certificate.
-Run: ``.venv/bin/python bench/planner.py [--repeats 5] [--budget 10]``.
+Run: ``nice -n 10 .venv/bin/python bench/planner.py [--repeats 5] [--work 300000]``.
 """
 
 from __future__ import annotations
@@ -70,13 +70,13 @@ def replan_times(planner: Planner, seed: Plan, opts: PlanOptions) -> tuple[list[
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--budget", type=float, default=10.0, help="bound budget per cold solve (s)")
-    ap.add_argument("--replan-budget", type=float, default=30.0, help="bound budget per certified replan (s)")
+    ap.add_argument("--work", type=int, default=300_000, help="bound work budget per cold solve (arc bounds)")
+    ap.add_argument("--replan-work", type=int, default=300_000, help="bound work budget per certified replan")
     ap.add_argument("--courses", type=int, default=6, help="how many of the cold-start courses to run (the seed "
                     "course, third, is always solved for the replans)")
     args = ap.parse_args()
     robot = load_robot()
-    opts = PlanOptions(bound_budget_s=args.budget)
+    opts = PlanOptions(bound_work=args.work)
     rng = np.random.default_rng(SEED)
     courses = [load_course(resolve_course_path(n)) for n in ("course0", "course1", "seed_parkour")]
     courses += [random_course(rng, robot, n, k) for n, k in ((12, 6), (20, 10), (30, 15))]
@@ -95,7 +95,7 @@ def main() -> None:
     planner.prepare_replanning()
     print(f"seed Planner tables (grid, loosened grid, cell bound): {time.perf_counter() - t0:.3f} s, once per course")
     for label, o in (("quick cached bound", PlanOptions(quick_bound=True)),
-                     (f"bound budget {args.replan_budget} s", PlanOptions(bound_budget_s=args.replan_budget))):
+                     (f"bound work {args.replan_work}", PlanOptions(bound_work=args.replan_work))):
         times, cert, worst = replan_times(planner, seed_plan, o)
         ms = np.array(times) * 1e3
         print(f"replan ({label}): n={ms.size} p50 {np.percentile(ms, 50):.1f} ms  p99 {np.percentile(ms, 99):.1f} ms"

@@ -389,7 +389,8 @@ class PlannerModel:
     theta_min_deg: float = field(metadata={"gt": 0.0, "max": 90.0})
     theta_max_deg: float = field(metadata={"gt": 0.0, "max": 90.0})
     # planner service settings (issue 3); defaulted so older robot files load
-    bound_budget_s: float = field(default=10.0, metadata=_pos("s"))  # wall budget of a plan's lower bound
+    # work budget of a plan's lower bound, in arc bounds computed (work, not time: the status never depends on load)
+    bound_work_arcs: int = field(default=300_000, metadata={"min": 1, "max": 100_000_000})
     certify_replans: bool = True  # after a quick replan, prove its bound in the background and republish
     # the robot's own landing pad (m), added to the course's edge_margin_m for every landing: the course margin is
     # the user's minimum for the foot point; a real foot has a radius and moves after touchdown (the sim's foot

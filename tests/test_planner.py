@@ -26,10 +26,9 @@ from shared.config import (
 from shared.errors import ConfigError
 
 KNOWN = {"course0": 1.1718852, "course1": 1.1724241, "seed_parkour": 5.6516627}
-# Round limits keep the tests deterministic; the generous time budgets never bind on an idle machine.
-FAST = PlanOptions(bound_budget_s=60.0, bound_rounds=16, milp_max_arcs=0)
-# The seed course certifies in 6 rounds (~6 s idle); the round limit keeps a loaded CI box deterministic.
-SEED = PlanOptions(bound_budget_s=300.0, bound_rounds=16, milp_max_arcs=0)
+# Budgets count work (arc bounds), never time: every result here is the same on a quiet or a loaded machine.
+FAST = PlanOptions(bound_work=1_000_000, bound_rounds=16, milp_max_arcs=0)
+SEED = PlanOptions(bound_work=3_000_000, bound_rounds=16, milp_max_arcs=0)
 
 
 @pytest.fixture(scope="module")
@@ -253,7 +252,7 @@ def test_replan_after_the_courses_jump_count_still_plans_to_the_goal():
 
 
 def test_cli_json(capsys):
-    assert run_cli(["course0", "--json", "--budget", "30"]) == 0
+    assert run_cli(["course0", "--json", "--work", "1000000"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "optimal"
     assert out["objective"] == pytest.approx(KNOWN["course0"], abs=1e-6)
@@ -262,7 +261,7 @@ def test_cli_json(capsys):
 
 def test_cli_table_and_plot(capsys, tmp_path):
     png = tmp_path / "c1.png"
-    assert run_cli(["course1", "--plot", str(png), "--budget", "30"]) == 0
+    assert run_cli(["course1", "--plot", str(png), "--work", "1000000"]) == 0
     out = capsys.readouterr().out
     assert "objective 1.1724241" in out and "gap" in out
     assert png.stat().st_size > 1000
@@ -336,3 +335,30 @@ def test_a_speed_reserve_never_adds_a_jump_to_a_free_count_plan() -> None:
     reserved = plan(course, replace(robot, planner=replace(robot.planner, v_reserve_mps=0.3)), start=start)
     assert len(reserved.jumps) == 2  # ... but the full range needs two, so the reserve gives way
     assert reserved.status == "optimal"
+
+
+def test_the_status_does_not_depend_on_the_clock(robot, monkeypatch):
+    """Issue 18: the bound's budget counts work, not time. A clock that runs 1000 s per reading (a machine
+    slowed a millionfold) gives exactly the plan, bound, status and work of the real clock."""
+    course = load_course(resolve_course_path("course1"))
+    opts = PlanOptions(bound_work=200_000, milp_max_arcs=0)
+    real = plan(course, robot, options=opts)
+    assert real.status == "optimal" and real.bound_work > 0
+    import time as time_module
+    fake = iter(range(0, 10**12, 1000))
+    for name in ("perf_counter", "process_time", "monotonic", "time"):
+        monkeypatch.setattr(time_module, name, lambda: float(next(fake)))
+    slow = plan(course, robot, options=opts)
+    monkeypatch.undo()
+    assert slow.solve_time_s >= 1000.0  # the fake clock was read
+    assert (slow.status, slow.objective_s, slow.bound_s, slow.gap, slow.bound_work) == (
+        real.status, real.objective_s, real.bound_s, real.gap, real.bound_work)
+    assert _jumps(slow) == _jumps(real)
+
+
+def test_a_small_work_budget_stops_the_bound_at_the_same_place_every_time(robot):
+    course = load_course(resolve_course_path("course1"))
+    runs = [plan(course, robot, options=PlanOptions(bound_work=500, milp_max_arcs=0)) for _ in range(2)]
+    assert runs[0].status == "feasible" and "work budget" in runs[0].message
+    assert runs[0].bound_work < 1000  # the first round (553 arc bounds) runs whatever the budget; no second
+    assert (runs[0].bound_s, runs[0].bound_work) == (runs[1].bound_s, runs[1].bound_work)

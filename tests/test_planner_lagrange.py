@@ -86,7 +86,7 @@ def test_lagrangian_bound_valid_on_random_courses_and_rigs(seed: int) -> None:
     tested, bad = _violations(cm, jm, (mu, lam), layers, arcs, rng=rng, max_arcs=40)
     assert tested > 200
     assert bad == 0
-    proven = planner.plan(options=PlanOptions(bound_rounds=3, milp_max_arcs=0, bound_budget_s=60.0))
+    proven = planner.plan(options=PlanOptions(bound_rounds=3, milp_max_arcs=0, bound_work=1_000_000))
     brute = Planner(course, robot, PlanOptions(grid_m=0.005)).plan(
         options=PlanOptions(grid_m=0.005, bound_rounds=1, milp_max_arcs=0))
     assert proven.bound_s <= min(proven.objective_s, brute.objective_s) + 1e-9

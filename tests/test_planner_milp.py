@@ -34,15 +34,15 @@ def seed_round5():
     cache, reach = cells.BoundCache(), max_reach(jm, cm)
     for _ in range(4):  # four refinements: the fifth round's layers
         arcs = cells.build_arcs(cm, jm, layers, reach, cache)
-        costs = bound._costs(cm, jm, layers, arcs, lag=lag, target=target)
+        costs, _ = bound._costs(cm, jm, layers, arcs, lag=lag, target=target)
         _, through, _ = cells.dp_bound(layers, arcs, costs)
-        layers, arcs = cells.prune(layers, arcs, through, cand.total_s + 1e-9)
-        costs = bound._costs(cm, jm, layers, arcs, lag=lag, target=target)
+        layers, arcs, kept = cells.prune(layers, arcs, through, cand.total_s + 1e-9)
+        costs = [c[k] for c, k in zip(costs, kept)]
         _, _, cv = cells.dp_bound(layers, arcs, costs)
         want = [(v < target) & (la.hi - la.lo > 1e-7) for la, v in zip(layers, cv)]
         layers = [layers[0], *(cells.split(la, w) for la, w in zip(layers[1:-1], want[1:-1])), layers[-1]]
     arcs = cells.build_arcs(cm, jm, layers, reach, cache)
-    costs = bound._costs(cm, jm, layers, arcs, lag=lag, target=target)
+    costs, _ = bound._costs(cm, jm, layers, arcs, lag=lag, target=target)
     dp, through, _ = cells.dp_bound(layers, arcs, costs)
     return cm, jm, lag, layers, arcs, costs, through, dp, target
 
@@ -51,22 +51,22 @@ def test_shifted_milp_is_valid_and_at_least_the_dp(seed_round5):
     cm, jm, lag, layers, arcs, costs, through, dp, target = seed_round5
     assert dp < target, "round 5 must still be open for this test to mean anything"
     value = bound._milp_below_target(cm, jm, layers, arcs, costs=costs, through=through, mu=lag.mu,
-                                     target=target, max_arcs=5000, time_limit_s=60.0)
+                                     target=target, max_arcs=5000)
     assert value <= SEED_OPT + 1e-7
     assert value >= dp - 1e-9
     below = [t < target for t in through]
     n_below = sum(int(b.sum()) for b in below)
     assert 0 < n_below < sum(a.src.size for a in arcs)
     # the cuts matter: without them the same arcs give a much weaker bound
-    sub_layers, sub_arcs = cells.prune(layers, arcs, [np.where(b, t, np.inf) for b, t in zip(below, through)],
+    sub_layers, sub_arcs, _ = cells.prune(layers, arcs, [np.where(b, t, np.inf) for b, t in zip(below, through)],
                                        target)
-    plain = min(milp_bound(cm, jm, sub_layers, sub_arcs, time_limit_s=60.0), target)
+    plain = min(milp_bound(cm, jm, sub_layers, sub_arcs, max_nodes=bound.MILP_NODES), target)
     assert plain < value
 
 
 def test_too_many_arcs_or_none_below(seed_round5):
     cm, jm, lag, layers, arcs, costs, through, _, target = seed_round5
-    kw = {"costs": costs, "through": through, "mu": lag.mu, "target": target, "time_limit_s": 10.0}
+    kw = {"costs": costs, "through": through, "mu": lag.mu, "target": target}
     assert bound._milp_below_target(cm, jm, layers, arcs, max_arcs=1, **kw) == -np.inf
     assert bound._milp_below_target(cm, jm, layers, arcs, max_arcs=5000,
                                     **{**kw, "through": [t + 10.0 for t in through]}) == target

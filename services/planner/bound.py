@@ -9,7 +9,6 @@ bounds are near the incumbent. Arcs on chains below the target also get the seco
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -23,8 +22,8 @@ from services.planner.primal import Candidate, max_reach
 from services.planner.relaxation import milp_bound
 
 MIN_CELL_M = 1e-7
-ROUND_GROWTH = 1.0  # stop when one more round as long as the last would overrun the budget
-MILP_MIN_S = 1.0  # the final MILP gets at least this long (s), even past the budget
+ROUND_GROWTH = 1.0  # stop when one more round with as much work as the last would overrun the budget
+MILP_NODES = 2000  # branch-and-bound node limit of the final MILP (a work limit: no clock decides a status)
 
 
 class BoundCancelled(Exception):
@@ -33,19 +32,24 @@ class BoundCancelled(Exception):
 
 @dataclass(frozen=True)
 class BoundResult:
-    """The best proven lower bound (s), the surviving layers and arcs, and the rounds run."""
+    """The best proven lower bound (s), the surviving layers and arcs, the rounds run and the work done (arc
+    bounds computed: cell arcs plus Lagrangian arcs)."""
 
     lower_s: float
     layers: list[cells.Layer]
     arcs: list[cells.Arcs]
     rounds: int
+    work: int = 0
 
 
 def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, tol: float, cell_m: float,
-                budget_s: float, max_rounds: int | None = None,
+                work_budget: int, max_rounds: int | None = None,
                 cancel: Callable[[], bool] | None = None, milp_max_arcs: int = 0) -> BoundResult:
-    """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub``, the time budget
-    (s) would be overrun by the next round, or ``max_rounds`` rounds ran.
+    """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub``, the work budget
+    (arc bounds computed) would be overrun by a next round as big as the last, or ``max_rounds`` rounds ran.
+
+    The budget counts work, never time: the same course gives the same bound and status on a quiet or a loaded
+    machine (the final MILP has a node limit, ``MILP_NODES``, for the same reason).
 
     When the rounds stop short of the target and at most ``milp_max_arcs`` arcs lie on chains below it, those
     arcs go to the cvxpy mixed-integer relaxation (:mod:`services.planner.relaxation`) with the last round's
@@ -55,7 +59,6 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
 
     :raises BoundCancelled: as soon as ``cancel()`` is true (checked before every jump's arc bounds).
     """
-    t_end = time.perf_counter() + budget_s
     n = len(cand.segs)
     lag = LagrangeCosts(cm, jm, cand)
     reach = max_reach(jm, cm)
@@ -64,24 +67,24 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
     target = ub * (1.0 - tol)
     best = -np.inf
     rounds = 0
+    lag_work = 0
     while True:
         rounds += 1
-        t_round = time.perf_counter()
+        before = cache.computed + lag_work
         arcs = cells.build_arcs(cm, jm, layers, reach, cache)
-        costs = _costs(cm, jm, layers, arcs, lag=lag, target=target, cancel=cancel)
+        costs, done = _costs(cm, jm, layers, arcs, lag=lag, target=target, cancel=cancel)
+        lag_work += done
         lb, through, _ = cells.dp_bound(layers, arcs, costs)
         best = max(best, lb)
-        now = time.perf_counter()
-        last = now - t_round
+        work = cache.computed + lag_work
         out_of_rounds = max_rounds is not None and rounds >= max_rounds
-        if best >= target or out_of_rounds or now + ROUND_GROWTH * last > t_end:
+        if best >= target or out_of_rounds or work + ROUND_GROWTH * (work - before) > work_budget:
             if best < target and milp_max_arcs > 0:  # the last chance: exact landing coupling on few arcs
                 best = max(best, _milp_below_target(cm, jm, layers, arcs, costs=costs, through=through, mu=lag.mu,
-                                                    target=target, max_arcs=milp_max_arcs,
-                                                    time_limit_s=max(t_end - now, MILP_MIN_S)))
-            return BoundResult(best, layers, arcs, rounds)
-        layers, arcs = cells.prune(layers, arcs, through, ub + 1e-9)
-        costs = _costs(cm, jm, layers, arcs, lag=lag, target=target, cancel=cancel)
+                                                    target=target, max_arcs=milp_max_arcs))
+            return BoundResult(best, layers, arcs, rounds, work)
+        layers, arcs, kept = cells.prune(layers, arcs, through, ub + 1e-9)
+        costs = [c[k] for c, k in zip(costs, kept)]  # an arc's valid bound stays valid: no second evaluation
         _, _, cell_value = cells.dp_bound(layers, arcs, costs)
         want = [(v < target) & (layer.hi - layer.lo > MIN_CELL_M) for layer, v in zip(layers, cell_value)]
         layers = [layers[0], *(cells.split(la, w) for la, w in zip(layers[1:-1], want[1:-1])), layers[-1]]
@@ -89,7 +92,7 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
 
 def _milp_below_target(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,
                        costs: list[FloatArray], through: list[FloatArray], mu: FloatArray, target: float,
-                       max_arcs: int, time_limit_s: float) -> float:
+                       max_arcs: int) -> float:
     """``min(MILP, target)`` (s) over the arcs whose best chain is below ``target``; ``-inf`` when they are too
     many (more than ``max_arcs``)."""
     below = [t < target for t in through]
@@ -98,16 +101,18 @@ def _milp_below_target(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer]
         return -np.inf
     if count == 0:
         return target
-    sub_layers, sub_arcs = cells.prune(layers, arcs, [np.where(b, t, np.inf) for b, t in zip(below, through)],
+    sub_layers, sub_arcs, _ = cells.prune(layers, arcs, [np.where(b, t, np.inf) for b, t in zip(below, through)],
                                        target)
     sub_costs = [c[b] for c, b in zip(costs, below)]
-    value = milp_bound(cm, jm, sub_layers, sub_arcs, time_limit_s=time_limit_s, shifted=(sub_costs, mu))
+    value = milp_bound(cm, jm, sub_layers, sub_arcs, max_nodes=MILP_NODES, shifted=(sub_costs, mu))
     return min(value, target)
 
 
 def _costs(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list[cells.Arcs], *,
-           lag: LagrangeCosts, target: float, cancel: Callable[[], bool] | None = None) -> list[FloatArray]:
-    """Per arc the better of two valid bounds (s) on its shifted time: the cell bound and the Lagrangian's.
+           lag: LagrangeCosts, target: float,
+           cancel: Callable[[], bool] | None = None) -> tuple[list[FloatArray], int]:
+    """Per arc the better of two valid bounds (s) on its shifted time: the cell bound and the Lagrangian's; and
+    how many Lagrangian arc bounds were computed (work).
 
     The Lagrangian's is computed only for arcs whose best chain under the cell bound is below ``target``: a
     chain through any other arc already reaches ``target``, whichever valid costs the rest get.
@@ -115,6 +120,7 @@ def _costs(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list
     shifted = cells.shifted_costs(jm, layers, arcs, lag.mu)
     _, through, _ = cells.dp_bound(layers, arcs, shifted)
     out = []
+    work = 0
     for k, (cost, arc, thr) in enumerate(zip(shifted, arcs, through)):
         if cancel is not None and cancel():
             raise BoundCancelled
@@ -124,8 +130,9 @@ def _costs(cm: CourseModel, jm: JumpModel, layers: list[cells.Layer], arcs: list
             sub = cells.ArcBoxes(*(getattr(box, f)[sel] for f in ("p0", "p1", "zp", "x0", "x1", "z", "cross")))
             cost = cost.copy()
             cost[sel] = np.maximum(cost[sel], lag.costs(k, sub, arc.bounds.theta_lb[sel]))
+            work += int(sel.size)
         out.append(cost)
-    return out
+    return out, work
 
 
 def proves_infeasible(cm: CourseModel, jm: JumpModel, n_jumps: int, *, cell_m: float) -> bool:

@@ -82,6 +82,8 @@ class BoundCache:
         self._index: dict[bytes, int] = {}
         self._rows: list[ArcBounds] = []
         self._offset: list[int] = []
+        self.computed = 0
+        """Arc bounds computed so far (the bound's unit of work)."""
 
     def lookup(self, cm: CourseModel, jm: JumpModel, keys: FloatArray) -> ArcBounds:
         """Bounds for each row ``(p0, p1, zp, x0, x1, z)`` of ``keys``, computing only the unseen ones."""
@@ -94,6 +96,7 @@ class BoundCache:
             box = ArcBoxes(new[:, 0], new[:, 1], new[:, 2], new[:, 3], new[:, 4], new[:, 5], cross)
             base = sum(r.feasible.size for r in self._rows)
             self._rows.append(arc_bounds(jm, box, cm.edges))
+            self.computed += len(missing)
             for j, i in enumerate(missing):
                 self._index.setdefault(raw[i], base + j)
         every = ArcBounds(*(np.concatenate([getattr(r, f) for r in self._rows]) for f in _FIELDS))
@@ -186,8 +189,9 @@ def dp_bound(layers: list[Layer], arcs: list[Arcs],
 
 
 def prune(layers: list[Layer], arcs: list[Arcs], through: list[FloatArray],
-          limit: float) -> tuple[list[Layer], list[Arcs]]:
-    """Drop arcs whose best chain exceeds ``limit`` (s) and the cells no surviving arc touches."""
+          limit: float) -> tuple[list[Layer], list[Arcs], list[np.ndarray]]:
+    """Drop arcs whose best chain exceeds ``limit`` (s) and the cells no surviving arc touches; also returns the
+    indices of the kept arcs of each jump (to carry per-arc values along)."""
     keep_arcs = [t <= limit for t in through]
     used = [np.zeros(layer.size, dtype=bool) for layer in layers]
     for k, (a, m) in enumerate(zip(arcs, keep_arcs)):
@@ -195,10 +199,12 @@ def prune(layers: list[Layer], arcs: list[Arcs], through: list[FloatArray],
         used[k + 1][a.dst[m]] = True
     new_index = [np.cumsum(u) - 1 for u in used]
     new_layers = [layer.take(np.flatnonzero(u)) for layer, u in zip(layers, used)]
-    new_arcs = []
+    new_arcs, kept = [], []
     for k, (a, m) in enumerate(zip(arcs, keep_arcs)):
-        new_arcs.append(Arcs(new_index[k][a.src[m]], new_index[k + 1][a.dst[m]], _take(a.bounds, np.flatnonzero(m))))
-    return new_layers, new_arcs
+        idx = np.flatnonzero(m)
+        new_arcs.append(Arcs(new_index[k][a.src[m]], new_index[k + 1][a.dst[m]], _take(a.bounds, idx)))
+        kept.append(idx)
+    return new_layers, new_arcs, kept
 
 
 def split(layer: Layer, mask: np.ndarray) -> Layer:

@@ -33,8 +33,9 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jumps", type=int, default=None, help="plan exactly N jumps (default: the course's)")
     p.add_argument("--plot", default=None, help="write a PNG of the course and the foot and knee arcs")
     p.add_argument("--json", action="store_true", help="print the plan as one JSON object")
-    p.add_argument("--budget", type=float, default=None,
-                   help="wall-clock budget of the bound (s; default: the robot's planner.bound_budget_s)")
+    p.add_argument("--work", type=int, default=None,
+                   help="work budget of the bound, in arc bounds computed (default: the robot's "
+                        "planner.bound_work_arcs); work, not time, so the status does not depend on the machine's load")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -74,17 +75,17 @@ def _load(args: argparse.Namespace) -> tuple[Course, RobotConfig]:
     course = load_course(resolve_course_path(args.course))
     if args.jumps is not None and args.jumps < 1:
         raise ConfigError("--jumps", "must be >= 1", args.jumps, source="cli")
-    if args.budget is None:
-        args.budget = robot.planner.bound_budget_s
-    if args.budget <= 0:
-        raise ConfigError("--budget", "must be > 0", args.budget, source="cli")
+    if args.work is None:
+        args.work = robot.planner.bound_work_arcs
+    if args.work <= 0:
+        raise ConfigError("--work", "must be > 0", args.work, source="cli")
     return course, robot
 
 
 def run(args: argparse.Namespace) -> int:
     """Plan and print; 0 ok, 1 infeasible (config errors raise ConfigError: the dispatcher exits 2)."""
     course, robot = _load(args)
-    result = plan(course, robot, options=PlanOptions(n_jumps=args.jumps, bound_budget_s=args.budget))
+    result = plan(course, robot, options=PlanOptions(n_jumps=args.jumps, bound_work=args.work))
     if args.plot and result.jumps:
         from services.planner.plot import plot_plan
         plot_plan(course, robot, result, args.plot)

@@ -47,7 +47,9 @@ class PlanOptions:
     :param grid_m: landing grid step of the primal DP (m).
     :param cell_m: initial cell width of the bound (m).
     :param gap_tol: relative gap at which the plan is reported optimal.
-    :param bound_budget_s: wall-clock budget of the bound (s); the gap reached is reported either way.
+    :param bound_work: work budget of the bound, in arc bounds computed (cell arcs and Lagrangian arcs; the seed
+        course certifies in about 0.3 million). Work, not time: the same course gets the same plan, bound and
+        status on a quiet or a loaded machine. The gap reached is reported either way.
     :param bound_rounds: also stop the bound after this many refinement rounds (deterministic runs).
     :param milp_max_arcs: each bound round, solve the cvxpy relaxation over the arcs on chains below the target
         when there are at most this many (0: never).
@@ -63,7 +65,7 @@ class PlanOptions:
     grid_m: float = 0.01
     cell_m: float = 0.04
     gap_tol: float = 1e-4
-    bound_budget_s: float = 10.0
+    bound_work: int = 300_000
     bound_rounds: int | None = None
     milp_max_arcs: int = 600
     quick_bound: bool = False
@@ -108,6 +110,8 @@ class Plan:
     start_z_m: float
     course_name: str
     message: str
+    bound_work: int = 0
+    """Work the bound took (arc bounds computed); the budget is counted in it."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON/msgpack friendly); non-finite floats become ``None``."""
@@ -231,11 +235,12 @@ class Planner:
                 return n
         else:
             return n
+        work = 0
         if opts.quick_bound:
             lb = min(self._cells().bound(st, n), cand.total_s)
         else:
-            lb = _bound(cm, self.jm, cand, opts, t0)
-        return _report(cm, self.jm, cand, lb, opts=opts, t0=t0, offset=offset)
+            lb, work = _bound(cm, self.jm, cand, opts)
+        return _report(cm, self.jm, cand, lb, opts=opts, t0=t0, offset=offset, work=work)
 
     def prepare_replanning(self) -> None:
         """Build the tables replanning uses (loosened grid, cell bound) now, so that no replan pays for them."""
@@ -313,12 +318,12 @@ def _choose_n(totals: np.ndarray, opts: PlanOptions) -> int:
     return int(finite[0]) if opts.choose_n == "fewest" else int(finite[np.argmin(totals[finite])])
 
 
-def _bound(cm: CourseModel, jm: JumpModel, cand: primal.Candidate, opts: PlanOptions, t0: float) -> float:
-    """A proven lower bound (s) on the N-jump optimum from the start of ``cm``, within the options' budget."""
-    budget = max(opts.bound_budget_s - (time.perf_counter() - t0), 0.0)
-    res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, budget_s=budget,
+def _bound(cm: CourseModel, jm: JumpModel, cand: primal.Candidate, opts: PlanOptions) -> tuple[float, int]:
+    """A proven lower bound (s) on the N-jump optimum from the start of ``cm``, within the options' work budget,
+    and the work it took (arc bounds)."""
+    res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, work_budget=opts.bound_work,
                       max_rounds=opts.bound_rounds, cancel=opts.cancel, milp_max_arcs=opts.milp_max_arcs)
-    return min(res.lower_s, cand.total_s)
+    return min(res.lower_s, cand.total_s), res.work
 
 
 def _infeasible_plan(cm: CourseModel, jm: JumpModel, n: int, opts: PlanOptions, t0: float) -> Plan:
@@ -368,7 +373,7 @@ def _violations(cm: CourseModel, jm: JumpModel, robot: RobotConfig, c: primal.Ca
 
 
 def _report(cm: CourseModel, jm: JumpModel, c: primal.Candidate, lb: float, *, opts: PlanOptions,
-            t0: float, offset: int) -> Plan:
+            t0: float, offset: int, work: int) -> Plan:
     t, v = flight(jm, c.x[:-1], c.z[:-1], c.x[1:], c.z[1:], theta=c.theta)
     jumps = []
     for k in range(len(c.segs)):
@@ -383,9 +388,11 @@ def _report(cm: CourseModel, jm: JumpModel, c: primal.Candidate, lb: float, *, o
     obj = float(np.sum(t))
     gap = max(obj - lb, 0.0) / obj
     status: Status = "optimal" if gap <= opts.gap_tol else "feasible"
-    msg = "certified optimal" if status == "optimal" else f"bound budget spent; gap {gap:.2e} > {opts.gap_tol:g}"
+    msg = "certified optimal" if status == "optimal" else (
+        "quick cell bound (not yet certified)" if opts.quick_bound else
+        f"bound work budget spent ({work} arc bounds); gap {gap:.2e} > {opts.gap_tol:g}")
     return Plan(jumps, status, obj, lb, gap, time.perf_counter() - t0, len(jumps), cm.start_x_m, cm.start_z_m,
-                cm.name, msg)
+                cm.name, msg, work)
 
 
 def _infeasible(cm: CourseModel, n: int, message: str, t0: float) -> Plan:

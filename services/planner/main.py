@@ -11,7 +11,7 @@ Solving happens on one worker thread; the newest course always wins over queued 
 :class:`~services.planner.core.Planner` is kept for the active course (its grid tables are built once), so a
 replan after a landing takes milliseconds; replans report the planner's quick cell bound (status "feasible"
 with its gap unless that bound certifies them). With ``planner.certify_replans`` the worker then runs the full
-bound (``planner.bound_budget_s``) for the newest quick replan while no other job waits, and republishes the same
+bound (``planner.bound_work_arcs``) for the newest quick replan while no other job waits, and republishes the same
 jumps with the proven bound and status (a new ``plan_id``, same ``first_jump``).
 """
 
@@ -177,7 +177,7 @@ class PlannerShell:
     def _solve(self, job: _Job) -> None:
         try:
             planner = self._planner_for(job.course)
-            opts = PlanOptions(quick_bound=job.replan, bound_budget_s=self.robot.planner.bound_budget_s)
+            opts = PlanOptions(quick_bound=job.replan, bound_work=self.robot.planner.bound_work_arcs)
             result = _run_core(planner, job, opts)
         except HopperError as exc:
             self.svc.log.error("planning failed: %s", exc)
@@ -207,7 +207,7 @@ class PlannerShell:
         if quick is None or not self._jobs.empty() or self.active is not quick or self._planner is None:
             return
         try:
-            opts = PlanOptions(bound_budget_s=self.robot.planner.bound_budget_s,
+            opts = PlanOptions(bound_work=self.robot.planner.bound_work_arcs,
                                cancel=lambda: not self._jobs.empty() or self.svc.stop_event.is_set())
             result = _run_core(self._planner, job, opts)
         except BoundCancelled:

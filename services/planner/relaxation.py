@@ -93,13 +93,14 @@ def _quiet_stdout() -> Iterator[None]:
 
 
 def milp_bound(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs], *,
-               time_limit_s: float, shifted: tuple[list[np.ndarray], np.ndarray] | None = None) -> float:
-    """Solve the relaxation with HiGHS; returns its proven dual bound (s), ``-inf`` if none was proven."""
+               max_nodes: int, shifted: tuple[list[np.ndarray], np.ndarray] | None = None) -> float:
+    """Solve the relaxation with HiGHS within ``max_nodes`` branch-and-bound nodes (a work limit, so the result
+    does not depend on the machine's load); returns its proven dual bound (s), ``-inf`` if none was proven."""
     prob = build_problem(cm, jm, layers, arcs, shifted=shifted)
     try:
         with _quiet_stdout(), warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9, time_limit=max(time_limit_s, 0.01))
+            prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9, mip_max_nodes=max(int(max_nodes), 1), threads=1)
     except cp.SolverError:
         return -np.inf
     if prob.status == cp.INFEASIBLE:  # no chain of these arcs at all
