@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -520,13 +520,20 @@ class RobotConfig:
 
 
 # --------------------------------------------------------------------------------------- course
+MAX_OBSTACLE_HEIGHT_M = 1.0  # no jump of the leg (v <= 3 m/s at <= 90 deg, g >= 4 m/s^2) clears more than ~1.2 m
+MAX_LAP_M = 100.0  # a lap is the boom's parkour circle (7.2 m on the rig, ROBOT_FACTS §1)
+MAX_LAPS = 10
+START_Z_TOL_M = 0.01  # a course's start_z_m names the box top within this (m)
+MAX_COURSE_X_M = 1000.0
+
+
 @dataclass(frozen=True)
 class Obstacle:
     """A box on the course: front edge ``x_m - width_m/2``, back edge ``x_m + width_m/2``."""
 
-    x_m: float
-    height_m: float = field(metadata=_pos("m"))
-    width_m: float = field(metadata=_pos("m"))
+    x_m: float = field(metadata={"min": -MAX_COURSE_X_M, "max": MAX_COURSE_X_M, "unit": "m"})
+    height_m: float = field(metadata={"gt": 0.0, "max": MAX_OBSTACLE_HEIGHT_M, "unit": "m"})
+    width_m: float = field(metadata={"gt": 0.0, "max": MAX_LAP_M, "unit": "m"})
 
     @property
     def front_m(self) -> float:
@@ -541,25 +548,74 @@ class Obstacle:
 class RestrictedArea:
     """No landing where ``abs(x - x_m) < half_width_m``."""
 
-    x_m: float
-    half_width_m: float = field(metadata=_pos("m"))
+    x_m: float = field(metadata={"min": -MAX_COURSE_X_M, "max": MAX_COURSE_X_M, "unit": "m"})
+    half_width_m: float = field(metadata={"gt": 0.0, "max": MAX_LAP_M, "unit": "m"})
 
 
 @dataclass(frozen=True)
 class Course:
     name: str
-    start_x_m: float
-    goal_x_m: float
-    edge_margin_m: float = field(metadata={"min": 0.0, "unit": "m"})
-    clearance_margin_m: float = field(metadata={"min": 0.0, "unit": "m"})
+    start_x_m: float = field(metadata={"min": -MAX_COURSE_X_M, "max": MAX_COURSE_X_M, "unit": "m"})
+    goal_x_m: float = field(metadata={"min": -MAX_COURSE_X_M, "max": MAX_COURSE_X_M, "unit": "m"})
+    edge_margin_m: float = field(metadata={"min": 0.0, "max": 0.5, "unit": "m"})
+    clearance_margin_m: float = field(metadata={"min": 0.0, "max": 0.5, "unit": "m"})
     n_jumps: int | None = field(default=None, metadata={"min": 1, "max": 200})
     obstacles: list[Obstacle] = field(default_factory=list)
     restricted: list[RestrictedArea] = field(default_factory=list)
+    # where the run starts: on the floor (0), or on a box top -- its height (m) or its index (start_box)
+    start_z_m: float = field(default=0.0, metadata={"min": 0.0, "max": MAX_OBSTACLE_HEIGHT_M, "unit": "m"})
+    start_box: int | None = field(default=None, metadata={"min": 0})
+    # laps of the boom's circle: obstacles and restricted areas describe the circle once (x in [start_x_m,
+    # start_x_m + lap_m)); the run ends at goal_x_m in the last lap (unrolled x).  7.2 m = one yaw turn (ROBOT_FACTS §1)
+    laps: int = field(default=1, metadata={"min": 1, "max": MAX_LAPS})
+    lap_m: float = field(default=7.2, metadata={"gt": 0.0, "max": MAX_LAP_M, "unit": "m"})
+
+    def start_point(self) -> tuple[float, float]:
+        """The start ``(x, z)`` (m): on the floor, or on the top of ``start_box`` / the box at ``start_z_m``."""
+        box = self.start_obstacle()
+        return (self.start_x_m, 0.0 if box is None else self.obstacles[box].height_m)
+
+    def start_obstacle(self) -> int | None:
+        """Index of the obstacle the start stands on, or None (the floor)."""
+        if self.start_box is not None:
+            return self.start_box
+        if self.start_z_m <= 0.0:
+            return None
+        for i, o in enumerate(self.obstacles):
+            if o.front_m <= self.start_x_m <= o.back_m and abs(o.height_m - self.start_z_m) <= START_Z_TOL_M:
+                return i
+        return None
+
+    def unrolled(self) -> Course:
+        """The course the planner plans: every lap's copy of the obstacles and restricted areas (up to the goal)
+        in unrolled x, ``laps = 1``; the course itself when it has one lap."""
+        if self.laps == 1:
+            return self
+        obst = [replace(o, x_m=o.x_m + k * self.lap_m) for k in range(self.laps) for o in self.obstacles
+                if o.front_m + k * self.lap_m < self.goal_x_m]
+        areas = [replace(r, x_m=r.x_m + k * self.lap_m) for k in range(self.laps) for r in self.restricted
+                 if r.x_m - r.half_width_m + k * self.lap_m < self.goal_x_m]
+        return replace(self, obstacles=obst, restricted=areas, laps=1,
+                       lap_m=max(self.lap_m, self.goal_x_m - self.start_x_m))
 
     def validate(self) -> None:
         self._validate_finite()
         if self.goal_x_m <= self.start_x_m:
             raise ConfigError("goal_x_m", f"must be beyond start_x_m ({self.start_x_m})", self.goal_x_m)
+        if self.goal_x_m - self.start_x_m > self.laps * self.lap_m + 1e-9:
+            raise ConfigError("goal_x_m", f"lies beyond {self.laps} lap(s) of lap_m = {self.lap_m} m from the start "
+                              f"(set laps, at most {MAX_LAPS})", self.goal_x_m)
+        if self.laps > 1:
+            for i, o in enumerate(self.obstacles):
+                if not (self.start_x_m < o.front_m and o.back_m < self.start_x_m + self.lap_m):
+                    raise ConfigError(f"obstacles[{i}].x_m", f"must lie within the first lap ({self.start_x_m} to "
+                                      f"{self.start_x_m + self.lap_m} m): a course with laps describes the circle "
+                                      "once", o.x_m)
+            for i, r in enumerate(self.restricted):
+                if not (self.start_x_m <= r.x_m < self.start_x_m + self.lap_m):
+                    raise ConfigError(f"restricted[{i}].x_m", "must lie within the first lap", r.x_m)
+            self.unrolled().validate()  # lap copies must not overlap each other or the goal
+        self._validate_start()
         order = sorted(range(len(self.obstacles)), key=lambda i: self.obstacles[i].x_m)
         for a, b in itertools.pairwise(order):
             oa, ob = self.obstacles[a], self.obstacles[b]
@@ -567,23 +623,42 @@ class Course:
                 raise ConfigError(f"obstacles[{b}].x_m", f"overlaps obstacle {a} (back edge {oa.back_m:.3f} m)",
                                   ob.x_m)
         for i, o in enumerate(self.obstacles):
-            if o.width_m <= 2.0 * self.edge_margin_m:
-                raise ConfigError(f"obstacles[{i}].width_m",
-                                  f"must be wider than twice edge_margin_m ({self.edge_margin_m} m)", o.width_m)
-            if o.front_m <= self.start_x_m + self.edge_margin_m:
-                raise ConfigError(f"obstacles[{i}].x_m", "the start lies on or too close to this obstacle", o.x_m)
+            # a box narrower than twice edge_margin_m has no landing room: it is one to clear, not to land on
             if o.front_m - self.edge_margin_m < self.goal_x_m < o.back_m + self.edge_margin_m:
                 raise ConfigError("goal_x_m", f"lies on or within edge_margin_m of obstacle {i}", self.goal_x_m)
         for i, r in enumerate(self.restricted):
             if abs(self.goal_x_m - r.x_m) < r.half_width_m:
                 raise ConfigError("goal_x_m", f"lies in restricted area {i}", self.goal_x_m)
-            if abs(self.start_x_m - r.x_m) < r.half_width_m:
-                raise ConfigError("start_x_m", f"lies in restricted area {i}", self.start_x_m)
+        # a start inside a restricted area or within edge_margin_m of an edge is allowed: it is planned out of it
+
+    def _validate_start(self) -> None:
+        if self.start_box is not None:
+            if self.start_box >= len(self.obstacles):
+                raise ConfigError("start_box", f"no such obstacle (the course has {len(self.obstacles)})",
+                                  self.start_box)
+            o = self.obstacles[self.start_box]
+            if not o.front_m <= self.start_x_m <= o.back_m:
+                raise ConfigError("start_x_m", f"must lie on the top of start_box {self.start_box} "
+                                  f"({o.front_m:.4f} to {o.back_m:.4f} m)", self.start_x_m)
+            if self.start_z_m not in (0.0, o.height_m):
+                raise ConfigError("start_z_m", f"disagrees with start_box {self.start_box} (height {o.height_m} m)",
+                                  self.start_z_m)
+            return
+        box = self.start_obstacle()
+        if self.start_z_m > 0.0 and box is None:
+            raise ConfigError("start_z_m", f"is no box top at start_x_m = {self.start_x_m} m (a start is on the floor "
+                              "or on a box)", self.start_z_m)
+        if box is None:
+            for i, o in enumerate(self.obstacles):
+                if o.front_m <= self.start_x_m <= o.back_m:
+                    raise ConfigError(f"obstacles[{i}].x_m", f"stands over the start (start_x_m = {self.start_x_m}) "
+                                      f"on the floor: give start_z_m = {o.height_m} or start_box = {i} to start on its "
+                                      "top", o.x_m)
 
     def _validate_finite(self) -> None:
         """Every number must be finite (a bus CourseSpec or a Course built in code can carry NaN or inf)."""
         nums = {"start_x_m": self.start_x_m, "goal_x_m": self.goal_x_m, "edge_margin_m": self.edge_margin_m,
-                "clearance_margin_m": self.clearance_margin_m}
+                "clearance_margin_m": self.clearance_margin_m, "start_z_m": self.start_z_m, "lap_m": self.lap_m}
         for i, o in enumerate(self.obstacles):
             nums |= {f"obstacles[{i}].x_m": o.x_m, f"obstacles[{i}].height_m": o.height_m,
                      f"obstacles[{i}].width_m": o.width_m}
@@ -627,7 +702,9 @@ def course_to_spec(course: Course, stamp_ns: int = 0, seq: int = 0) -> CourseSpe
                       goal_x_m=course.goal_x_m, n_jumps=course.n_jumps or 0, edge_margin_m=course.edge_margin_m,
                       clearance_margin_m=course.clearance_margin_m,
                       obstacles=tuple(ObstacleSpec(o.x_m, o.height_m, o.width_m) for o in course.obstacles),
-                      restricted=tuple(AreaSpec(r.x_m, r.half_width_m) for r in course.restricted))
+                      restricted=tuple(AreaSpec(r.x_m, r.half_width_m) for r in course.restricted),
+                      start_z_m=course.start_z_m, start_box=-1 if course.start_box is None else course.start_box,
+                      laps=course.laps, lap_m=course.lap_m)
 
 
 def course_from_spec(spec: CourseSpec) -> Course:
@@ -635,7 +712,10 @@ def course_from_spec(spec: CourseSpec) -> Course:
     data = {"name": spec.name, "start_x_m": spec.start_x_m, "goal_x_m": spec.goal_x_m,
             "edge_margin_m": spec.edge_margin_m, "clearance_margin_m": spec.clearance_margin_m,
             "obstacles": [{"x_m": o.x_m, "height_m": o.height_m, "width_m": o.width_m} for o in spec.obstacles],
-            "restricted": [{"x_m": r.x_m, "half_width_m": r.half_width_m} for r in spec.restricted]}
+            "restricted": [{"x_m": r.x_m, "half_width_m": r.half_width_m} for r in spec.restricted],
+            "start_z_m": spec.start_z_m, "laps": spec.laps, "lap_m": spec.lap_m}
+    if spec.start_box >= 0:
+        data["start_box"] = spec.start_box
     if spec.n_jumps:
         data["n_jumps"] = spec.n_jumps
     return build(Course, data)

@@ -301,6 +301,11 @@ class CourseSpec(Message):
     clearance_margin_m: float
     obstacles: tuple[ObstacleSpec, ...]
     restricted: tuple[AreaSpec, ...]
+    # issue 18: the start's height (m) or box (-1: by height), and laps of lap_m (m) described once
+    start_z_m: float = 0.0
+    start_box: int = -1
+    laps: int = 1
+    lap_m: float = 7.2
 
 
 @dataclass(frozen=True, slots=True)

@@ -67,7 +67,12 @@ CASES: list[tuple[str, str, Path, str, str, str]] = [
      "obstacles[0].depth_m"),
     ("goal-in-restricted", "course", SEED, r"goal_x_m = 7\.2", "goal_x_m = 2.0", "goal_x_m"),
     ("start-on-obstacle", "course", COURSE0, r"start_x_m = 0\.0", "start_x_m = 0.68", "obstacles[0].x_m"),
-    ("obstacle-too-narrow", "course", COURSE0, r"width_m = 0\.1 \}", "width_m = 0.05 }", "obstacles[0].width_m"),
+    # a box narrower than twice edge_margin_m is valid since issue 18 (one to clear, not to land on)
+    ("obstacle-wider-than-a-lap", "course", COURSE0, r"width_m = 0\.1 \}", "width_m = 1e300 }", "obstacles[0].width_m"),
+    ("obstacle-1e300-high", "course", COURSE0, r"height_m = 0\.2", "height_m = 1e300", "obstacles[0].height_m"),
+    ("goal-1e308", "course", COURSE0, r"goal_x_m = 1\.4", "goal_x_m = 1e308", "goal_x_m"),
+    ("goal-50m-on-one-lap", "course", COURSE0, r"goal_x_m = 1\.4", "goal_x_m = 50.0", "goal_x_m"),
+    ("start-on-no-box", "course", COURSE0, r"start_x_m = 0\.0", "start_x_m = 0.0\nstart_z_m = 0.2", "start_z_m"),
     ("course-toml-syntax", "course", COURSE0, r"n_jumps = 3", "n_jumps = = 3", "<toml>"),
 ]
 

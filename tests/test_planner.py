@@ -252,7 +252,7 @@ def test_replan_after_the_courses_jump_count_still_plans_to_the_goal():
 
 
 def test_cli_json(capsys):
-    assert run_cli(["course0", "--json", "--work", "1000000"]) == 0
+    assert run_cli(["course0", "--robot", "thesis_leg_v2", "--json", "--work", "1000000"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "optimal"
     assert out["objective"] == pytest.approx(KNOWN["course0"], abs=1e-6)
@@ -261,7 +261,7 @@ def test_cli_json(capsys):
 
 def test_cli_table_and_plot(capsys, tmp_path):
     png = tmp_path / "c1.png"
-    assert run_cli(["course1", "--plot", str(png), "--work", "1000000"]) == 0
+    assert run_cli(["course1", "--robot", "thesis_leg_v2", "--plot", str(png), "--work", "1000000"]) == 0
     out = capsys.readouterr().out
     assert "objective 1.1724241" in out and "gap" in out
     assert png.stat().st_size > 1000

@@ -87,6 +87,9 @@ class BoundCache:
 
     def lookup(self, cm: CourseModel, jm: JumpModel, keys: FloatArray) -> ArcBounds:
         """Bounds for each row ``(p0, p1, zp, x0, x1, z)`` of ``keys``, computing only the unseen ones."""
+        if keys.shape[0] == 0:  # no arc can join these layers (e.g. one jump cannot reach the goal)
+            e = np.zeros(0)
+            return ArcBounds(np.zeros(0, dtype=bool), e, e, e, e, e, e, e)
         raw = [row.tobytes() for row in keys]
         missing = [i for i, k in enumerate(raw) if k not in self._index]
         if missing:

@@ -83,11 +83,12 @@ def check(course: Course, pm: PlannerModel, jumps: Sequence[tuple[float, float, 
     """All violations of the plan, as readable strings; an empty list means the plan is valid.
 
     :param jumps: ``(t_s, v_mps, theta_deg)`` per jump.
-    :param start: first take-off landing ``(x, z)`` (m); default ``(course.start_x_m, 0)``.
+    :param start: first take-off landing ``(x, z)`` (m); default the course's start point.
     :param reported: the plan's own landings ``(x, z)``; each must match the recomputed one.
     :param tol: tolerance in the unit of each quantity (s, m/s, deg, m).
     """
-    st = (course.start_x_m, 0.0) if start is None else start
+    st = course.start_point() if start is None else start
+    course = course.unrolled()  # every lap's boxes
     if not jumps:
         return ["plan has no jumps"]
     bad: list[str] = []

@@ -29,8 +29,12 @@ class _Parser(argparse.ArgumentParser):
 def build_parser(p: argparse.ArgumentParser) -> None:
     """The ``hopper plan`` arguments (used by the ``hopper`` dispatcher and :func:`run_cli`)."""
     p.add_argument("course", help="course TOML file or name under config/courses")
-    p.add_argument("--robot", default=None, help="robot TOML file or name under config/robots")
+    p.add_argument("--robot", default="sim_tuned",
+                   help="robot TOML file or name under config/robots (default %(default)s, as `hopper run`)")
     p.add_argument("--jumps", type=int, default=None, help="plan exactly N jumps (default: the course's)")
+    p.add_argument("--start", type=float, nargs=2, default=None, metavar=("X_M", "Z_M"),
+                   help="plan from this point (m) instead of the course's start: on the floor (Z 0) or on a box top "
+                        "(Z its height); a start inside a restricted area is planned out of it")
     p.add_argument("--plot", default=None, help="write a PNG of the course and the foot and knee arcs")
     p.add_argument("--json", action="store_true", help="print the plan as one JSON object")
     p.add_argument("--work", type=int, default=None,
@@ -44,9 +48,10 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def table(p: Plan) -> str:
+def table(p: Plan, robot: str = "") -> str:
     """Human-readable plan: one row per jump, then objective, bound, gap and status."""
-    rows = [f"course {p.course_name}: {p.n_jumps} jumps from x={p.start_x_m:.4f} m",
+    rows = [f"course {p.course_name}: {p.n_jumps} jumps from x={p.start_x_m:.4f} m, z={p.start_z_m:.3f} m"
+            + (f"  (robot {robot})" if robot else ""),
             f"{'#':>3} {'t [s]':>9} {'v [m/s]':>9} {'θ [deg]':>9} {'x [m]':>9} {'z [m]':>7} {'surface':>8}"]
     for k, j in enumerate(p.jumps, 1):
         rows.append(f"{k:>3} {j.t_s:9.5f} {j.v_mps:9.5f} {j.theta_deg:9.4f} {j.x_land_m:9.4f} {j.z_land_m:7.3f} "
@@ -58,11 +63,11 @@ def table(p: Plan) -> str:
     return "\n".join(rows)
 
 
-def as_json(p: Plan) -> str:
+def as_json(p: Plan, robot: str = "") -> str:
     """The CLI's JSON object: status, objective, bound, gap, solve_time_s and the jumps (``x/z_takeoff``: the
     contact point each jump leaves from; ``x0/z0_foot``: the foot's ballistic start; ``x/z_land``: the landing)."""
     d = p.to_dict()
-    out = {"status": p.status, "objective": d["objective_s"], "bound": d["bound_s"], "gap": d["gap"],
+    out = {"robot": robot, "status": p.status, "objective": d["objective_s"], "bound": d["bound_s"], "gap": d["gap"],
            "solve_time_s": p.solve_time_s, "message": p.message, "n_jumps": p.n_jumps,
            "jumps": [{"t": j.t_s, "v": j.v_mps, "theta_deg": j.theta_deg, "x_takeoff": j.x_takeoff_m,
                       "z_takeoff": j.z_takeoff_m, "x0_foot": j.x0_foot_m, "z0_foot": j.z0_foot_m,
@@ -71,7 +76,7 @@ def as_json(p: Plan) -> str:
 
 
 def _load(args: argparse.Namespace) -> tuple[Course, RobotConfig]:
-    robot = load_robot(resolve_robot_path(args.robot)) if args.robot else load_robot()
+    robot = load_robot(resolve_robot_path(args.robot))
     course = load_course(resolve_course_path(args.course))
     if args.jumps is not None and args.jumps < 1:
         raise ConfigError("--jumps", "must be >= 1", args.jumps, source="cli")
@@ -85,11 +90,12 @@ def _load(args: argparse.Namespace) -> tuple[Course, RobotConfig]:
 def run(args: argparse.Namespace) -> int:
     """Plan and print; 0 ok, 1 infeasible (config errors raise ConfigError: the dispatcher exits 2)."""
     course, robot = _load(args)
-    result = plan(course, robot, options=PlanOptions(n_jumps=args.jumps, bound_work=args.work))
-    if args.plot and result.jumps:
+    result = plan(course, robot, start=None if args.start is None else (args.start[0], args.start[1]),
+                  options=PlanOptions(n_jumps=args.jumps, bound_work=args.work))
+    if args.plot:  # an infeasible plan draws the course alone (its report names the blocker)
         from services.planner.plot import plot_plan
         plot_plan(course, robot, result, args.plot)
-    print(as_json(result) if args.json else table(result))
+    print(as_json(result, robot.name) if args.json else table(result, robot.name))
     return 1 if result.status == "infeasible" else 0
 
 

@@ -32,6 +32,12 @@ from shared.errors import ConfigError, PlanningError
 Status = Literal["optimal", "feasible", "infeasible"]
 LOOSEN = (0.05, 0.01)
 """Speed limits widened (m/s) and clearances lowered (m) for the grid that only picks a sequence to polish."""
+MAX_GRID_POINTS = 2500
+"""The planner refuses a course with more grid landings (its dense pair tables grow with the square)."""
+ALT_TOL = 0.01
+"""Other surface sequences whose grid chain is within this fraction of the best grid chain are polished too."""
+ALT_MAX = 3
+"""At most this many other sequences are polished (best grid value first)."""
 NUDGES = ((2e-3, 0.0), (0.0, 0.02), (1e-2, 0.1))
 """Restarts of a failed polish: (angle raise in rad, fraction of the way to the segment's middle)."""
 
@@ -129,13 +135,15 @@ class Plan:
 def padded_course(course: Course, pad_m: float) -> Course:
     """``course`` with the robot's landing pad added to its edge margin (``planner.landing_pad_m``).
 
-    :raises ConfigError: if the padded margin leaves some box top no landing room.
+    A box already narrower than twice the course's margin has no landing room anyway (one to clear, not to land on).
+
+    :raises ConfigError: if the pad takes the last landing room from a box the course lets the robot land on.
     """
     if pad_m <= 0.0:
         return course
     margin = course.edge_margin_m + pad_m
     for i, o in enumerate(course.obstacles):
-        if o.width_m <= 2.0 * margin:
+        if 2.0 * margin >= o.width_m > 2.0 * course.edge_margin_m:
             raise ConfigError("planner.landing_pad_m", f"leaves obstacle {i} ({o.width_m} m wide) no landing room: "
                               f"edge_margin_m {course.edge_margin_m} + pad must stay below half its width", pad_m)
     return replace(course, edge_margin_m=margin)
@@ -160,7 +168,8 @@ class Planner:
             pm = replace(pm, v_max_mps=max(pm.v_min_mps, pm.v_max_mps - pm.v_reserve_mps), v_reserve_mps=0.0)
             robot = replace(robot, planner=pm)
         self.robot = robot
-        self._course = padded_course(course, pm.landing_pad_m)  # what the landings must respect
+        # what the landings must respect: every lap unrolled, the robot's landing pad added to the edge margin
+        self._course = padded_course(course.unrolled(), pm.landing_pad_m)
         self.jm = JumpModel.from_config(pm)
         self.model = build_course_model(self._course)
         self.grid = _GridDP(self.model, self.jm, self.options.grid_m)
@@ -229,6 +238,7 @@ class Planner:
             cand = _best_primal(cm, self.jm, self.robot, self.grid.chain(st, n, offset))
             if cand is None:
                 raise PlanningError(f"no checker-valid plan for {cm.name} from the grid chain")
+            cand = self._try_alternatives(cm, (st, n, offset), cand, float(totals[n]))
         elif fixed is not None and math.isfinite(self._loosened().totals(st, n)[n]):
             cand = _best_primal(cm, self.jm, self.robot, self._loosened().chain(st, n, offset), polished_only=True)
             if cand is None:
@@ -241,6 +251,22 @@ class Planner:
         else:
             lb, work = _bound(cm, self.jm, cand, opts)
         return _report(cm, self.jm, cand, lb, opts=opts, t0=t0, offset=offset, work=work)
+
+    def _try_alternatives(self, cm: CourseModel, where: tuple[tuple[float, float], int, int],
+                          cand: primal.Candidate, grid_best: float) -> primal.Candidate:
+        """The best of ``cand`` and the polished chains of other surface sequences near the grid's best.
+
+        The grid prices a tight jump (speed and clearance limits both active) by a grid point near it, a few
+        ms off, so the grid's best sequence is not always the polished best: on MPPC's dynamic_1 replan 8 the
+        grid's second sequence (over the 0.3 m box to the floor, not onto it) polishes 1.4 ms lower.
+        """
+        st, n, offset = where  # the start, the jump count and the start model's segment offset
+        alts = self.grid.alternatives(st, n, offset, grid_best * (1.0 + ALT_TOL))
+        for alt in [a for a in alts if a.segs != cand.segs][:ALT_MAX]:
+            other = _best_primal(cm, self.jm, self.robot, alt, polished_only=True)
+            if other is not None and other.total_s < cand.total_s:
+                cand = other
+        return cand
 
     def prepare_replanning(self) -> None:
         """Build the tables replanning uses (loosened grid, cell bound) now, so that no replan pays for them."""
@@ -272,6 +298,10 @@ class _GridDP:
         self.jm = replace(jm, v_min=jm.v_min - dv, v_max=jm.v_max + dv)
         self.model = replace(model, edges=tuple(replace(e, height_m=e.height_m - dh) for e in model.edges))
         self.grid = primal.build_grid(self.model, grid_m)
+        if self.grid.x.size > MAX_GRID_POINTS:
+            raise ConfigError("goal_x_m", f"course {model.name} is too long to plan: {self.grid.x.size} grid landings "
+                              f"at {grid_m} m (at most {MAX_GRID_POINTS}, ~{_grid_mb(MAX_GRID_POINTS):.0f} MB of "
+                              "tables); plan fewer laps or a shorter goal", model.goal_x_m)
         self.cost, self.theta = primal.pair_costs(self.model, self.jm, self.grid)
         self.togo = primal.ToGo.start(self.cost)
         self._last_row: tuple[tuple[float, float], np.ndarray, np.ndarray] | None = None
@@ -288,11 +318,24 @@ class _GridDP:
         """Best grid total (s) from ``start`` for N = 0..n_max (inf where none)."""
         return self.togo.totals(self._first_row(start)[0], n_max)
 
+    def alternatives(self, start: tuple[float, float], n: int, offset: int, limit: float) -> list[primal.Candidate]:
+        """Best grid chains of distinct surface sequences from ``start`` below ``limit`` (s), renumbered for a
+        model missing ``offset`` segments (:meth:`primal.ToGo.alternatives`)."""
+        first, first_th = self._first_row(start)
+        alts = self.togo.alternatives(self.grid, self.theta, start, first=first, first_theta=first_th, n=n,
+                                      limit=limit)
+        return [replace(c, segs=tuple(s - offset for s in c.segs)) for c in alts]
+
     def chain(self, start: tuple[float, float], n: int, offset: int) -> primal.Candidate:
         """The best n-jump grid chain from ``start``, its segments renumbered for a model missing ``offset``."""
         first, first_th = self._first_row(start)
         c = self.togo.chain(self.grid, self.theta, start, first=first, first_theta=first_th, n=n)
         return replace(c, segs=tuple(s - offset for s in c.segs))
+
+
+def _grid_mb(points: int) -> float:
+    """Memory (MB) of the grid tables of ``points`` landings: cost and angle matrices plus the DP's temporaries."""
+    return 4 * 8 * points**2 / 1e6
 
 
 def plan(course: Course, robot: RobotConfig, start: tuple[float, float] | None = None,

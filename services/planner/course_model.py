@@ -105,10 +105,8 @@ def build_course_model(course: Course, start: tuple[float, float] | None = None)
     course.validate()
     mh, mv = course.edge_margin_m, course.clearance_margin_m
     obst = sorted(enumerate(course.obstacles), key=lambda io: io[1].x_m)
-    if start is None:
-        sx, sz = course.start_x_m, 0.0
-    else:
-        sx, sz = float(start[0]), float(start[1])
+    sx, sz = course.start_point() if start is None else (float(start[0]), float(start[1]))
+    if start is not None:
         if not (math.isfinite(sx) and math.isfinite(sz)):
             raise ConfigError("start", "must be finite", start)
         top = start_top(course, sx, sz)

@@ -32,13 +32,15 @@ def arcs(robot: RobotConfig, p: Plan) -> list[tuple[np.ndarray, np.ndarray, np.n
 
 
 def plot_plan(course: Course, robot: RobotConfig, p: Plan, path: str | Path) -> None:
-    """Write a PNG of the course and the plan to ``path``."""
+    """Write a PNG of the course (every lap) and the plan (none for an infeasible course) to ``path``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    course = course.unrolled()
     fig, ax = plt.subplots(figsize=(12, 3.5))
+    ax.plot([p.start_x_m, course.goal_x_m], [p.start_z_m, 0.0], "k^", ms=6, label="start, goal")
     for o in course.obstacles:
         ax.add_patch(plt.Rectangle((o.front_m, 0.0), o.width_m, o.height_m, color="0.6"))
     for r in course.restricted:
@@ -50,7 +52,8 @@ def plot_plan(course: Course, robot: RobotConfig, p: Plan, path: str | Path) -> 
     ax.set_xlabel("x [m]")
     ax.set_ylabel("z [m]")
     ax.set_aspect("equal")
-    ax.set_title(f"{p.course_name}: Σt = {p.objective_s:.6f} s, gap {p.gap:.1e} ({p.status})")
+    ax.set_title(f"{p.course_name}: Σt = {p.objective_s:.6f} s, gap {p.gap:.1e} ({p.status})" if p.jumps else
+                 f"{p.course_name}: infeasible: {p.message}"[:160])
     ax.legend(loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

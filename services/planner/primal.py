@@ -8,6 +8,7 @@ jumps from the start to every grid landing). Nothing here proves anything: the b
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -168,6 +169,46 @@ class ToGo:
         out = np.full(n_max + 1, np.inf)
         out[1:] = np.min(first[None, :] + self.value[:n_max], axis=1)
         return out
+
+    def alternatives(self, grid: Grid, theta: FloatArray, start: tuple[float, float], *, first: FloatArray,
+                     first_theta: FloatArray, n: int, limit: float) -> list[Candidate]:
+        """The best n-jump chain through each (landing k, segment) pair, one per distinct segment sequence,
+        ascending, those with totals (s) below ``limit`` only: other surface sequences for the polish to try.
+
+        A forward min-plus pass from the start gives the best k-jump value at every grid landing; with the
+        value to go it gives the best chain through each landing (n passes of the cost matrix).
+        """
+        self.extend(n - 1)
+        m = self.cost.shape[0]
+        fwd = [first]
+        back = [np.full(m, -1)]
+        for _ in range(1, n):
+            tot = fwd[-1][:, None] + self.cost
+            arg = np.argmin(tot, axis=0)
+            fwd.append(tot[arg, np.arange(m)])
+            back.append(arg)
+        seen: dict[tuple[int, ...], Candidate] = {}
+        n_seg = int(grid.seg.max()) + 1
+        for k in range(1, n):  # landing k (1-based) of n-1 inner landings
+            through = fwd[k - 1] + self.value[n - k]
+            best = np.full(n_seg, np.inf)
+            np.minimum.at(best, grid.seg[1:], through[1:])
+            for sgi in np.flatnonzero(best < limit):
+                cand_idx = np.flatnonzero(grid.seg == sgi)
+                j = int(cand_idx[np.argmin(through[cand_idx])])
+                idx = [j]
+                for kk in range(k - 1, 0, -1):
+                    idx.insert(0, int(back[kk][idx[0]]))
+                for left in range(n - k, 0, -1):
+                    idx.append(int(self.nxt[left, idx[-1]]))
+                segs = tuple(int(grid.seg[i]) for i in idx)
+                if segs in seen:
+                    continue
+                th = [float(first_theta[idx[0]])] + [float(theta[a, b]) for a, b in itertools.pairwise(idx)]
+                x = np.concatenate(([start[0]], grid.x[idx]))
+                z = np.concatenate(([start[1]], grid.z[idx]))
+                seen[segs] = Candidate(x, z, np.array(th), segs, float(through[j]))
+        return sorted(seen.values(), key=lambda c: c.total_s)
 
     def chain(self, grid: Grid, theta: FloatArray, start: tuple[float, float], *, first: FloatArray,
               first_theta: FloatArray, n: int) -> Candidate:
