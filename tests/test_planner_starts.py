@@ -200,3 +200,16 @@ def test_plan_and_run_default_to_the_same_robot_and_say_which(capsys):
     assert json.loads(capsys.readouterr().out)["robot"] == "sim_tuned"
     assert run_cli(["course0"]) == 0
     assert "(robot sim_tuned)" in capsys.readouterr().out.splitlines()[0]
+
+
+def test_the_sim_places_a_two_lap_courses_boxes_once_on_the_circle():
+    from services.sim.model import build_mjcf
+    robot = load_robot(resolve_robot_path("sim_tuned"))
+    two = load_course(resolve_course_path("seed_parkour_2laps"))
+    xml = build_mjcf(robot, two)
+    assert xml.count('name="obstacle') == len(two.obstacles) == 6
+    assert build_mjcf(robot, load_course(resolve_course_path("seed_parkour"))) == xml.replace(
+        "seed_parkour_2laps", "seed_parkour")
+    with pytest.raises(ConfigError) as err:
+        build_mjcf(robot, replace(two, lap_m=7.0, goal_x_m=14.0))
+    assert err.value.field == "lap_m"

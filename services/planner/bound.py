@@ -44,12 +44,16 @@ class BoundResult:
 
 def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, tol: float, cell_m: float,
                 work_budget: int, max_rounds: int | None = None,
-                cancel: Callable[[], bool] | None = None, milp_max_arcs: int = 0) -> BoundResult:
+                cancel: Callable[[], bool] | None = None, milp_max_arcs: int = 0,
+                cache: cells.BoundCache | None = None) -> BoundResult:
     """Raise a valid lower bound on the N-jump optimum until it is within ``tol`` of ``ub``, the work budget
     (arc bounds computed) would be overrun by a next round as big as the last, or ``max_rounds`` rounds ran.
 
     The budget counts work, never time: the same course gives the same bound and status on a quiet or a loaded
     machine (the final MILP has a node limit, ``MILP_NODES``, for the same reason).
+
+    ``cache``: arc bounds already computed for this course and jump model (a :class:`Planner` keeps one, so a
+    replan reuses every cell pair an earlier plan bounded; a reused bound is not counted as work).
 
     When the rounds stop short of the target and at most ``milp_max_arcs`` arcs lie on chains below it, those
     arcs go to the cvxpy mixed-integer relaxation (:mod:`services.planner.relaxation`) with the last round's
@@ -62,7 +66,8 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
     n = len(cand.segs)
     lag = LagrangeCosts(cm, jm, cand)
     reach = max_reach(jm, cm)
-    cache = cells.BoundCache()
+    cache = cells.BoundCache() if cache is None else cache
+    computed0 = cache.computed
     layers = cells.initial_layers(cm, n, cell_m)
     target = ub * (1.0 - tol)
     best = -np.inf
@@ -70,13 +75,13 @@ def lower_bound(cm: CourseModel, jm: JumpModel, cand: Candidate, ub: float, *, t
     lag_work = 0
     while True:
         rounds += 1
-        before = cache.computed + lag_work
+        before = cache.computed - computed0 + lag_work
         arcs = cells.build_arcs(cm, jm, layers, reach, cache)
         costs, done = _costs(cm, jm, layers, arcs, lag=lag, target=target, cancel=cancel)
         lag_work += done
         lb, through, _ = cells.dp_bound(layers, arcs, costs)
         best = max(best, lb)
-        work = cache.computed + lag_work
+        work = cache.computed - computed0 + lag_work
         out_of_rounds = max_rounds is not None and rounds >= max_rounds
         if best >= target or out_of_rounds or work + ROUND_GROWTH * (work - before) > work_budget:
             if best < target and milp_max_arcs > 0:  # the last chance: exact landing coupling on few arcs

@@ -80,8 +80,7 @@ class BoundCache:
 
     def __init__(self) -> None:
         self._index: dict[bytes, int] = {}
-        self._rows: list[ArcBounds] = []
-        self._offset: list[int] = []
+        self._all: ArcBounds | None = None  # every bound computed, in index order
         self.computed = 0
         """Arc bounds computed so far (the bound's unit of work)."""
 
@@ -97,12 +96,16 @@ class BoundCache:
             ex = np.array([e.x_m for e in cm.edges])
             cross = (new[:, 1:2] < ex[None, :]) & (ex[None, :] < new[:, 3:4])
             box = ArcBoxes(new[:, 0], new[:, 1], new[:, 2], new[:, 3], new[:, 4], new[:, 5], cross)
-            base = sum(r.feasible.size for r in self._rows)
-            self._rows.append(arc_bounds(jm, box, cm.edges))
+            base = self.computed
+            fresh = arc_bounds(jm, box, cm.edges)
+            old = self._all
+            self._all = fresh if old is None else ArcBounds(
+                *(np.concatenate((getattr(old, f), getattr(fresh, f))) for f in _FIELDS))
             self.computed += len(missing)
             for j, i in enumerate(missing):
                 self._index.setdefault(raw[i], base + j)
-        every = ArcBounds(*(np.concatenate([getattr(r, f) for r in self._rows]) for f in _FIELDS))
+        every = self._all
+        assert every is not None
         idx = np.fromiter((self._index[k] for k in raw), dtype=int, count=len(raw))
         return _take(every, idx)
 

@@ -22,6 +22,7 @@ import numpy as np
 
 from services.planner import checker, primal
 from services.planner.bound import CellToGo, lower_bound, proves_infeasible
+from services.planner.cells import BoundCache
 from services.planner.course_model import CourseModel, build_course_model
 from services.planner.diagnose import diagnose
 from services.planner.jump import JumpModel, flight
@@ -34,6 +35,8 @@ LOOSEN = (0.05, 0.01)
 """Speed limits widened (m/s) and clearances lowered (m) for the grid that only picks a sequence to polish."""
 MAX_GRID_POINTS = 2500
 """The planner refuses a course with more grid landings (its dense pair tables grow with the square)."""
+ARC_CACHE_MAX = 2_000_000
+"""Arc bounds a Planner keeps for its replans (~150 bytes each) before it starts a fresh cache."""
 ALT_TOL = 0.01
 """Other surface sequences whose grid chain is within this fraction of the best grid chain are polished too."""
 ALT_MAX = 3
@@ -175,6 +178,7 @@ class Planner:
         self.grid = _GridDP(self.model, self.jm, self.options.grid_m)
         self._loose: _GridDP | None = None
         self._cell_togo: CellToGo | None = None
+        self._arc_cache = BoundCache()  # arc bounds of cell pairs: a function of the course and jump model only
 
     def _tiers(self) -> tuple[Planner, ...]:
         """The planners to try in order: within the speed reserve, then the full range (if there is a reserve)."""
@@ -249,7 +253,9 @@ class Planner:
         if opts.quick_bound:
             lb = min(self._cells().bound(st, n), cand.total_s)
         else:
-            lb, work = _bound(cm, self.jm, cand, opts)
+            if self._arc_cache.computed > ARC_CACHE_MAX:  # memory stays bounded over a long run of replans
+                self._arc_cache = BoundCache()
+            lb, work = _bound(cm, self.jm, cand, opts, self._arc_cache)
         return _report(cm, self.jm, cand, lb, opts=opts, t0=t0, offset=offset, work=work)
 
     def _try_alternatives(self, cm: CourseModel, where: tuple[tuple[float, float], int, int],
@@ -361,11 +367,12 @@ def _choose_n(totals: np.ndarray, opts: PlanOptions) -> int:
     return int(finite[0]) if opts.choose_n == "fewest" else int(finite[np.argmin(totals[finite])])
 
 
-def _bound(cm: CourseModel, jm: JumpModel, cand: primal.Candidate, opts: PlanOptions) -> tuple[float, int]:
+def _bound(cm: CourseModel, jm: JumpModel, cand: primal.Candidate, opts: PlanOptions,
+           cache: BoundCache) -> tuple[float, int]:
     """A proven lower bound (s) on the N-jump optimum from the start of ``cm``, within the options' work budget,
     and the work it took (arc bounds)."""
     res = lower_bound(cm, jm, cand, cand.total_s, tol=opts.gap_tol, cell_m=opts.cell_m, work_budget=opts.bound_work,
-                      max_rounds=opts.bound_rounds, cancel=opts.cancel, milp_max_arcs=opts.milp_max_arcs)
+                      max_rounds=opts.bound_rounds, cancel=opts.cancel, milp_max_arcs=opts.milp_max_arcs, cache=cache)
     return min(res.lower_s, cand.total_s), res.work
 
 

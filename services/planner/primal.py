@@ -17,7 +17,7 @@ from services.planner.course_model import CourseModel
 from services.planner.jump import Edge, FloatArray, JumpModel, flight, margins
 
 THETA_GRID = 41
-BISECT_STEPS = 40
+BISECT_STEPS = 24  # 24 halvings of a 0.5° step: 5e-10 rad, far below what the polish then moves
 
 
 @dataclass(frozen=True)

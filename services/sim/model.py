@@ -166,6 +166,10 @@ def _leg(pitch: ET.Element, robot: RobotConfig) -> None:
 def _obstacles(world: ET.Element, robot: RobotConfig, course: Course | None) -> None:
     if course is None:
         return
+    turn = robot.geometry.parkour_length_per_turn_m
+    if course.laps > 1 and abs(course.lap_m - turn) > 1e-9:  # a course with laps places its boxes once per turn
+        raise ConfigError("lap_m", f"must equal the rig's parkour length per turn ({turn} m) for a course with laps",
+                          course.lap_m)
     radius = robot.geometry.parkour_radius_m
     r_foot = robot.masses.foot_radius_m
     for i, ob in enumerate(course.obstacles):
