@@ -190,12 +190,8 @@ def test_one_jump_is_an_infeasible_report_with_a_plot(tmp_path, capsys):
 
 
 def test_plan_and_run_default_to_the_same_robot_and_say_which(capsys):
-    import argparse
-
-    from hopper_cli import run as run_cmd
-    p = argparse.ArgumentParser()
-    run_cmd.build_parser(p)
-    assert p.parse_args([]).robot == "sim_tuned"
+    from hopper_cli import hardware
+    assert hardware.default_robot(False) == "sim_tuned"  # what `hopper run` flies without --robot (in the sim)
     assert run_cli(["course0", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["robot"] == "sim_tuned"
     assert run_cli(["course0"]) == 0
