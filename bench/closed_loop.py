@@ -32,7 +32,15 @@ from services.sim.core import SimCore
 from services.sim.replay import torque_writes
 from services.sim.servos import register_values
 from shared import messages as m
-from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
+from shared.config import (
+    Course,
+    LaunchTableConfig,
+    RobotConfig,
+    load_course,
+    load_robot,
+    resolve_course_path,
+    resolve_robot_path,
+)
 from shared.errors import HopperError
 from shared.service_cli import apply_overrides
 from shared.typed_config import override
@@ -176,9 +184,8 @@ def _forced_launch(robot: RobotConfig, course: Course, theta_deg: float,
     """The rig started crouched at the staging angle of a ``theta_deg`` launch, whose every launch uses exactly
     ``force_n`` (a one-row table that maps any speed to it), and the course without obstacles."""
     rig = override(robot, "sim.start_theta_deg", str(180.0 - theta_deg))
-    rig = replace(rig, control=replace(rig.control, launch_model="table", launch_table_theta_deg=(theta_deg,),
-                                       launch_table_force_n=(force_n, force_n + 1e-9),
-                                       launch_table_v_mps=((0.0, 100.0),)))
+    table = LaunchTableConfig(theta_deg=(theta_deg,), force_n=(force_n, force_n + 1e-9), v_mps=((0.0, 100.0),))
+    rig = replace(rig, control=replace(rig.control, launch_model="table", launch_table=table))
     return rig, replace(course, obstacles=[], restricted=[])
 
 
@@ -205,7 +212,7 @@ def identify_launch(robot: RobotConfig, course: Course, thetas: list[float], for
         print(f"# theta {th:g} deg: " + ", ".join(f"F {f:g} N -> v {v:.4f} (x {x:.3f})" for f, (v, x) in
                                                   zip(forces, row, strict=True)))
         rows.append([round(v, 4) for v, _ in row])
-    print(f"launch_table_theta_deg = {thetas}\nlaunch_table_force_n = {forces}\nlaunch_table_v_mps = {rows}")
+    print(f"[control.launch_table]\ntheta_deg = {thetas}\nforce_n = {forces}\nv_mps = {rows}")
 
 
 def launch_height_corrections(robot: RobotConfig, course: Course, theta_deg: float, force_n: float,
@@ -218,7 +225,7 @@ def launch_height_corrections(robot: RobotConfig, course: Course, theta_deg: flo
     import numpy as np
 
     rig, flat = _forced_launch(robot, course, theta_deg, force_n)
-    rig = replace(rig, control=replace(rig.control, flight_placement=False))
+    rig = replace(rig, control=replace(rig.control, placement=replace(rig.control.placement, enabled=False)))
     ticks: list[tuple[float, str, float, float, float, float]] = []
     run_loop(rig, flat, 3.0, plan=_single_jump_plan(theta_deg),
              on_tick=lambda fs, c: ticks.append((fs.stamp_ns * 1e-9, c.state, fs.foot_x_m, fs.foot_z_m,
@@ -251,13 +258,13 @@ def launch_height_corrections(robot: RobotConfig, course: Course, theta_deg: flo
 
 def identify_heights(robot: RobotConfig, course: Course, thetas: list[float], forces: list[float],
                      heights: list[float]) -> None:
-    """Print ``launch_table_dz_m`` and ``launch_table_v_dz_mps`` (TOML): the robot's base table (it must have
+    """Print ``launch_table.dz_m`` and ``launch_table.v_dz_mps`` (TOML): the robot's base table (it must have
     ``thetas`` and ``forces``) plus each launch's correction for each height.  A height a launch never reaches
     takes the correction of the nearest force that reaches it (those forces are too weak for that landing); a height
     no launch at an angle reaches keeps the next lower height's corrections (``heights`` ascending)."""
-    c = robot.control
-    if list(c.launch_table_theta_deg) != thetas or list(c.launch_table_force_n) != forces:
-        raise HopperError("--thetas/--forces must be the robot's launch_table_theta_deg/launch_table_force_n")
+    c = robot.control.launch_table
+    if list(c.theta_deg) != thetas or list(c.force_n) != forces:
+        raise HopperError("--thetas/--forces must be the robot's control.launch_table.theta_deg/force_n")
     dv = [[launch_height_corrections(robot, course, th, f, heights) for f in forces] for th in thetas]
     tables = []
     held = [[0.0] * len(forces) for _ in thetas]  # the corrections of the next lower height (0 at dz = 0)
@@ -273,88 +280,13 @@ def identify_heights(robot: RobotConfig, course: Course, thetas: list[float], fo
                 filled = held[i] if h > 0.0 else [0.0] * len(forces)
             if h > 0.0:
                 held[i] = filled
-            rows.append([round(v + d, 4) for v, d in zip(c.launch_table_v_mps[i], filled, strict=True)])
+            rows.append([round(v + d, 4) for v, d in zip(c.v_mps[i], filled, strict=True)])
             print(f"# dz {h:+.2f} m, theta {th:g} deg: dv " + ", ".join(f"{d:+.4f}" for d in col), flush=True)
         tables.append(rows)
-    print(f"launch_table_dz_m = {heights}\nlaunch_table_v_dz_mps = {tables}")
+    print(f"dz_m = {heights}\nv_dz_mps = {tables}")
 
 
 FIT_SKIP_TICKS = 5  # the first FLIGHT ticks still carry the push's velocity estimate
-POSTURE_R_M = 0.012  # a FLIGHT sample is in the flight posture within these of states.flight.*
-POSTURE_DEG = 5.0
-TOUCHDOWN_WEIGHT = 10
-
-
-def launch_fit(robot: RobotConfig, course: Course, theta_deg: float,
-               force_n: float) -> tuple[float, float, float, float]:
-    """One flat launch staged at ``theta_deg`` with ``force_n``: the planner-model launch (speed m/s, angle deg)
-    whose foot arc from the contact point (the estimated foot on entry to EXERTION) best fits the estimated foot
-    in FLIGHT once the leg holds the flight posture (least squares over speed, angle and a lift-off time offset;
-    the touchdown point weighs most), the fit's RMS (m) and the stroke (m, takeoff_r - r at EXERTION entry)."""
-    import numpy as np
-    from scipy.optimize import least_squares
-
-    ticks: list[tuple[float, str, float, float, float, float]] = []
-    run_loop(*_forced_launch(robot, course, theta_deg, force_n), 3.0, plan=_single_jump_plan(theta_deg),
-             on_tick=lambda fs, c: ticks.append((fs.stamp_ns * 1e-9, c.state, fs.foot_x_m, fs.foot_z_m,
-                                                 fs.r_m, math.degrees(fs.theta_rad))))
-    states = [t[1] for t in ticks]
-    if "EXERTION" not in states or "FLIGHT" not in states or "TOUCHDOWN" not in states:
-        return math.nan, math.nan, math.nan, math.nan
-    contact = ticks[states.index("EXERTION")][2:4]
-    stroke = robot.triggers.takeoff_r_m - ticks[states.index("EXERTION")][4]
-    i0, i1 = states.index("FLIGHT"), states.index("TOUCHDOWN")
-    fl_r, fl_th = robot.states.flight.r_m, robot.states.flight.theta_deg
-    assert fl_r is not None and fl_th is not None
-    held = [t for t in ticks[i0:i1] if abs(t[4] - fl_r) <= POSTURE_R_M and abs(t[5] - fl_th) <= POSTURE_DEG]
-    fl = held + [ticks[i1]] * TOUCHDOWN_WEIGHT  # the touchdown sample counts several times
-    if len(held) < 5:
-        return math.nan, math.nan, math.nan, math.nan
-    t = np.array([f[0] for f in fl]) - ticks[i0][0]
-    fx, fz = np.array([f[2] for f in fl]), np.array([f[3] for f in fl])
-    pm = robot.planner
-    g, r = pm.g_mps2, pm.takeoff_r_m
-    thf = math.radians(pm.flight_theta_deg)
-    ox, oz = pm.flight_r_m * math.cos(thf), pm.flight_r_m * math.sin(thf)
-
-    def resid(p: np.ndarray) -> np.ndarray:
-        v, a, d = p[0], math.radians(p[1]), p[2]
-        tau = t + d
-        return np.concatenate((contact[0] + r * math.cos(a) - ox + v * math.cos(a) * tau - fx,
-                               contact[1] + r * math.sin(a) - oz + v * math.sin(a) * tau - 0.5 * g * tau**2 - fz))
-
-    sol = least_squares(resid, np.array([1.5, theta_deg, 0.0]))
-    rms = float(np.sqrt(np.mean(sol.fun**2)))
-    return float(sol.x[0]), float(sol.x[1]), rms, stroke
-
-
-def identify_map(robot: RobotConfig, course: Course, thetas: list[float], forces: list[float]) -> None:
-    """Print the launch map (TOML, ``control.launch_map_*``) of single launches over ``thetas`` x ``forces``;
-    forces whose launch failed at some angle are left out, the reference stroke is the launches' mean."""
-    rows = []
-    for th in thetas:
-        row = [launch_fit(robot, course, th, f) for f in forces]
-        print(f"# staged {th:g} deg: " + ", ".join(f"F {f:g} -> v {v:.3f} at {a:.2f} deg (rms {1e3 * e:.1f} mm, "
-                                                  f"stroke {1e3 * d:.1f} mm)"
-                                                  for f, (v, a, e, d) in zip(forces, row, strict=True)), flush=True)
-        rows.append(row)
-    import numpy as np
-
-    keep = [j for j in range(len(forces)) if all(math.isfinite(r[j][0]) for r in rows)]
-    strokes = [r[j][3] for r in rows for j in keep]
-    ref = sum(strokes) / len(strokes)
-    grid = [forces[j] for j in keep]
-    vs, angs = [], []
-    for r in rows:  # each launch's force at the reference stroke (same work), resampled onto the force grid
-        f_ref = np.array([forces[j] * r[j][3] / ref for j in keep])
-        order = np.argsort(f_ref)
-        for out, col, digits in ((vs, 0, 4), (angs, 1, 3)):
-            y = np.array([r[j][col] for j in keep])[order]
-            out.append([round(float(x), digits) for x in np.interp(grid, f_ref[order], y)])
-    print(f"# stroke {1e3 * min(strokes):.2f}..{1e3 * max(strokes):.2f} mm")
-    print(f'launch_model = "map"\nlaunch_map_stroke_m = {ref:.5f}\n'
-          f"launch_map_theta_deg = {thetas}\nlaunch_map_force_n = {grid}\n"
-          f"launch_map_v_mps = {vs}\nlaunch_map_angle_deg = {angs}")
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
@@ -364,12 +296,10 @@ def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-sim-s", type=float, default=60.0)
     p.add_argument("--transitions", action="store_true", help="print every transition")
     p.add_argument("--identify-launch", action="store_true",
-                   help="identify control.launch_table_* from single flat launches instead of running the course")
+                   help="identify control.launch_table from single flat launches instead of running the course")
     p.add_argument("--identify-heights", type=float, nargs="+", default=None, metavar="DZ",
-                   help="identify control.launch_table_dz_m/v_dz_mps for these landing heights (m, not 0) from "
+                   help="identify control.launch_table.dz_m/v_dz_mps for these landing heights (m, not 0) from "
                         "single flat launches over --thetas x --forces (the robot's launch table grid)")
-    p.add_argument("--identify-map", action="store_true",
-                   help="identify control.launch_map_* (planner-model speed and angle per staged angle and force)")
     p.add_argument("--thetas", type=float, nargs="+", default=[65.0, 75.0, 85.0], help="launch angles (deg)")
     p.add_argument("--forces", type=float, nargs="+", default=[10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0],
                    help="exertion forces (N)")
@@ -386,9 +316,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.identify_heights:
         identify_heights(robot, course, args.thetas, args.forces, args.identify_heights)
-        return 0
-    if args.identify_map:
-        identify_map(robot, course, args.thetas, args.forces)
         return 0
     res = run_loop(robot, course, args.max_sim_s)
     if args.transitions:

@@ -205,8 +205,59 @@ class States:
     touchdown: StateGains
     reposition: StateGains
     final_staging_theta_deg: float
-    initial_touchdown_r_m: float
-    initial_touchdown_theta_deg: float
+
+
+def _check_enabled(enabled: bool, name: str, value: float) -> None:
+    if enabled and not value > 0.0:
+        raise ConfigError(name, "must be > 0 when enabled", value)
+
+
+@dataclass(frozen=True)
+class AlignTimeout:
+    """REPOSITION -> STAGING also after the leg was settled (foot speed < align_speed_max_mps) this long outside
+    the angle window (off in the thesis)."""
+
+    enabled: bool = False
+    timeout_s: float = field(default=0.0, metadata={"min": 0.0, "unit": "s"})
+
+    def validate(self) -> None:
+        _check_enabled(self.enabled, "timeout_s", self.timeout_s)
+
+
+@dataclass(frozen=True)
+class SettledTouchdown:
+    """FLIGHT -> TOUCHDOWN also when the leg is compressed to r <= ``r_m`` with a still foot (foot speed <
+    landed_speed_max_mps): a soft landing whose torque stays under the contact threshold (off in the thesis)."""
+
+    enabled: bool = False
+    r_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
+
+    def validate(self) -> None:
+        _check_enabled(self.enabled, "r_m", self.r_m)
+
+
+@dataclass(frozen=True)
+class DescentTouchdown:
+    """FLIGHT -> TOUCHDOWN also when the estimator's foot, once falling faster than ``speed_mps`` (parkour frame),
+    stops falling (off in the thesis)."""
+
+    enabled: bool = False
+    speed_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
+
+    def validate(self) -> None:
+        _check_enabled(self.enabled, "speed_mps", self.speed_mps)
+
+
+@dataclass(frozen=True)
+class StandingLaunch:
+    """STAGING -> EXERTION also needs the estimator's foot speed (parkour frame) below ``foot_speed_max_mps``;
+    skipped when the input carries no foot velocity (off in the thesis)."""
+
+    enabled: bool = False
+    foot_speed_max_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
+
+    def validate(self) -> None:
+        _check_enabled(self.enabled, "foot_speed_max_mps", self.foot_speed_max_mps)
 
 
 @dataclass(frozen=True)
@@ -223,22 +274,10 @@ class Triggers:
     landed_r_max_m: float = field(metadata=_pos("m"))
     align_speed_max_mps: float = field(metadata={"min": 0.0})
     align_theta_tol_deg: float = field(metadata={"min": 0.0})
-    # REPOSITION -> STAGING also when the leg has been settled (foot speed < align_speed_max_mps) this long
-    # outside the angle window: friction can hold the soft REPOSITION PD short of it for ever, while the
-    # stiffer STAGING PD closes the gap.  0 = never (the thesis rule)
-    align_timeout_s: float = field(default=0.0, metadata={"min": 0.0, "unit": "s"})
-    # FLIGHT -> TOUCHDOWN also when the leg is compressed to r <= this (m) and the foot is still (foot speed <
-    # landed_speed_max_mps): a soft landing whose load torque stays under contact.threshold_nm, e.g. on a box,
-    # otherwise never ends FLIGHT (a flying leg holds its flight radius).  0 = off (the thesis rule)
-    settled_touchdown_r_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
-    # STAGING -> EXERTION also needs the estimator's foot velocity in the parkour frame below this (m/s): the
-    # leg's own speed is ~0 as well when a staged foot has slid off a box and falls, and a launch then kicks the
-    # air.  0 = off (the thesis rule; also skipped when the input carries no foot velocity)
-    launch_foot_speed_max_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
-    # FLIGHT -> TOUCHDOWN also when the estimator's foot, once falling faster than this (m/s, parkour frame), stops
-    # falling (vz >= 0): a soft landing near the apex of a low hop onto a box loads the leg too little for the
-    # torque rule, and the foot slid 4-7 cm along the box top before the settled rule saw it.  0 = off
-    touchdown_descent_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
+    align_timeout: AlignTimeout = field(default_factory=AlignTimeout)
+    settled_touchdown: SettledTouchdown = field(default_factory=SettledTouchdown)
+    descent_touchdown: DescentTouchdown = field(default_factory=DescentTouchdown)
+    standing_launch: StandingLaunch = field(default_factory=StandingLaunch)
 
     def validate(self) -> None:
         if self.launch_r_min_m > self.launch_r_max_m:
@@ -260,6 +299,81 @@ def _check_ascending(name: str, seq: tuple[float, ...]) -> None:
 
 
 @dataclass(frozen=True)
+class ReplanDrift:
+    """Replan mode: before a launch the foot must be within ``distance_m`` of the plan's take-off point, else the
+    core asks for a plan from where it is, at most ``max_per_jump`` times per jump (off in the thesis)."""
+
+    enabled: bool = False
+    distance_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
+    max_per_jump: int = field(default=2, metadata={"min": 0})
+
+    def validate(self) -> None:
+        _check_enabled(self.enabled, "distance_m", self.distance_m)
+
+
+@dataclass(frozen=True)
+class LaunchTableConfig:
+    """Identified launch table (``launch_model = "table"``): per planned launch angle ``theta_deg`` (ascending) the
+    launch speed (m/s, ascending) each force of ``force_n`` (N, ascending) gives; ``v_dz_mps`` holds one such table
+    per landing height ``dz_m`` (m above the take-off, ascending, without 0: that is ``v_mps``)."""
+
+    theta_deg: tuple[float, ...] = ()
+    force_n: tuple[float, ...] = ()
+    v_mps: tuple[tuple[float, ...], ...] = ()
+    dz_m: tuple[float, ...] = ()
+    v_dz_mps: tuple[tuple[tuple[float, ...], ...], ...] = ()
+
+    def check(self) -> None:
+        """ConfigError unless the table is usable (called when the launch model is ``table``)."""
+        th, f = self.theta_deg, self.force_n
+        if len(th) < 1 or len(f) < 2:
+            raise ConfigError("launch_table.force_n", "the table needs >= 1 angle and >= 2 forces", f)
+        for name, seq in (("launch_table.theta_deg", th), ("launch_table.force_n", f)):
+            _check_ascending(name, seq)
+        dz, vdz = self.dz_m, self.v_dz_mps
+        if any(b <= a for a, b in itertools.pairwise(dz)) or 0.0 in dz:
+            raise ConfigError("launch_table.dz_m", "must be strictly ascending and leave out 0 (the base table)", dz)
+        if len(vdz) != len(dz):
+            raise ConfigError("launch_table.v_dz_mps", f"needs one table per launch_table.dz_m ({len(dz)})", vdz)
+        for name, table in (("launch_table.v_mps", self.v_mps),
+                            *((f"launch_table.v_dz_mps[{k}]", t) for k, t in enumerate(vdz))):
+            if len(table) != len(th) or any(len(row) != len(f) for row in table):
+                raise ConfigError(name, f"needs {len(th)} rows of {len(f)} speeds", table)
+            for i, row in enumerate(table):
+                _check_ascending(f"{name}[{i}]", row)
+
+
+@dataclass(frozen=True)
+class TargetSlew:
+    """PD targets of STAGING, TOUCHDOWN and REPOSITION ramp from the joint angles at the state's entry at
+    ``rate_radps`` per joint instead of stepping (off in the thesis)."""
+
+    enabled: bool = False
+    rate_radps: float = field(default=0.0, metadata={"min": 0.0, "unit": "rad/s"})
+
+    def validate(self) -> None:
+        _check_enabled(self.enabled, "rate_radps", self.rate_radps)
+
+
+@dataclass(frozen=True)
+class FlightPlacement:
+    """Flight foot placement (off in the thesis): the hip arc (at planner.g_mps2) fitted to the last ``window_s``
+    of estimates picks the flight leg angle, within +-``max_deg`` of states.flight.theta_deg, whose foot meets the
+    planned landing; slewed at <= ``rate_degps`` from ``start_s`` after lift-off, frozen ``freeze_s`` before the
+    predicted touchdown, fitted once the leg is within ``settle_deg`` of its flight angle, moved only after the
+    apex with ``after_apex``."""
+
+    enabled: bool = False
+    max_deg: float = field(default=15.0, metadata={"min": 0.0, "max": 45.0, "unit": "deg"})
+    rate_degps: float = field(default=100.0, metadata=_pos("deg/s"))
+    start_s: float = field(default=0.04, metadata={"min": 0.0, "unit": "s"})
+    window_s: float = field(default=0.04, metadata=_pos("s"))
+    freeze_s: float = field(default=0.03, metadata={"min": 0.0, "unit": "s"})
+    settle_deg: float = field(default=5.0, metadata=_pos("deg"))
+    after_apex: bool = True
+
+
+@dataclass(frozen=True)
 class Control:
     rate_hz: float = field(metadata={"gt": 0.0, "max": 10000.0, "unit": "Hz"})
     trigger: Literal["estimate", "rate"]
@@ -268,52 +382,11 @@ class Control:
     input_staleness_s: float = field(metadata=_within(0.0, 1.0, "s", gt=True))
     replan_timeout_s: float = field(metadata=_within(0.0, 60.0, "s", gt=True))
     g_feedback_mps2: float = field(metadata=_pos("m/s^2"))
-    # replan mode: before a launch, the foot must still be within this distance (m) of the plan's take-off point;
-    # a foot that slid further (a landing that settles, a foot that slips off a box) asks for a new plan from
-    # where it is, at most replan_drift_max times per jump.  0 disables the check
-    replan_drift_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
-    replan_drift_max: int = field(default=2, metadata={"min": 0})
-    # exertion force: "energy" = the thesis' F = m v^2 / (2 d) (masses.exertion_mass_kg); "table" = a launch
-    # table identified on the rig or sim: per planned launch angle (launch_table_theta_deg, ascending) the
-    # effective launch speed (m/s, ascending) that each force in launch_table_force_n (N, ascending) gives
-    # "map" = a launch map identified on the rig or sim: per staged leg angle (launch_map_theta_deg, ascending)
-    # and exertion force (launch_map_force_n, ascending) the planner-model launch (speed launch_map_v_mps and
-    # angle launch_map_angle_deg) whose ballistic arc from the contact point fits the measured flight.  The
-    # controller stages at the angle whose launch matches the plan's (v, theta) and, on entry to EXERTION, picks
-    # the force whose predicted arc lands on the planned landing from the measured contact point.
-    launch_model: Literal["energy", "table", "map"] = "energy"
-    launch_table_theta_deg: tuple[float, ...] = ()
-    launch_table_force_n: tuple[float, ...] = ()
-    launch_table_v_mps: tuple[tuple[float, ...], ...] = ()
-    # the table for landings above or below the take-off: per landing height launch_table_dz_m (m, landing minus
-    # take-off surface, ascending, 0 excluded: that is launch_table_v_mps) a table like launch_table_v_mps.  The
-    # controller inverts each, at the jump's planned height difference interpolates the forces (held outside)
-    launch_table_dz_m: tuple[float, ...] = ()
-    launch_table_v_dz_mps: tuple[tuple[tuple[float, ...], ...], ...] = ()
-    launch_map_theta_deg: tuple[float, ...] = ()
-    launch_map_force_n: tuple[float, ...] = ()
-    launch_map_v_mps: tuple[tuple[float, ...], ...] = ()
-    launch_map_angle_deg: tuple[tuple[float, ...], ...] = ()
-    # the stroke (m, takeoff_r - r at EXERTION entry) the map was identified at; the force is scaled by
-    # launch_map_stroke_m / stroke so a launch from a shallower crouch gets the same work (0: no scaling)
-    launch_map_stroke_m: float = field(default=0.0, metadata={"min": 0.0, "unit": "m"})
-    # PD targets of STAGING, TOUCHDOWN and REPOSITION ramp from the joint angles at the state's entry at this rate
-    # (rad/s per joint) instead of stepping: a stiff STAGING PD that snaps a folded leg to its crouch pushes the
-    # robot off the ground (the sim's foot hopped 4-8 cm before launches).  0 = step targets (the thesis)
-    target_slew_radps: float = field(default=0.0, metadata={"min": 0.0, "unit": "rad/s"})
-    # flight foot placement (off by default, the thesis has none): in FLIGHT the hip's ballistic arc (at
-    # planner.g_mps2) is fitted to the last placement_window_s of estimated hip positions, and the flight leg angle
-    # within +-placement_max_deg of states.flight.theta_deg whose foot meets the planned landing height at the
-    # planned landing x becomes the target, slewed at <= placement_rate_degps.  It starts placement_start_s after
-    # lift-off and freezes placement_freeze_s before the predicted touchdown
-    flight_placement: bool = False
-    placement_max_deg: float = field(default=15.0, metadata={"min": 0.0, "max": 45.0, "unit": "deg"})
-    placement_rate_degps: float = field(default=100.0, metadata=_pos("deg/s"))
-    placement_start_s: float = field(default=0.04, metadata={"min": 0.0, "unit": "s"})
-    placement_window_s: float = field(default=0.04, metadata=_pos("s"))
-    placement_freeze_s: float = field(default=0.03, metadata={"min": 0.0, "unit": "s"})
-    placement_settle_deg: float = field(default=5.0, metadata=_pos("deg"))  # the fit waits for the leg to be this close
-    placement_after_apex: bool = True  # move the leg only once the hip falls
+    replan_drift: ReplanDrift = field(default_factory=ReplanDrift)
+    launch_model: Literal["energy", "table"] = "energy"  # exertion force: the thesis' m v^2 / (2 d), or launch_table
+    launch_table: LaunchTableConfig = field(default_factory=LaunchTableConfig)
+    target_slew: TargetSlew = field(default_factory=TargetSlew)
+    placement: FlightPlacement = field(default_factory=FlightPlacement)
     # lockstep (hopper-controller --time-mode lockstep): before the tick after a replan request (and the first tick,
     # before the first plan), wait up to this long (wall s) for the plan that answers it, so that the plan takes effect
     # at the same sim time however long the planner takes.  On timeout the tick goes on (counted, logged)
@@ -323,40 +396,8 @@ class Control:
     resume_tol_m: float = field(default=0.15, metadata=_within(0.0, 1.0, "m", gt=True))
 
     def validate(self) -> None:
-        if self.launch_model == "map":
-            self._validate_map()
-        if self.launch_model != "table":
-            return
-        th, f = self.launch_table_theta_deg, self.launch_table_force_n
-        if len(th) < 1 or len(f) < 2:
-            raise ConfigError("launch_table_force_n", "the table needs >= 1 angle and >= 2 forces", f)
-        for name, seq in (("launch_table_theta_deg", th), ("launch_table_force_n", f)):
-            _check_ascending(name, seq)
-        dz, vdz = self.launch_table_dz_m, self.launch_table_v_dz_mps
-        if any(b <= a for a, b in itertools.pairwise(dz)) or 0.0 in dz:
-            raise ConfigError("launch_table_dz_m", "must be strictly ascending and leave out 0 (the base table)", dz)
-        if len(vdz) != len(dz):
-            raise ConfigError("launch_table_v_dz_mps", f"needs one table per launch_table_dz_m ({len(dz)})", vdz)
-        for name, table in (("launch_table_v_mps", self.launch_table_v_mps),
-                            *((f"launch_table_v_dz_mps[{k}]", t) for k, t in enumerate(vdz))):
-            if len(table) != len(th) or any(len(row) != len(f) for row in table):
-                raise ConfigError(name, f"needs {len(th)} rows of {len(f)} speeds", table)
-            for i, row in enumerate(table):
-                _check_ascending(f"{name}[{i}]", row)
-
-    def _validate_map(self) -> None:
-        th, f = self.launch_map_theta_deg, self.launch_map_force_n
-        if len(th) < 2 or len(f) < 2:
-            raise ConfigError("launch_map_theta_deg", "the map needs >= 2 angles and >= 2 forces", th)
-        for name, seq in (("launch_map_theta_deg", th), ("launch_map_force_n", f)):
-            if any(b <= a for a, b in itertools.pairwise(seq)):
-                raise ConfigError(name, "must be strictly ascending", seq)
-        for name, rows in (("launch_map_v_mps", self.launch_map_v_mps),
-                           ("launch_map_angle_deg", self.launch_map_angle_deg)):
-            if len(rows) != len(th) or any(len(row) != len(f) for row in rows):
-                raise ConfigError(name, f"needs {len(th)} rows of {len(f)} values", rows)
-            if not all(math.isfinite(v) and v > 0.0 for row in rows for v in row):
-                raise ConfigError(name, "values must be finite and > 0", rows)
+        if self.launch_model == "table":
+            self.launch_table.check()
 
 
 @dataclass(frozen=True)
@@ -499,8 +540,9 @@ class RobotConfig:
     safety: Safety = field(default_factory=Safety)
 
     def validate(self) -> None:
-        """The lockstep waits nest: the bridge waits longer for a controller that waits on a plan.  The servo
-        watchdog is a few periods of the realtime loop (``control.rate_hz``)."""
+        """The lockstep waits nest (the bridge waits longer for a controller that waits on a plan), the servo
+        watchdog is a few periods of the realtime loop (``control.rate_hz``), and the planner models the controller's
+        take-off and flight radii."""
         answer, plan_wait = self.servos.lockstep_answer_wait_s, self.control.lockstep_plan_wait_s
         if answer <= plan_wait:
             raise ConfigError("servos.lockstep_answer_wait_s",
@@ -517,6 +559,12 @@ class RobotConfig:
             raise ConfigError("servos.command_staleness_s", f"must be >= 2 periods of control.rate_hz "
                               f"({2.0 * period_s:.4f} s): an answer is a period old when the next tick uses it",
                               self.servos.command_staleness_s)
+        if self.planner.takeoff_r_m != self.triggers.takeoff_r_m:
+            raise ConfigError("planner.takeoff_r_m", f"must equal triggers.takeoff_r_m ({self.triggers.takeoff_r_m} m)",
+                              self.planner.takeoff_r_m)
+        if self.planner.flight_r_m != self.states.flight.r_m:
+            raise ConfigError("planner.flight_r_m", f"must equal states.flight.r_m ({self.states.flight.r_m} m)",
+                              self.planner.flight_r_m)
 
 
 # --------------------------------------------------------------------------------------- course

@@ -6,8 +6,6 @@
      +-- ConfigError        a config, course file or CLI value is invalid (names file, field, value)
      +-- DecodeError        a wire message is malformed (names the field)
      +-- PlanningError      the planner could not produce a plan
-     |    +-- InfeasibleCourseError
-     +-- SafetyError        the bridge entered its safe state
 """
 
 from __future__ import annotations
@@ -55,11 +53,3 @@ class DecodeError(HopperError, ValueError):
 
 class PlanningError(HopperError):
     """The planner failed to produce a plan."""
-
-
-class InfeasibleCourseError(PlanningError):
-    """The course cannot be run with this robot; the message names the obstacle or area at fault."""
-
-
-class SafetyError(HopperError):
-    """A safety condition was violated (stale command, fault, out-of-range value)."""

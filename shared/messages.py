@@ -26,6 +26,7 @@ import math
 import re
 import sys
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Annotated, Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 import msgpack
@@ -89,6 +90,11 @@ class JointTarget(Part):
     kp_nm_per_rad: float
     kd_nms_per_rad: float
     tau_ff_nm: float
+
+    def torque_nm(self, q_rad: float, qd_radps: float) -> float:
+        """The torque (Nm) this target gives at joint angle ``q_rad`` and velocity ``qd_radps``."""
+        return self.kp_nm_per_rad * (self.q_des_rad - q_rad) + self.kd_nms_per_rad * (self.qd_des_radps - qd_radps) \
+            + self.tau_ff_nm
 
 
 @dataclass(frozen=True, slots=True)
@@ -319,15 +325,49 @@ class ReplanRequest(Message):
 
 
 # ----------------------------------------------------------------------------------- controller
+class ControllerState(StrEnum):
+    """The controller's states (ROBOT_FACTS §6; the poster's "absorption" is TOUCHDOWN); a command or event in the
+    safe posture carries :data:`HOLD_LABEL` instead."""
+
+    STAGING = "STAGING"
+    EXERTION = "EXERTION"
+    FLIGHT = "FLIGHT"
+    TOUCHDOWN = "TOUCHDOWN"
+    REPOSITION = "REPOSITION"
+
+
+HOLD_LABEL = "HOLD"
+
+
+class ControllerEventName(StrEnum):
+    """``ControllerEvent.event``: what happened (``detail`` says why or which rule, where it applies)."""
+
+    TRANSITION = "transition"  # detail: the touchdown rule on entry to TOUCHDOWN, the speed's source on EXERTION
+    HOLD = "hold"  # detail: the reason (stop, invalid, stale, no_plan, numeric)
+    RESUME = "resume"
+    STOP = "stop"
+    TORQUE_CLIP = "torque_clip"
+    PLAN_ADOPTED = "plan_adopted"
+    PLAN_IGNORED = "plan_ignored"
+    PLAN_REJECTED = "plan_rejected"
+    REPLAN_REQUEST = "replan_request"
+    REPLAN_TIMEOUT = "replan_timeout"
+    TAKEOFF_DRIFT = "takeoff_drift"
+    RESUME_REFUSED = "resume_refused"  # a fresh core's foot is at no take-off of its first plan; detail: why
+    STATE = "state"  # the answer to a state query; detail: the hold reason ('' while running)
+
+
 @dataclass(frozen=True, slots=True)
 class ControllerEvent(Message):
-    """A state transition or notable controller event, with the values that triggered it."""
+    """A state transition or notable controller event (:class:`ControllerEventName`), with the values that triggered
+    it and a ``detail`` word (the hold reason, the touchdown rule, the launch speed's source)."""
 
     event: str
     from_state: str
     to_state: str
     jump: int
     values: dict[str, float]
+    detail: str = ""
 
 
 @dataclass(frozen=True, slots=True)

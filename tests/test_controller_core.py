@@ -20,7 +20,17 @@ from hypothesis import strategies as st
 
 from services.controller.core import HOLD_LABEL, ControllerCore, Inputs, State, leg_sample
 from shared import messages as m
-from shared.config import RobotConfig, load_robot
+from shared.config import (
+    AlignTimeout,
+    DescentTouchdown,
+    FlightPlacement,
+    ReplanDrift,
+    RobotConfig,
+    SettledTouchdown,
+    StandingLaunch,
+    TargetSlew,
+    load_robot,
+)
 from shared.errors import ConfigError
 from shared.kinematics import LegGeometry, leg_ik, leg_jacobian, leg_polar
 
@@ -367,7 +377,7 @@ def test_exertion_force_is_frozen_and_torque_uses_each_ticks_jacobian() -> None:
     stroke = robot.triggers.takeoff_r_m - s0.r_m
     force = robot.masses.exertion_mass_kg * v_real ** 2 / (2 * stroke)
     (ev,) = [e for e in events if e.event == "transition"]
-    assert ev.values["v_des_mps"] == 2.2 and ev.values["from_feedback"] == 0.0
+    assert ev.values["v_des_mps"] == 2.2 and ev.detail == "plan"
     assert ev.values["v_real_mps"] == pytest.approx(v_real, rel=1e-12)
     assert ev.values["force_n"] == pytest.approx(force, rel=1e-12)
     fvec = (force * math.sin(s0.theta_rad), -force * math.cos(s0.theta_rad))
@@ -406,7 +416,7 @@ def test_thesis_feedback_recomputes_the_launch_speed_from_the_yaw_arc() -> None:
     _, events = core.step(LAUNCH)
     (ev,) = [e for e in events if e.event == "transition"]
     assert ev.to_state == State.EXERTION.value and ev.jump == 1
-    assert ev.values["from_feedback"] == 1.0
+    assert ev.detail == "feedback"
     assert ev.values["v_des_mps"] == pytest.approx(v_des, rel=1e-12)
     assert v_des != 2.0
 
@@ -424,7 +434,7 @@ def test_feedback_off_uses_the_planned_speed() -> None:
     core.step(pose(0.125, TH_S, yaw=0.35))
     _, events = core.step(LAUNCH)
     (ev,) = [e for e in events if e.event == "transition"]
-    assert ev.values["v_des_mps"] == 2.0 and ev.values["from_feedback"] == 0.0
+    assert ev.values["v_des_mps"] == 2.0 and ev.detail == "plan"
 
 
 def test_replan_mode_asks_and_waits_then_adopts_an_answer_in_time() -> None:
@@ -496,7 +506,7 @@ def _replanned_to(core: ControllerCore, x_m: float, t_s: float) -> None:
 
 
 def test_a_foot_that_slid_off_the_takeoff_point_asks_for_a_new_plan_before_launching() -> None:
-    robot = robot_with(control={"feedback": "replan", "replan_drift_m": 0.01, "replan_drift_max": 2})
+    robot = robot_with(control={"feedback": "replan", "replan_drift": ReplanDrift(True, 0.01, 2)})
     core = core_in(State.REPOSITION, robot)
     cmd, _ = core.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.5, foot_z_m=0.0))
     assert cmd.replan is not None
@@ -512,7 +522,7 @@ def test_a_foot_that_slid_off_the_takeoff_point_asks_for_a_new_plan_before_launc
 
 
 def test_drift_replans_are_bounded_per_jump_and_off_by_default() -> None:
-    robot = robot_with(control={"feedback": "replan", "replan_drift_m": 0.01, "replan_drift_max": 1})
+    robot = robot_with(control={"feedback": "replan", "replan_drift": ReplanDrift(True, 0.01, 1)})
     core = core_in(State.REPOSITION, robot)
     core.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.5, foot_z_m=0.0))
     _replanned_to(core, 0.5, 10.01)
@@ -520,7 +530,7 @@ def test_drift_replans_are_bounded_per_jump_and_off_by_default() -> None:
     _replanned_to(core, 0.5, 10.03)  # an answer that still misses the foot: the one allowed drift replan is spent
     cmd, _ = core.step(dataclasses.replace(LAUNCH, t_s=10.04, foot_x_m=0.6, foot_z_m=0.0))
     assert cmd.state == State.EXERTION.value and cmd.replan is None
-    assert ROBOT.control.replan_drift_m == 0.0  # the thesis config: no drift check
+    assert not ROBOT.control.replan_drift.enabled  # the thesis config: no drift check
     plain = core_in(State.REPOSITION, robot_with(control={"feedback": "replan"}))
     plain.step(dataclasses.replace(ALIGNED, t_s=10.0, foot_x_m=0.5, foot_z_m=0.0))
     _replanned_to(plain, 0.5, 10.01)
@@ -533,7 +543,7 @@ def test_a_settled_leg_outside_the_angle_window_goes_to_staging_after_the_align_
     for i in range(100):
         thesis.step(dataclasses.replace(off, t_s=10.0 + 0.1 * i))
     assert thesis.state is State.REPOSITION  # the thesis rule waits for ever
-    robot = robot_with(triggers={"align_timeout_s": 0.5})
+    robot = robot_with(triggers={"align_timeout": AlignTimeout(True, 0.5)})
     core = core_in(State.REPOSITION, robot)
     core.step(dataclasses.replace(off, t_s=10.0))
     core.step(dataclasses.replace(off, t_s=10.4))
@@ -551,7 +561,7 @@ def test_a_soft_landing_under_the_torque_threshold_ends_flight_once_the_leg_is_c
     thesis = core_in(State.FLIGHT)
     thesis.step(soft)
     assert thesis.state is State.FLIGHT  # the thesis rule waits for torque
-    robot = robot_with(triggers={"settled_touchdown_r_m": 0.16})
+    robot = robot_with(triggers={"settled_touchdown": SettledTouchdown(True, 0.16)})
     core = core_in(State.FLIGHT, robot)
     core.step(pose(0.19, 95.0, speed=0.0))  # flying at the flight radius: still in the air
     assert core.state is State.FLIGHT
@@ -559,7 +569,7 @@ def test_a_soft_landing_under_the_torque_threshold_ends_flight_once_the_leg_is_c
     assert core.state is State.FLIGHT
     _, events = core.step(soft)
     assert core.state is State.TOUCHDOWN
-    assert [e.values["settled"] for e in events if e.event == "transition"] == [1.0]
+    assert [e.detail for e in events if e.event == "transition"] == ["settled"]
 
 
 # ------------------------------------------------------------------------------------- backflip
@@ -626,7 +636,7 @@ def test_a_new_course_plan_replaces_the_old_one_only_before_the_first_launch() -
 def test_snapshot_reports_the_machine() -> None:
     core = core_in(State.FLIGHT)
     snap = core.snapshot()
-    assert snap["jump"] == 1.0 and snap["n_jumps"] == 2.0 and snap["plan_id"] == 1.0 and snap["holding"] == 0.0
+    assert snap["jump"] == 1.0 and snap["n_jumps"] == 2.0 and snap["plan_id"] == 1.0 and core.hold_reason == ""
 
 
 # ------------------------------------------------------------------------------------- kinematics
@@ -681,7 +691,7 @@ def test_a_non_finite_command_is_never_sent() -> None:
 
 # ------------------------------------------------------------------------------------- standing check, placement
 def test_the_launch_waits_for_a_standing_foot_when_the_check_is_on() -> None:
-    robot = robot_with(triggers={"launch_foot_speed_max_mps": 0.1})
+    robot = robot_with(triggers={"standing_launch": StandingLaunch(True, 0.1)})
     falling = dataclasses.replace(LAUNCH, foot_vx_mps=0.2, foot_vz_mps=-0.5)  # slid off a box, leg still staged
     core = ControllerCore(robot, make_plan())
     core.step(falling)
@@ -701,8 +711,7 @@ def _fly(landing_dx_m: float, *, max_deg: float = 15.0,
     The landing target is ``landing_dx_m`` beyond where the nominal flight angle would land.  Returns the foot x
     where it meets the landing height minus the target, the final offset (deg), and (hip vz, offset) per tick.
     """
-    robot = robot_with(control={"flight_placement": True, "placement_max_deg": max_deg,
-                                "placement_after_apex": after_apex})
+    robot = robot_with(control={"placement": FlightPlacement(enabled=True, max_deg=max_deg, after_apex=after_apex)})
     from services.controller.core import FootPlacement
     g, r, th0 = robot.planner.g_mps2, 0.2, math.radians(87.0)
     x0, z0, vx, vz = 0.0, 0.3, 1.0, 2.0
@@ -754,7 +763,7 @@ def test_placement_off_keeps_the_flight_target() -> None:
 
 def test_a_slewed_target_ramps_from_the_entry_pose_at_the_configured_rate() -> None:
     rate = 0.5
-    robot = robot_with(control={"target_slew_radps": rate})
+    robot = robot_with(control={"target_slew": TargetSlew(rate > 0.0, rate)})
     core = core_in(State.TOUCHDOWN, robot)
     landed = dataclasses.replace(LANDED, t_s=1.0)
     cmd, _ = core.step(landed)  # -> REPOSITION: the ramp starts where the leg is
@@ -774,7 +783,7 @@ def test_a_slewed_target_ramps_from_the_entry_pose_at_the_configured_rate() -> N
 
 
 def test_a_foot_that_stops_falling_ends_flight_when_the_descent_rule_is_on() -> None:
-    robot = robot_with(triggers={"touchdown_descent_mps": 0.2})
+    robot = robot_with(triggers={"descent_touchdown": DescentTouchdown(True, 0.2)})
     flying = pose(0.19, 95.0, speed=0.0)  # at the flight radius, no load torque: the torque rule stays quiet
     core = core_in(State.FLIGHT, robot)
     for vz in (0.8, 0.0, -0.1):  # rising, the apex, a slow start of the fall: still flying
@@ -784,7 +793,7 @@ def test_a_foot_that_stops_falling_ends_flight_when_the_descent_rule_is_on() -> 
     assert core.state is State.FLIGHT
     _, events = core.step(dataclasses.replace(flying, foot_vx_mps=0.3, foot_vz_mps=0.02))  # stopped on a box top
     assert core.state is State.TOUCHDOWN
-    assert [e.values["arrested"] for e in events if e.event == "transition"] == [1.0]
+    assert [e.detail for e in events if e.event == "transition"] == ["descent"]
     off = core_in(State.FLIGHT)
     for vz in (-0.6, 0.02):
         off.step(dataclasses.replace(flying, foot_vx_mps=0.3, foot_vz_mps=vz))

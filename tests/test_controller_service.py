@@ -93,15 +93,15 @@ class Node:
              ) -> m.JointCommand:
         return self.answer(self.send(r_theta, tau, x))
 
-    def event(self, name: str, key: str | None = None, timeout: float = TIMEOUT) -> m.ControllerEvent:
-        """The next event called ``name`` (with ``key`` in its values, if given); others are skipped."""
+    def event(self, name: str, detail: str | None = None, timeout: float = TIMEOUT) -> m.ControllerEvent:
+        """The next event called ``name`` (with that ``detail``, if given); others are skipped."""
         deadline = time.monotonic() + timeout
         while True:
             try:
                 ev = self.events.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 pytest.fail(f"no controller event {name!r} within {timeout} s")
-            if ev.event == name and (key is None or key in ev.values):
+            if ev.event == name and (detail is None or ev.detail == detail):
                 return ev
 
 
@@ -155,7 +155,8 @@ def test_stale_input_holds_then_resumes(router: ZenohSettings, wait_until: Calla
         assert (held.hip.kp_nm_per_rad, held.knee.kp_nm_per_rad) == ROBOT.states.reposition.kp
         assert (held.hip.q_des_rad, held.knee.q_des_rad) == pytest.approx(
             leg_ik(0.14, math.radians(115.0), LEG), abs=1e-12)
-        assert t.event("hold", "reason_stale").values == {"reason_stale": 1.0}
+        ev = t.event("hold", "stale")
+        assert (ev.detail, ev.values) == ("stale", {})
         assert t.step(STAGED).state == "STAGING"
         assert t.event("resume").to_state == "STAGING"
 
@@ -173,7 +174,8 @@ def test_no_plan_holds(router: ZenohSettings, wait_until: Callable[..., Any]) ->
     with running(router, wait_until, with_plan=False) as (ctl, t):
         cmd = t.step(LAUNCH)
         assert cmd.state == HOLD_LABEL
-        assert t.event("hold").values == {"reason_no_plan": 1.0}
+        ev = t.event("hold")
+        assert (ev.detail, ev.values) == ("no_plan", {})
         assert (cmd.hip.q_des_rad, cmd.knee.q_des_rad) == pytest.approx(leg_ik(0.13, math.radians(115.0), LEG))
         assert ctl.core.hold_reason == "no_plan"
 

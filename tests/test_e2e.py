@@ -200,19 +200,20 @@ def test_launch_table_config_is_checked() -> None:
 
     robot = load_robot(resolve_robot_path("sim_tuned"))
     assert robot.control.launch_model == "table"
-    forces = list(robot.control.launch_table_force_n)
+    forces = list(robot.control.launch_table.force_n)
     forces[0], forces[1] = forces[1], forces[0]  # same length, no longer ascending
     with pytest.raises(ConfigError, match="ascending"):
-        override(robot, "control.launch_table_force_n", str(forces))
+        override(robot, "control.launch_table.force_n", str(forces))
     with pytest.raises(ConfigError, match="rows"):
-        override(robot, "control.launch_table_theta_deg", "[65.0, 70.0]")
-    flat = [list(row) for row in robot.control.launch_table_v_mps]
+        override(robot, "control.launch_table.theta_deg", "[65.0, 70.0]")
+    table = robot.control.launch_table
+    flat = [list(row) for row in table.v_mps]
     one = dataclasses.replace(robot, control=dataclasses.replace(
-        robot.control, launch_table_dz_m=(0.2,), launch_table_v_dz_mps=(robot.control.launch_table_v_mps,)))
+        robot.control, launch_table=dataclasses.replace(table, dz_m=(0.2,), v_dz_mps=(table.v_mps,))))
     with pytest.raises(ConfigError, match="one table per"):
-        override(one, "control.launch_table_dz_m", "[0.2, 0.35]")
+        override(one, "control.launch_table.dz_m", "[0.2, 0.35]")
     with pytest.raises(ConfigError, match="leave out 0") as ei:
-        override(one, "control.launch_table_dz_m", "[0.0]")
-    assert ei.value.field.endswith("launch_table_dz_m")
+        override(one, "control.launch_table.dz_m", "[0.0]")
+    assert ei.value.field.endswith("launch_table.dz_m")
     with pytest.raises(ConfigError, match="rows"):
-        override(one, "control.launch_table_v_dz_mps", str([flat[:2]]))
+        override(one, "control.launch_table.v_dz_mps", str([flat[:2]]))

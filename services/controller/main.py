@@ -317,12 +317,12 @@ class ControllerService:
     def _publish_event(self, ev: Event, now_ns: int) -> None:
         msg = m.ControllerEvent(stamp_ns=now_ns, seq=self._ev_pub.next_seq(), event=ev.event,
                                 from_state=ev.from_state, to_state=ev.to_state, jump=ev.jump,
-                                values=_finite_values(ev.values))
+                                values=_finite_values(ev.values), detail=ev.detail)
         self._ev_pub.put(msg)
         self._recent.append(msg)
         if ev.event != "transition":
-            self.svc.log.info("%s %s -> %s (jump %d) %s", ev.event, ev.from_state, ev.to_state, ev.jump,
-                              {k: round(v, 4) for k, v in msg.values.items()})
+            self.svc.log.info("%s %s -> %s (jump %d) %s %s", ev.event, ev.from_state, ev.to_state, ev.jump,
+                              ev.detail, {k: round(v, 4) for k, v in msg.values.items()})
 
     # queries ---------------------------------------------------------------------------------
     def state_reply(self) -> m.ControllerEvent:
@@ -334,7 +334,7 @@ class ControllerService:
                       "plan_wait_timeouts": float(self.plan_wait_timeouts)}
             return m.ControllerEvent(stamp_ns=time.monotonic_ns(), seq=0, event="state",
                                      from_state=core.state.value, to_state=self._last_label, jump=core.k,
-                                     values=values)
+                                     values=values, detail=core.hold_reason)
 
     def _on_state_query(self, query: zenoh.Query) -> m.Message:
         """The recent events (one reply each), then the snapshot."""

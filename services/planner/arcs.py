@@ -14,6 +14,7 @@ by the cell DP). Clearance uses the exact identity, for a foot start ``S``, a la
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +42,10 @@ class ArcBoxes:
     x1: FloatArray
     z: FloatArray
     cross: np.ndarray
+
+    def each(self, fn: Callable[[FloatArray], FloatArray], cross: np.ndarray) -> ArcBoxes:
+        """``fn`` applied to every coordinate array, with the crossings ``cross``."""
+        return ArcBoxes(fn(self.p0), fn(self.p1), fn(self.zp), fn(self.x0), fn(self.x1), fn(self.z), cross)
 
 
 @dataclass(frozen=True)
@@ -200,7 +205,7 @@ def theta_lower_bound(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...]) -> 
     until ``w`` is below ``THETA_TOL``.
     """
     grid = np.linspace(jm.th_min, jm.th_max, COARSE + 1)
-    col = ArcBoxes(*(f[:, None] for f in (box.p0, box.p1, box.zp, box.x0, box.x1, box.z)), box.cross)
+    col = box.each(lambda f: f[:, None], box.cross)
     ok = possible(jm, col, edges, grid[:-1][None, :], grid[1:][None, :])
     feasible = ok.any(axis=1)
     a_hi = np.where(ok, _vmax_reach(jm, col, grid[:-1][None, :], grid[1:][None, :]), -np.inf).max(axis=1)
@@ -212,7 +217,7 @@ def theta_lower_bound(jm: JumpModel, box: ArcBoxes, edges: tuple[Edge, ...]) -> 
         if not active.any():
             break
         idx = np.flatnonzero(active)
-        sub = ArcBoxes(*(f[idx] for f in (box.p0, box.p1, box.zp, box.x0, box.x1, box.z)), box.cross[idx])
+        sub = box.each(lambda f: f[idx], box.cross[idx])  # noqa: B023 (used at once)
         hi = np.minimum(lo[idx] + w[idx], jm.th_max)
         passed = possible(jm, sub, edges, lo[idx], hi)
         lo[idx] = np.where(passed, lo[idx], hi)

@@ -206,6 +206,7 @@ class Planner:
             result = tier._solve(cm, fixed, opts, t0)
             if isinstance(result, Plan):
                 return result
+        assert isinstance(result, int)  # every tier failed: the last tier's fewest-jumps hint
         return _infeasible_plan(full_cm, full.jm, result, opts, t0)
 
     def replan(self, landing: tuple[float, float], jumps_done: int, options: PlanOptions | None = None) -> Plan:

@@ -70,7 +70,7 @@ def _fewest_hops(cost: FloatArray) -> int:
     frontier = np.zeros(cost.shape[0], dtype=bool)
     frontier[0] = True
     for hops in range(1, cost.shape[0] + 1):
-        frontier = np.isfinite(cost[frontier]).any(axis=0)
+        frontier = np.asarray(np.isfinite(cost[frontier]).any(axis=0))
         if frontier[-1]:
             return hops
     return cost.shape[0]

@@ -1,0 +1,34 @@
+"""Two optional conditions of the STAGING and REPOSITION triggers (off in the thesis)."""
+
+from __future__ import annotations
+
+import math
+
+from services.controller.leg import finite
+from shared.config import AlignTimeout, StandingLaunch
+
+
+def standing(cfg: StandingLaunch, foot_vx_mps: float, foot_vz_mps: float) -> bool:
+    """The foot is still in the parkour frame (``triggers.standing_launch``; True when off or unknown)."""
+    if not cfg.enabled or not finite(foot_vx_mps, foot_vz_mps):
+        return True
+    return math.hypot(foot_vx_mps, foot_vz_mps) < cfg.foot_speed_max_mps
+
+
+class AlignTimer:
+    """REPOSITION -> STAGING after a settled leg (``triggers.align_timeout``); :meth:`reset` when the leg moves."""
+
+    def __init__(self, cfg: AlignTimeout) -> None:
+        self._cfg = cfg
+        self._since: float | None = None  # first tick of the current settled stretch (s)
+
+    def reset(self) -> None:
+        self._since = None
+
+    def expired(self, t_s: float) -> bool:
+        """The leg has been settled for the timeout (call only while it is settled)."""
+        if not self._cfg.enabled:
+            return False
+        if self._since is None:
+            self._since = t_s
+        return t_s - self._since >= self._cfg.timeout_s
