@@ -247,12 +247,6 @@ def _joint_lookup(data: dict[type, _Stamped]) -> dict[int, tuple[int, float, flo
     return table
 
 
-def _pd_torque(target: m.JointTarget, q: float, qd: float) -> float:
-    """tau = tau_ff + kp (q_des - q) + kd (qd_des - qd) [Nm]."""
-    return target.tau_ff_nm + target.kp_nm_per_rad * (target.q_des_rad - q) + target.kd_nms_per_rad * (
-        target.qd_des_radps - qd)
-
-
 def _is_pure_torque(c: m.JointCommand) -> bool:
     return all(j.kp_nm_per_rad == 0.0 and j.kd_nms_per_rad == 0.0 for j in (c.hip, c.knee))
 
@@ -270,7 +264,7 @@ def _commands(data: dict[type, _Stamped], base: _TimeBase, warnings: list[str]) 
         s = states.get(c.source_seq)
         if s is not None:
             stamp, qh, qk, qdh, qdk = s
-            rows.append(((stamp - base.t0_ns) * 1e-9, _pd_torque(c.hip, qh, qdh), _pd_torque(c.knee, qk, qdk),
+            rows.append(((stamp - base.t0_ns) * 1e-9, c.hip.torque_nm(qh, qdh), c.knee.torque_nm(qk, qdk),
                          c.state.upper(), log_ns))
         elif _is_pure_torque(c):
             rows.append((float(np.interp(log_ns, base.ref_log_ns, base.ref_t_s)), c.hip.tau_ff_nm,

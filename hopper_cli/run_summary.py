@@ -156,11 +156,7 @@ def _nan_to_none(obj: Any) -> Any:
 
 
 def _command_torque(cmd: m.JointCommand, q: tuple[float, float], qd: tuple[float, float]) -> tuple[float, float]:
-    out = []
-    for tgt, qi, qdi in ((cmd.hip, q[0], qd[0]), (cmd.knee, q[1], qd[1])):
-        pd = tgt.kp_nm_per_rad * (tgt.q_des_rad - qi) + tgt.kd_nms_per_rad * (tgt.qd_des_radps - qdi)
-        out.append(tgt.tau_ff_nm + pd)
-    return out[0], out[1]
+    return cmd.hip.torque_nm(q[0], qd[0]), cmd.knee.torque_nm(q[1], qd[1])
 
 
 def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_tol_m: float = 0.05,

@@ -37,9 +37,10 @@ from moteus.protocol import Mode, Register
 
 from hopper_cli import hardware
 from services.motor_bridge import transport as moteus_transport
-from services.motor_bridge.core import SERVO_NAMES, JointMap, ServoReply
+from services.motor_bridge.core import SERVO_NAMES, ServoReply
 from shared.config import EncoderSource, RobotConfig, load_robot, resolve_robot_path
 from shared.errors import ConfigError
+from shared.joint_units import JointUnits
 from shared.kinematics import RigKinematics, leg_polar
 from shared.service_cli import apply_overrides
 from shared.zenoh_config import add_zenoh_args, settings_from_args
@@ -154,7 +155,7 @@ def joints(robot: RobotConfig, reading: Reading) -> dict[str, float]:
     out = {}
     for name in SERVO_NAMES:
         r = reading.replies[name]
-        out[name] = math.nan if r is None else JointMap.from_config(getattr(robot.servos, name)).joint_rad(
+        out[name] = math.nan if r is None else JointUnits.from_config(getattr(robot.servos, name)).joint_rad(
             r.position_rev)
     return out
 

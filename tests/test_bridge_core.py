@@ -16,7 +16,6 @@ from services.motor_bridge.core import (
     BoomReading,
     BridgeCore,
     BridgeState,
-    JointMap,
     NoEncoderSource,
     ServoCommand,
     ServoReply,
@@ -25,6 +24,7 @@ from services.motor_bridge.core import (
 from shared import messages as m
 from shared.config import Servos, load_robot
 from shared.errors import ConfigError
+from shared.joint_units import JointUnits
 
 MS = 1_000_000
 PERIOD = 2 * MS  # 500 Hz, the sim rate
@@ -80,7 +80,7 @@ class Rig:
 
 # ------------------------------------------------------------------------------------------- units and parsing
 def test_joint_map_converts_gear_sign_and_offset() -> None:
-    jm = JointMap(gear_ratio=2.0, sign=-1, zero_offset_rad=0.3)
+    jm = JointUnits(gear_ratio=2.0, sign=-1, zero_offset_rad=0.3)
     q = 0.7
     rev = (-1 * 2.0 * q + 0.3) / (2 * math.pi)  # the documented servo-side position
     assert jm.joint_rad(rev) == pytest.approx(q)
@@ -154,7 +154,7 @@ def test_idle_until_a_fresh_command_from_a_live_controller(servos: Servos) -> No
 def test_pd_torque_goes_out_as_servo_side_torque(servos: Servos) -> None:
     rig = Rig(servos)
     rig.core.on_controller_alive(True)
-    knee_map = JointMap.from_config(servos.knee)
+    knee_map = JointUnits.from_config(servos.knee)
     # measured: hip at 0.1 rad moving 0.5 rad/s; knee at -2.0 rad
     rig.hip = reply(pos_rev=0.1 / (2 * math.pi), vel_rps=0.5 / (2 * math.pi))
     rig.knee = reply(pos_rev=-2.0 * knee_map.gear_ratio / (2 * math.pi))
@@ -221,7 +221,7 @@ def test_pd_in_servo_sends_targets_and_scales_that_give_the_joint_pd(servos: Ser
     rig.tick(cmd_for_last=True, hip=hip_t, knee=knee_t)
     out = rig.tick()
     for name, t_, (q, qd) in (("hip", hip_t, (0.1, 0.5)), ("knee", knee_t, (-2.0, -1.0))):
-        jm, cmd = JointMap.from_config(getattr(servos, name)), out[name]
+        jm, cmd = JointUnits.from_config(getattr(servos, name)), out[name]
         assert not cmd.stop and math.isfinite(cmd.position_rev)
         assert cmd.position_rev == pytest.approx(jm.servo_rev(t_.q_des_rad))
         servo_nm = _servo_law(cmd, servos.pid_kp_nm_per_rev, servos.pid_kd_nms_per_rev, jm.servo_rev(q),
@@ -238,7 +238,7 @@ def test_pd_in_servo_safe_state_damps_in_the_servo(servos: Servos) -> None:
     run_until_safe(rig)
     out = rig.tick()
     for name in SERVO_NAMES:
-        jm, cmd = JointMap.from_config(getattr(servos, name)), out[name]
+        jm, cmd = JointUnits.from_config(getattr(servos, name)), out[name]
         assert cmd.kp_scale == 0.0 and cmd.torque_nm == 0.0 and cmd.velocity_rps == 0.0
         servo_nm = _servo_law(cmd, servos.pid_kp_nm_per_rev, servos.pid_kd_nms_per_rev, 0.0, jm.servo_rps(1.5))
         assert jm.joint_torque(servo_nm) == pytest.approx(-servos.damping_kd * 1.5)

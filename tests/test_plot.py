@@ -199,7 +199,7 @@ def test_commanded_torque_is_pd_on_the_matching_state(full_log: Path, synth: Syn
 
 def test_pd_torque_uses_velocity_error() -> None:
     target = m.JointTarget(q_des_rad=1.0, qd_des_radps=2.0, kp_nm_per_rad=3.0, kd_nms_per_rad=0.5, tau_ff_nm=0.25)
-    assert plot._pd_torque(target, q=0.5, qd=1.0) == pytest.approx(0.25 + 3.0 * 0.5 + 0.5 * 1.0)
+    assert target.torque_nm(0.5, 1.0) == pytest.approx(0.25 + 3.0 * 0.5 + 0.5 * 1.0)
 
 
 @pytest.mark.parametrize("event_clock_ns", [0, 3600 * 10**9])

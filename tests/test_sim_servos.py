@@ -10,7 +10,6 @@ from moteus import multiplex as mp
 from moteus.protocol import Mode, Register, parse_registers
 
 from services.sim.servos import (
-    JointUnits,
     Readout,
     ServoParams,
     SimServo,
@@ -19,6 +18,7 @@ from services.sim.servos import (
     encoder_rev,
     register_values,
 )
+from shared.joint_units import JointUnits
 
 PARAMS = ServoParams(kp_nm_per_rev=50.0, kd_nms_per_rev=1.0, max_torque_nm=5.0, default_timeout_s=0.1,
                      stall_torque_nm=7.6, no_load_speed_rps=6.86)
@@ -207,7 +207,7 @@ def test_unsupported_mode_is_counted_and_ignored() -> None:
 def test_joint_units_follow_the_bridge_convention(gear: float, sign: int, zero: float) -> None:
     u = JointUnits(gear, sign, zero)
     q = 0.7
-    assert u.rev(q) == pytest.approx((sign * gear * q + zero) / (2 * math.pi))
-    assert u.rps(q) == pytest.approx(sign * gear * q / (2 * math.pi))
+    assert u.servo_rev(q) == pytest.approx((sign * gear * q + zero) / (2 * math.pi))
+    assert u.servo_rps(q) == pytest.approx(sign * gear * q / (2 * math.pi))
     assert u.joint_torque(1.5) == pytest.approx(sign * gear * 1.5)
     assert encoder_rev(q, sign, zero) == pytest.approx((sign * q + zero) / (2 * math.pi))

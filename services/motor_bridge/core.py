@@ -43,6 +43,7 @@ latency counts too.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import enum
 import importlib
 import math
@@ -56,6 +57,7 @@ from moteus.protocol import Mode, Register
 from shared import config
 from shared import messages as m
 from shared.errors import ConfigError
+from shared.joint_units import JointUnits
 from shared.kinematics import RigKinematics
 
 TAU = 2.0 * math.pi
@@ -65,50 +67,6 @@ NO_VALUE = -1  # mode / fault code when a reply lacks the register
 SEQ_HISTORY = 512  # joint-state stamps kept to age the commands that answer them
 _ENCODER_REGS = {1: (Register.ENCODER_1_POSITION, Register.ENCODER_1_VELOCITY),
                  2: (Register.ENCODER_2_POSITION, Register.ENCODER_2_VELOCITY)}
-
-
-# ------------------------------------------------------------------------------------------- units
-@dataclass(frozen=True)
-class JointMap:
-    """Joint side <-> servo side units of one servo (see the module docstring)."""
-
-    gear_ratio: float
-    sign: int
-    zero_offset_rad: float
-
-    @classmethod
-    def from_config(cls, servo: config.Servo) -> JointMap:
-        return cls(servo.gear_ratio, servo.sign, servo.zero_offset_rad)
-
-    def joint_rad(self, rev: float) -> float:
-        """Servo output position (rev) -> joint angle (rad)."""
-        return self.sign * (rev * TAU - self.zero_offset_rad) / self.gear_ratio
-
-    def joint_radps(self, rps: float) -> float:
-        """Servo output velocity (rev/s) -> joint velocity (rad/s)."""
-        return self.sign * rps * TAU / self.gear_ratio
-
-    def joint_torque(self, servo_nm: float) -> float:
-        """Servo output torque (Nm) -> joint torque (Nm)."""
-        return self.sign * servo_nm * self.gear_ratio
-
-    def servo_torque(self, joint_nm: float) -> float:
-        """Joint torque (Nm) -> servo output torque (Nm)."""
-        return self.sign * joint_nm / self.gear_ratio
-
-    def servo_rev(self, q_rad: float) -> float:
-        """Joint angle (rad) -> servo output position (rev)."""
-        return (self.sign * self.gear_ratio * q_rad + self.zero_offset_rad) / TAU
-
-    def servo_rps(self, qd_radps: float) -> float:
-        """Joint velocity (rad/s) -> servo output velocity (rev/s)."""
-        return self.sign * self.gear_ratio * qd_radps / TAU
-
-    def gain_scale(self, joint_gain: float, servo_gain_per_rev: float) -> float:
-        """A joint-side PD gain (Nm/rad or Nm s/rad) as the scale of a servo-side gain (Nm/rev or Nm s/rev):
-        tau_servo = s tau_joint / g and a joint error dq is s g dq / 2 pi rev, so the scale is
-        joint_gain 2 pi / (g^2 servo_gain)."""
-        return joint_gain * TAU / (self.gear_ratio ** 2 * servo_gain_per_rev)
 
 
 # ------------------------------------------------------------------------------------------- replies
@@ -379,7 +337,7 @@ class BridgeCore:
         self._pending: list[Event] = []  # events raised between ticks (arm, latch), sent with the next step
         self.encoders = encoders
         self.period_ns = period_ns
-        self.maps = {name: JointMap.from_config(getattr(servos, name)) for name in SERVO_NAMES}
+        self.maps = {name: JointUnits.from_config(getattr(servos, name)) for name in SERVO_NAMES}
         self.staleness_ns = round(servos.command_staleness_s * 1e9)
         self.state = BridgeState.IDLE
         self.counters = Counters()
@@ -537,8 +495,8 @@ class BridgeCore:
                 self.counters.position_clamps += 1
                 self._clamps_this_tick += 1
             meas = self._measured[name]
-            tau = (target.kp_nm_per_rad * (q_des - meas.q_rad) + target.kd_nms_per_rad * (target.qd_des_radps
-                   - meas.qd_radps) + target.tau_ff_nm)
+            tau = (target if q_des == target.q_des_rad else dataclasses.replace(target, q_des_rad=q_des)).torque_nm(
+                meas.q_rad, meas.qd_radps)
             cmd = self._torque_command(name, tau)  # counts a clamp of the PD torque at the last measured state
             if self.cfg.pd_in == "servo":
                 cmd = self._servo_pd_command(name, target, q_des, cmd.max_torque_nm)

@@ -251,7 +251,7 @@ def _hold(core: SimCore, q: dict[int, float]) -> None:
     """Servo position mode holding joint angles ``q`` (servo id -> rad)."""
     for sid, q_rad in q.items():
         core.write_registers(sid, {int(Register.MODE): int(Mode.POSITION),
-                                   int(Register.COMMAND_POSITION): core.joints[sid].units.rev(q_rad),
+                                   int(Register.COMMAND_POSITION): core.joints[sid].units.servo_rev(q_rad),
                                    int(Register.COMMAND_TIMEOUT): math.nan})
 
 

@@ -23,7 +23,6 @@ from moteus.protocol import Register
 
 from services.sim import model as mdl
 from services.sim.servos import (
-    JointUnits,
     Readout,
     Reply,
     ServoParams,
@@ -34,6 +33,7 @@ from services.sim.servos import (
     register_values,
 )
 from shared.config import Course, EncoderSource, RobotConfig
+from shared.joint_units import JointUnits
 
 _ENCODER_REGS = {1: (int(Register.ENCODER_1_POSITION), int(Register.ENCODER_1_VELOCITY)),
                  2: (int(Register.ENCODER_2_POSITION), int(Register.ENCODER_2_VELOCITY))}
@@ -124,8 +124,8 @@ class SimCore:
     def readout(self, servo_id: int) -> Readout:
         """What servo ``servo_id`` measures now (servo side), including its aux encoders."""
         j = self.joints[servo_id]
-        pos = j.units.rev(float(self.data.qpos[j.dof]))
-        vel = j.units.rps(float(self.data.qvel[j.dof]))
+        pos = j.units.servo_rev(float(self.data.qpos[j.dof]))
+        vel = j.units.servo_rps(float(self.data.qvel[j.dof]))
         tau = self.servos[servo_id].torque_nm(pos, vel, self.time_s)
         return Readout(pos, vel, tau, self._aux(servo_id))
 
@@ -170,7 +170,7 @@ class SimCore:
         if req is None:
             return None
         servo, j = self.servos[req.servo_id], self.joints[req.servo_id]
-        servo.write(req.writes, self.time_s, j.units.rev(float(self.data.qpos[j.dof])))
+        servo.write(req.writes, self.time_s, j.units.servo_rev(float(self.data.qpos[j.dof])))
         self._pending.add(req.servo_id)
         if not (req.reply_wanted and req.query):
             return None
@@ -180,7 +180,7 @@ class SimCore:
         """Apply register writes (scaled, as ``parse_registers`` returns them) without a CAN frame: the
         offline tools' path to the same servo logic.  Does not count towards :attr:`all_commanded`."""
         j = self.joints[servo_id]
-        self.servos[servo_id].write(writes, self.time_s, j.units.rev(float(self.data.qpos[j.dof])))
+        self.servos[servo_id].write(writes, self.time_s, j.units.servo_rev(float(self.data.qpos[j.dof])))
 
     def inject_fault(self, servo_id: int, code: int) -> bool:
         """Fault servo ``servo_id`` (mode FAULT, fault ``code``); False if there is no such servo."""
@@ -200,7 +200,7 @@ class SimCore:
         for k in range(self.substeps):
             now = t0 + k * self.substep_s
             for dof, units, servo in drives:
-                tau = servo.torque_nm(units.rev(qpos[dof]), units.rps(qvel[dof]), now)
+                tau = servo.torque_nm(units.servo_rev(qpos[dof]), units.servo_rps(qvel[dof]), now)
                 qfrc[dof] = units.joint_torque(tau)
             mujoco.mj_step(m, d)
         mujoco.mj_fwdPosition(m, d)  # positions and contacts of the new state (mj_step leaves those of its start)

@@ -77,28 +77,6 @@ def _finite(value: float) -> float:
 
 
 # ------------------------------------------------------------------------------------------- units
-@dataclass(frozen=True, slots=True)
-class JointUnits:
-    """Joint side (rad, rad/s, Nm) <-> servo side (rev, rev/s, Nm) for one servo."""
-
-    gear_ratio: float
-    sign: int
-    zero_offset_rad: float
-
-    @classmethod
-    def from_config(cls, servo: Servo) -> JointUnits:
-        return cls(servo.gear_ratio, servo.sign, servo.zero_offset_rad)
-
-    def rev(self, q_rad: float) -> float:
-        return (self.sign * self.gear_ratio * q_rad + self.zero_offset_rad) / TAU
-
-    def rps(self, qd_radps: float) -> float:
-        return self.sign * self.gear_ratio * qd_radps / TAU
-
-    def joint_torque(self, servo_nm: float) -> float:
-        return self.sign * self.gear_ratio * servo_nm
-
-
 def encoder_rev(angle_rad: float, sign: int, zero_offset_rad: float) -> float:
     """A boom angle (thesis logging convention, rad) as the aux encoder reads it (rev)."""
     return (sign * angle_rad + zero_offset_rad) / TAU
