@@ -101,7 +101,7 @@ def export_foxglove(src: str | Path, dst: str | Path, scene: SceneBuilder | None
             out.writer.add_message(out.json_channel(rec.key, type(rec.msg)), rec.log_time_ns, _json_bytes(rec.msg),
                                    rec.publish_time_ns, rec.sequence)
             copied += 1
-            pending = []
+            pending: list[fm.SceneUpdate | None] = []
             if logged_course is not None and not course_drawn and scene is not None:
                 pending.append(scene.course(course_to_spec(logged_course, stamp_ns=rec.publish_time_ns)))
                 course_drawn = True
