@@ -56,8 +56,7 @@ class Geometry:
     yaw_zero_deg: float = field(metadata={"min": -360.0, "max": 360.0, "unit": "deg"})
     parkour_length_per_turn_m: float = field(metadata=_pos("m"))
     pitch_limits_rad: tuple[float, float]
-    # added by the estimator (issue 4): rotation of the leg frame against the boom, extrinsic angles about
-    # (travel, outward along the boom, up); the thesis URDF's rounded rpy values (1.5708, 3.14159) give a few urad
+    # leg frame vs boom: extrinsic angles about (travel, outward along the boom, up), rad
     hip_mount_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def validate(self) -> None:
@@ -137,14 +136,13 @@ class Servos:
     knee: Servo
     pitch_encoder: EncoderSource
     yaw_encoder: EncoderSource
-    # added by the motor bridge (issue 6): lockstep wall-time wait for the command answering the last joint state,
-    # before ticking anyway (SIM_TICK and the sim's reply are awaited while the sim's liveliness token is there)
+    # lockstep: wall-time wait for the command answering the last joint state before ticking anyway
     lockstep_wait_s: float = field(default=0.25, metadata=_within(0.0, 60.0, "s", gt=True))
     # lockstep: the longest wall-time wait for the controller's answer to a joint state while the controller
     # shows its plan-wait token (topics.PLAN_WAIT: it holds its answer until the planner's reply, at most
     # control.lockstep_plan_wait_s); without the token the wait is lockstep_wait_s
     lockstep_answer_wait_s: float = field(default=20.0, metadata=_within(0.0, 600.0, "s", gt=True))
-    # where the controller's joint PD runs (issue 14): "bridge" evaluates it on the last measured state once per
+    # where the controller's joint PD runs: "bridge" evaluates it on the last measured state once per
     # tick and sends pure torque; "servo" sends the targets with kp_scale / kd_scale and the servo runs the PD at
     # its own rate on its own measurement (moteus position mode), independent of the loop's rate and latency
     pd_in: Literal["bridge", "servo"] = "bridge"
@@ -429,7 +427,6 @@ class PlannerModel:
     v_max_mps: float = field(metadata=_pos("m/s"))
     theta_min_deg: float = field(metadata={"gt": 0.0, "max": 90.0})
     theta_max_deg: float = field(metadata={"gt": 0.0, "max": 90.0})
-    # planner service settings (issue 3); defaulted so older robot files load
     # work budget of a plan's lower bound, in arc bounds computed (work, not time: the status never depends on load)
     bound_work_arcs: int = field(default=300_000, metadata={"min": 1, "max": 100_000_000})
     certify_replans: bool = True  # after a quick replan, prove its bound in the background and republish
@@ -457,8 +454,7 @@ class Sim:
     counterweight_arm_m: float = field(metadata={"min": 0.0})
     friction: float = field(metadata={"min": 0.0})
     servo_watchdog_s: float = field(metadata=_within(0.0, 1.0, "s", gt=True))
-    # added by the sim (issue 6); the defaults keep older robot files loadable.  Units in the names;
-    # *_per_s2 / *_per_s are MuJoCo's mass-normalised contact stiffness / damping (solref < 0).
+    # *_per_s2 / *_per_s: MuJoCo's mass-normalised contact stiffness / damping (solref < 0)
     gravity_mps2: float = field(default=9.80665, metadata=_pos("m/s^2"))
     boom_com_m: float = field(default=0.2, metadata={"min": 0.0, "unit": "m"})
     counterbalance_nm: float = field(default=0.0, metadata={"min": 0.0, "unit": "Nm"})

@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.sim import calibrate as cal
 from services.sim.replay import logged_flights, replay_jump
 from shared.config import load_course, load_robot, resolve_robot_path
 from shared.errors import HopperError
 from shared.recorded_runs import ThesisRun, load_run
+from tools.identify import calibrate as cal
 
 ROBOT = load_robot()
 COURSE = load_course()  # full_run's course (ROBOT_FACTS §10, course 2)

@@ -5,6 +5,6 @@
 - :mod:`.core`: :class:`~services.sim.core.SimCore`, the pure stepping core (no clock, no network).
 - :mod:`.main`: ``hopper-sim``, the process (lockstep / real time, CAN over ``hopper_zenoh``).
 - :mod:`.replay`: open-loop replay of a thesis run's torque commands.
-- :mod:`.calibrate`: identification of the boom model from the thesis runs.
+- ``tools/identify/calibrate.py``: identification of the boom model from the thesis runs.
 - :mod:`.drive`: a scripted moteus client (watchdog test, benchmark).
 """

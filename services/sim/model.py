@@ -16,7 +16,7 @@ The floor and the obstacle tops sit ``foot_radius_m`` below their nominal height
 of the foot sphere -- the kinematic foot point of the thesis FK -- is at z = 0 on the floor and at
 z = h on an obstacle of height h, exactly as in the recorded runs and the planner.
 
-The boom's counterbalance (``sim.counterbalance_nm``, identified by :mod:`services.sim.calibrate`) is
+The boom's counterbalance (``sim.counterbalance_nm``, identified by ``tools/identify/calibrate.py``) is
 MuJoCo gravity compensation of the boom body: a lifting moment that scales with cos(pitch) like a
 counterweight's, without adding inertia.  Only the foot and the leg links collide, with the world only.
 

@@ -28,7 +28,7 @@ Two more values come from the motor logs (``record.csv``) alone, without the sim
   after its 0.20 m trigger, so the real stroke ends later; it is reported (median over the launches) as the
   reference for ``triggers.takeoff_r_m`` of a faster loop.  Not written: the trigger is a controller value.
 
-Run ``python -m services.sim.calibrate`` for the report (about 10 s), ``--write`` to put the values into
+Run ``python -m tools.identify.calibrate`` for the report (about 10 s), ``--write`` to put the values into
 the robot TOML.
 """
 
@@ -455,7 +455,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_main("python -m services.sim.calibrate", build_parser, run, argv, description=__doc__)
+    return run_main("python -m tools.identify.calibrate", build_parser, run, argv, description=__doc__)
 
 
 if __name__ == "__main__":

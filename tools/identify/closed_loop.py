@@ -1,7 +1,7 @@
 """In-process closed loop (dev tool, no zenoh): sim core + bridge core + estimator core + controller core
 + planner core, ticked exactly like ``hopper run`` in lockstep.  Prints the landing errors per jump.
 
-    .venv/bin/python bench/closed_loop.py --course course0 [--robot sim_tuned] [--set control.feedback=replan]
+    .venv/bin/python -m tools.identify.closed_loop --course course0 [--robot sim_tuned] [--set control.feedback=replan]
 
 Lockstep order per tick (as the multi-process stack): the bridge builds the servo commands from the
 last command and the last measured state, the sim applies them and answers with the state at t_k, the
