@@ -152,7 +152,8 @@ class BridgeService:
 
     def _can_buses(self) -> list[Any]:
         """The python-can buses under the moteus transport that count dropped frames (shared/can_zenoh.py)."""
-        inner = getattr(getattr(self, "transport", None), "_transport", None)
+        transport = getattr(self, "transport", None)
+        inner = getattr(transport, "_transport", transport)  # PythonCan wraps a Transport; a plain one is itself
         devices = getattr(inner, "_devices", [])
         buses = [getattr(d, "_can", None) for d in devices] + list(devices)  # python-can buses, cycle devices
         return [b for b in buses if hasattr(b, "dropped_bad")]
