@@ -44,15 +44,18 @@ from shared.config import (
 )
 from shared.errors import HopperError
 from shared.mcap_io import read_log
+from shared.messages import HOLD_LABEL
+from shared.messages import ControllerEventName as Ev
+from shared.messages import ControllerState as State
 
 FIGURES = ("trajectory.png", "torques.png", "foot_xz.png")
 WANTED = (t.JOINT_STATE, t.FOOT_STATE, t.JOINT_COMMAND, t.SIM_TRUTH, t.PLAN, t.COURSE, t.CONTROLLER_EVENTS)
-TOUCHDOWN = "TOUCHDOWN"
-FLIGHT = "FLIGHT"
-CYCLE = ("STAGING", "EXERTION", FLIGHT, TOUCHDOWN, "REPOSITION")
-TRANSITION_EVENT = "transition"
-STATE_COLOURS = {"STAGING": "tab:blue", "EXERTION": "tab:red", "FLIGHT": "tab:green", "TOUCHDOWN": "tab:orange",
-                 "REPOSITION": "tab:purple", "HOLD": "tab:gray"}
+TOUCHDOWN = State.TOUCHDOWN
+FLIGHT = State.FLIGHT
+CYCLE = tuple(State)
+TRANSITION_EVENT = Ev.TRANSITION
+STATE_COLOURS = {State.STAGING: "tab:blue", State.EXERTION: "tab:red", State.FLIGHT: "tab:green",
+                 State.TOUCHDOWN: "tab:orange", State.REPOSITION: "tab:purple", HOLD_LABEL: "tab:gray"}
 SPARE_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 ARC_POINTS = 60
 ARC_MISMATCH_WARN_M = 0.02

@@ -36,6 +36,8 @@ from shared.arming import ArmWatch, arm_bridge
 from shared.config import RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import read_log, repair
+from shared.messages import ControllerEventName as Ev
+from shared.messages import ControllerState as State
 from shared.runtime import Service, query_status, setup_logging, wait_alive
 from shared.service_cli import apply_overrides, describe_realtime
 from shared.zenoh_config import ZenohSettings, free_loopback_port
@@ -107,24 +109,24 @@ class Monitor:
                          f"total flight {plan.objective_s:.4f} s, status {plan.status}, gap {plan.gap:.1e}")
 
     def on_event(self, ev: m.ControllerEvent) -> None:
-        if ev.event == "plan_adopted":  # the controller's plan: its jumps and their number count (a replan can
+        if ev.event == Ev.PLAN_ADOPTED:  # the controller's plan: its jumps and their number count (a replan can
             with self._lock:            # add or drop jumps; a plan the controller ignored counts for nothing)
                 self._adopted_id = round(ev.values.get("plan_id", -1.0))
                 if "n_jumps" in ev.values:
                     self.n_jumps = round(ev.values["n_jumps"])
             self.plan_adopted.set()
             return
-        if ev.event != "transition":
+        if ev.event != Ev.TRANSITION:
             return
         with self._lock:
             self.state, self.jump = ev.to_state, ev.jump
-            if ev.to_state == "EXERTION":  # the plan itself may still be on its way: looked up at the touchdown
+            if ev.to_state == State.EXERTION:  # the plan itself may still be on its way: looked up at the touchdown
                 self._launched[ev.jump] = self._adopted_id
-            if ev.to_state == "TOUCHDOWN":
+            if ev.to_state == State.TOUCHDOWN:
                 self._touchdown(ev.jump)
             # done once the last landing has settled (REPOSITION); the final alignment to the last staging
             # angle moves no further along the course (and never ends after a backflip)
-            if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state in ("REPOSITION", "STAGING"):
+            if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state in (State.REPOSITION, State.STAGING):
                 self.finished.set()
 
     def planned(self, k: int) -> tuple[float, float]:

@@ -13,6 +13,8 @@ from typing import Any
 from shared import messages as m
 from shared import topics as t
 from shared.mcap_io import LogRecord
+from shared.messages import ControllerEventName as Ev
+from shared.messages import ControllerState as State
 
 # a touchdown further than this from the planned surface height is off the planned surface (m): half the smallest
 # height step of the courses (0.1 m), so a landing on the wrong surface is always caught, while the foot's sink
@@ -210,17 +212,17 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
             js.peak_tau_knee_nm = max(js.peak_tau_knee_nm, abs(tk))
         elif isinstance(msg, m.SafetyEvent):
             s.safety_events[msg.kind] = s.safety_events.get(msg.kind, 0) + 1
-        elif isinstance(msg, m.ControllerEvent) and msg.event == "transition":
-            if msg.to_state == "EXERTION" and plan is not None:
+        elif isinstance(msg, m.ControllerEvent) and msg.event == Ev.TRANSITION:
+            if msg.to_state == State.EXERTION and plan is not None:
                 idx = msg.jump - plan.first_jump
                 if 0 <= idx < len(plan.jumps):
                     pj = plan.jumps[idx]
                     jumps[msg.jump] = JumpSummary(jump=msg.jump + 1, x_planned=pj.x_land_m, z_planned=pj.z_land_m,
                                                   surface_planned=pj.surface, planned_flight_time_s=pj.t_s)
                     active = msg.jump
-            elif msg.to_state == "FLIGHT":
+            elif msg.to_state == State.FLIGHT:
                 launch_time[msg.jump - 1] = msg.stamp_ns
-            elif msg.to_state == "TOUCHDOWN":
+            elif msg.to_state == State.TOUCHDOWN:
                 j = msg.jump - 1
                 js_opt = jumps.get(j)
                 if js_opt is not None and j in launch_time:

@@ -36,6 +36,8 @@ from shared.errors import ConfigError
 from shared.mcap_io import McapLogWriter
 from shared.messages import (
     ControllerEvent,
+    ControllerEventName,
+    ControllerState,
     CourseSpec,
     JointCommand,
     JointState,
@@ -47,7 +49,8 @@ from shared.messages import (
 from shared.recorded_runs import EncoderLog, MotorRecord, chain_contacts, course_for_run, load_plans, load_run
 
 MODE_POSITION = 10  # moteus Mode.POSITION: the mode the servos run in (pure torque through kp = kd = 0)
-FLIGHT = "FLIGHT"
+FLIGHT = ControllerState.FLIGHT.value
+TRANSITION = ControllerEventName.TRANSITION.value
 PLAN_STATUS = "recorded"
 
 
@@ -103,7 +106,7 @@ def phase_events(enc: EncoderLog) -> list[ControllerEvent]:
         if not now or now == before:
             continue
         jump += now == FLIGHT
-        out.append(ControllerEvent(stamp_ns=_ns(enc.time[i]), seq=len(out), event="transition", from_state=before,
+        out.append(ControllerEvent(stamp_ns=_ns(enc.time[i]), seq=len(out), event=TRANSITION, from_state=before,
                                    to_state=now, jump=jump, values={}))
     return out
 

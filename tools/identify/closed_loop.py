@@ -42,6 +42,8 @@ from shared.config import (
     resolve_robot_path,
 )
 from shared.errors import HopperError
+from shared.messages import ControllerEventName as Ev
+from shared.messages import ControllerState as State
 from shared.service_cli import apply_overrides
 from shared.typed_config import override
 
@@ -135,17 +137,17 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
         if on_tick is not None:
             on_tick(fs, cmd)
         for ev in events:
-            if ev.event == "plan_adopted" and ev.values.get("first_jump", 0) > 0:
+            if ev.event == Ev.PLAN_ADOPTED and ev.values.get("first_jump", 0) > 0:
                 res.replans += 1
-            if ev.event != "transition":
+            if ev.event != Ev.TRANSITION:
                 continue
             res.transitions.append((inp.t_s, ev.to_state, ev.jump, ev.values))
-            if ev.to_state == "EXERTION":
+            if ev.to_state == State.EXERTION:
                 pj = plan.jumps[ev.jump - plan.first_jump]
                 planned[ev.jump] = (pj.x_land_m, pj.z_land_m)
-            elif ev.to_state == "FLIGHT":
+            elif ev.to_state == State.FLIGHT:
                 launch[ev.jump - 1] = inp.t_s
-            elif ev.to_state == "TOUCHDOWN":
+            elif ev.to_state == State.TOUCHDOWN:
                 xp, zp = planned[ev.jump - 1]
                 res.landings.append(Landing(ev.jump, xp, zp, fs.foot_x_m, fs.foot_z_m, inp.t_s - launch[ev.jump - 1]))
         if cmd.replan is not None:
@@ -162,7 +164,7 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
                 n_total = plan.first_jump + len(plan.jumps)
         bridge.on_command(m.JointCommand(stamp_ns=fs.stamp_ns, seq=fs.seq, hip=cmd.hip, knee=cmd.knee,
                                          state=cmd.state, jump=cmd.jump, source_seq=fs.seq))
-        if ctrl.k >= n_total and ctrl.state.value == "STAGING":
+        if ctrl.k >= n_total and ctrl.state is State.STAGING:
             break
     res.final_state, res.final_jump = ctrl.state.value, ctrl.k
     res.torque_clips = ctrl.clip_count
@@ -231,9 +233,9 @@ def launch_height_corrections(robot: RobotConfig, course: Course, theta_deg: flo
              on_tick=lambda fs, c: ticks.append((fs.stamp_ns * 1e-9, c.state, fs.foot_x_m, fs.foot_z_m,
                                                  fs.hip_x_m, fs.hip_z_m)))
     states = [t[1] for t in ticks]
-    if "FLIGHT" not in states or "TOUCHDOWN" not in states:
+    if State.FLIGHT not in states or State.TOUCHDOWN not in states:
         return [math.nan] * len(heights)
-    i0, i1 = states.index("FLIGHT"), states.index("TOUCHDOWN")
+    i0, i1 = states.index(State.FLIGHT), states.index(State.TOUCHDOWN)
     fl = ticks[i0 + FIT_SKIP_TICKS:i1]
     if len(fl) < 10:
         return [math.nan] * len(heights)
