@@ -30,6 +30,7 @@ from shared import topics as t
 from shared.config import course_to_spec, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import DecodeError, HopperError
 from shared.runtime import Service, setup_logging
+from shared.service_cli import add_log_level_arg
 from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_args
 
 log = logging.getLogger("hopper.foxglove")
@@ -180,7 +181,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                         help="course name or TOML path to draw (default: the --log's, else the bus's CourseSpec)")
     parser.add_argument("--robot", default=None,
                         help="robot config for the scene's geometry (default: the --log's, else thesis_leg_v2)")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_log_level_arg(parser)
     add_zenoh_args(parser)
 
 

@@ -45,6 +45,7 @@ from shared import topics as t
 from shared.errors import DecodeError, HopperError
 from shared.mcap_io import McapLogWriter, read_log
 from shared.runtime import Service, setup_logging, wait_alive
+from shared.service_cli import add_log_level_arg
 from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_args
 
 log = logging.getLogger("hopper.replay")
@@ -419,7 +420,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                         help="with --service: also record the inputs sent (the file can feed the next service)")
     parser.add_argument("--no-lockstep", action="store_true",
                         help="with --service: pace the inputs by --speed/--fast instead of waiting for answers")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_log_level_arg(parser)
     add_zenoh_args(parser)
 
 

@@ -12,7 +12,7 @@ import sys
 
 from shared.errors import HopperError
 from shared.runtime import Service, setup_logging
-from shared.service_cli import add_robot_args, apply_realtime, robot_from_args
+from shared.service_cli import add_log_level_arg, add_robot_args, apply_realtime, robot_from_args
 from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, add_security_args, security_from_args
 
 
@@ -21,7 +21,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
     p.add_argument("--namespace", default=None, help="robot namespace")
-    p.add_argument("--log-level", default="INFO")
+    add_log_level_arg(p)
     add_robot_args(p)  # the robot file's [realtime.router] scheduling
     add_security_args(p)
     return p

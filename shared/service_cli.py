@@ -42,12 +42,20 @@ def add_robot_args(parser: argparse.ArgumentParser) -> None:
                         help="override a robot config field, e.g. control.rate_hz=500 (repeatable)")
 
 
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+def add_log_level_arg(parser: argparse.ArgumentParser) -> None:
+    """``--log-level`` with the levels every process takes."""
+    parser.add_argument("--log-level", default="INFO", choices=LOG_LEVELS, help="log level (default %(default)s)")
+
+
 def add_common_args(parser: argparse.ArgumentParser, course: bool = False) -> None:
     add_robot_args(parser)
     if course:
         parser.add_argument("--course", default="seed_parkour",
                             help="course name or TOML path (default %(default)s)")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_log_level_arg(parser)
     add_zenoh_args(parser)
 
 

@@ -21,7 +21,7 @@ from shared import topics
 from shared.arming import ArmWatch, arm_bridge
 from shared.errors import ConfigError, HopperError
 from shared.runtime import Service, setup_logging
-from shared.service_cli import run_main
+from shared.service_cli import add_log_level_arg, run_main
 from shared.zenoh_config import add_zenoh_args, settings_from_args
 
 TARGET_FIELDS = ("Q", "QD", "KP", "KD", "TAU_FF")
@@ -40,7 +40,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                             help=f"{joint} target (default all 0: no torque)")
     parser.add_argument("--name", default="controller", help="service name on the bus (default %(default)s)")
     parser.add_argument("--arm", action="store_true", help="arm the bridge whenever it reports ready (tests)")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_log_level_arg(parser)
     add_zenoh_args(parser)
 
 

@@ -23,7 +23,7 @@ from shared import topics as t
 from shared.errors import ConfigError, HopperError
 from shared.mcap_io import McapLogWriter
 from shared.runtime import Service, setup_logging
-from shared.service_cli import add_robot_args, run_main
+from shared.service_cli import add_log_level_arg, add_robot_args, run_main
 from shared.zenoh_config import add_zenoh_args, settings_from_args
 
 MAX_FLUSH_INTERVAL_S = 1.0
@@ -39,7 +39,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--describe", default=None, metavar="FILE.json",
                         help="write this run description (shared/run_info.py: robot, course, versions) into the "
                              "log's MCAP metadata and attachments first")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_log_level_arg(parser)
     add_robot_args(parser)  # the robot file's [realtime.recorder] scheduling (applied by run_main)
     add_zenoh_args(parser)
 
