@@ -11,11 +11,7 @@ bound on Σt, at least as tight as the cell DP it refines.
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
 import warnings
-from collections.abc import Iterator
 
 import cvxpy as cp
 import numpy as np
@@ -77,30 +73,17 @@ def build_problem(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: lis
     return cp.Problem(cp.Minimize(cp.sum(t)), cons)
 
 
-@contextlib.contextmanager
-def _quiet_stdout() -> Iterator[None]:
-    """Keep HiGHS's C-level banner off file descriptor 1 (it would corrupt ``hopper plan --json``)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-
-
 def milp_bound(cm: CourseModel, jm: JumpModel, layers: list[Layer], arcs: list[Arcs], *,
                max_nodes: int, shifted: tuple[list[np.ndarray], np.ndarray] | None = None) -> float:
     """Solve the relaxation with HiGHS within ``max_nodes`` branch-and-bound nodes (a work limit, so the result
     does not depend on the machine's load); returns its proven dual bound (s), ``-inf`` if none was proven."""
     prob = build_problem(cm, jm, layers, arcs, shifted=shifted)
     try:
-        with _quiet_stdout(), warnings.catch_warnings():
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9, mip_max_nodes=max(int(max_nodes), 1), threads=1)
+            # HiGHS's own output off (its C-level banner on fd 1 would corrupt ``hopper plan --json``)
+            prob.solve(solver=cp.HIGHS, mip_rel_gap=1e-9, mip_max_nodes=max(int(max_nodes), 1), threads=1,
+                       output_flag=False, log_to_console=False)
     except cp.SolverError:
         return -np.inf
     if prob.status == cp.INFEASIBLE:  # no chain of these arcs at all
