@@ -357,6 +357,20 @@ class Service:
         key = topic.key(self.ns, **params)  # replies on the declared key (a wildcard query's key may not be replied on)
         self._declared.append(self.session.declare_queryable(key, _on_query))
 
+    def query(self, topic: t.Topic, timeout_s: float, **params: str) -> list[m.Message]:
+        """Ask ``topic``'s queryables once: their decoded answers (a reply that does not decode is dropped and
+        counted as bad, an error reply is skipped).  Raises zenoh.ZError when the session is closing."""
+        assert topic.msg is not None
+        out: list[m.Message] = []
+        for rep in self.session.get(topic.key(self.ns, **params), timeout=timeout_s):
+            if rep.ok is None:
+                continue
+            try:
+                out.append(m.decode(rep.ok.payload.to_bytes(), topic.msg))
+            except DecodeError as exc:
+                self.counters.bad(f"{topic.name} reply: {exc}")
+        return out
+
     # discovery -------------------------------------------------------------------------------
     def alive(self, timeout: float = 1.0) -> set[str]:
         """Names of the services whose liveliness token is present now."""

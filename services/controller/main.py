@@ -36,7 +36,6 @@ from services.controller.settings import add_mode_args, apply_modes
 from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig
-from shared.errors import DecodeError
 from shared.runtime import Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
 from shared.typed_config import override
@@ -172,14 +171,11 @@ class ControllerService:
 
     def _fetch_plan(self) -> None:
         """Ask the planner for its current plan until the core has one (start-up path)."""
-        key = topics.PLAN_QUERY.key(self.svc.ns)
         while self.core.plan_id < 0 and not self._plans and not self.svc.stop_event.is_set():
             try:
-                for rep in self.svc.session.get(key, timeout=PLAN_QUERY_TIMEOUT_S):
-                    if rep.ok is not None:
-                        self._on_plan(m.decode(rep.ok.payload.to_bytes(), m.Plan))
-            except DecodeError as exc:
-                self.svc.counters.bad(f"plan query reply: {exc}")
+                for plan in self.svc.query(topics.PLAN_QUERY, PLAN_QUERY_TIMEOUT_S):
+                    assert isinstance(plan, m.Plan)
+                    self._on_plan(plan)
             except zenoh.ZError as exc:  # session closing under us
                 self.svc.log.debug("plan query failed: %s", exc)
                 return

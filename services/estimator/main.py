@@ -21,7 +21,6 @@ from services.estimator.core import EstimatorCore
 from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig
-from shared.errors import DecodeError
 from shared.realtime import DeadlineStats
 from shared.runtime import Publisher, Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
@@ -78,13 +77,9 @@ class EstimatorService:
 
     def _fetch_plan(self) -> None:
         """Ask the planner once for its current plan (no planner: no reply, no wait)."""
-        for rep in self.svc.session.get(topics.PLAN_QUERY.key(self.svc.ns), timeout=PLAN_QUERY_TIMEOUT_S):
-            if rep.ok is None:
-                continue
-            try:
-                self._on_plan(m.decode(rep.ok.payload.to_bytes(), m.Plan))
-            except DecodeError as exc:
-                self.svc.counters.bad(f"plan query reply: {exc}")
+        for plan in self.svc.query(topics.PLAN_QUERY, PLAN_QUERY_TIMEOUT_S):
+            assert isinstance(plan, m.Plan)
+            self._on_plan(plan)
 
     def _info(self) -> dict[str, float]:
         with self._lock:
