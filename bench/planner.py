@@ -122,6 +122,10 @@ def main() -> None:
     ap.add_argument("--courses", type=int, default=3, help="cold-start courses to run: 3 = courses 0, 1 and the "
                     "seed course; up to 6 adds random 12/6, 20/10, 30/15")
     ap.add_argument("--horizons", type=int, default=40, help="random MPPC-like horizons")
+    ap.add_argument("--perturb", type=float, nargs="+", default=list(PERTURB_M),
+                    help="landing shifts (m) of the seed replans (default %(default)s)")
+    ap.add_argument("--skip-cold", action="store_true", help="skip the cold-start table (the seed plan is still "
+                    "solved once for the replans)")
     args = ap.parse_args()
     robot = load_robot()
     opts = PlanOptions(bound_work=args.work)
@@ -132,7 +136,9 @@ def main() -> None:
           f" {'work':>7}  status")
     seed_plan = None
     for c in courses[:max(args.courses, 3)]:
-        wall, cpu, p = cold(c, robot, opts, args.repeats)
+        if args.skip_cold and c.name != "seed_parkour":
+            continue
+        wall, cpu, p = cold(c, robot, opts, 1 if args.skip_cold else args.repeats)
         seed_plan = p if c.name == "seed_parkour" else seed_plan
         print(f"{c.name:<16} {p.n_jumps:>3} {len(c.obstacles):>3} {wall:8.3f} {cpu:7.3f} {p.objective_s:11.7f} "
               f"{p.bound_s:11.7f} {p.gap:9.2e} {p.bound_work:>7}  {p.status}")
@@ -143,14 +149,17 @@ def main() -> None:
     planner.prepare_replanning()
     first, cert, plans = [], [], []
     for k, j in enumerate(seed_plan.jumps[:-1], 1):
-        for dx in PERTURB_M:
+        for dx in args.perturb:
             at = (j.x_land_m + dx, j.z_land_m)
             wq, _, _ = timed(lambda: planner.replan(at, k, QUICK))  # noqa: B023
             wf, _, full = timed(lambda: planner.replan(at, k, opts))  # noqa: B023
             first.append(1e3 * wq)
             cert.append(1e3 * (wq + wf))
             plans.append(full)
-    report(f"seed replans, every landing moved by {', '.join(f'{d:+.3f}' for d in PERTURB_M)} m", first, cert, plans)
+            print(f"  replan from landing {k} {dx:+.3f} m: first {1e3 * wq:.1f} ms, certificate {1e3 * (wq + wf):.1f} "
+                  f"ms, {full.status}, gap {full.gap:.1e}, work {full.bound_work}", flush=True)
+    report(f"seed replans, every landing moved by {', '.join(f'{d:+.3f}' for d in args.perturb)} m", first, cert,
+           plans)
     mppc = load_robot(resolve_robot_path("mppc_model"))
     first, cert, plans = [], [], []
     for _ in range(args.horizons):

@@ -183,10 +183,15 @@ class ToGo:
         fwd = [first]
         back = [np.full(m, -1)]
         for _ in range(1, n):
-            tot = fwd[-1][:, None] + self.cost
+            live = np.flatnonzero(np.isfinite(fwd[-1]))  # only landings reachable so far (a replan's few)
+            if live.size == 0:
+                fwd.append(np.full(m, np.inf))
+                back.append(np.full(m, -1))
+                continue
+            tot = fwd[-1][live][:, None] + self.cost[live]
             arg = np.argmin(tot, axis=0)
             fwd.append(tot[arg, np.arange(m)])
-            back.append(arg)
+            back.append(live[arg])
         seen: dict[tuple[int, ...], Candidate] = {}
         n_seg = int(grid.seg.max()) + 1
         for k in range(1, n):  # landing k (1-based) of n-1 inner landings
