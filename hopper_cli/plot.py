@@ -43,6 +43,7 @@ from shared.config import (
     resolve_robot_path,
 )
 from shared.errors import HopperError
+from shared.flight import FlightModel
 from shared.mcap_io import read_log
 from shared.messages import HOLD_LABEL
 from shared.messages import ControllerEventName as Ev
@@ -389,20 +390,10 @@ def load_run(path: str | Path, robot: RobotConfig, course: Course | None = None)
 
 
 # ----------------------------------------------------------------------------------- geometry of the plan
-def ballistic_start(jump: m.PlanJump, pm: PlannerModel) -> tuple[float, float]:
-    """Where the planned foot flight begins (ROBOT_FACTS §10a): the hip is ``takeoff_r_m`` from the take-off
-    contact along the launch angle, the foot hangs at the flight posture (``flight_r_m``, ``flight_theta_deg``)."""
-    th, thf = math.radians(jump.theta_deg), math.radians(pm.flight_theta_deg)
-    return (jump.x_takeoff_m + pm.takeoff_r_m * math.cos(th) - pm.flight_r_m * math.cos(thf),
-            jump.z_takeoff_m + pm.takeoff_r_m * math.sin(th) - pm.flight_r_m * math.sin(thf))
-
-
 def ballistic_arc(jump: m.PlanJump, pm: PlannerModel, n: int = ARC_POINTS) -> tuple[np.ndarray, np.ndarray]:
-    """Planned foot flight: x = x0 + v t cos(theta), z = z0 + v t sin(theta) - g t^2 / 2 (m), t in [0, t_s]."""
-    x0, z0 = ballistic_start(jump, pm)
-    ts = np.linspace(0.0, jump.t_s, n)
-    th = math.radians(jump.theta_deg)
-    return x0 + jump.v_mps * math.cos(th) * ts, z0 + jump.v_mps * math.sin(th) * ts - 0.5 * pm.g_mps2 * ts * ts
+    """Planned foot flight (:class:`~shared.flight.FlightModel`), t in [0, t_s]."""
+    return FlightModel.from_config(pm).arc(jump.x_takeoff_m, jump.z_takeoff_m, math.radians(jump.theta_deg),
+                                           jump.v_mps, np.linspace(0.0, jump.t_s, n))
 
 
 def landing_errors(run: RunData) -> tuple[list[float], list[float]]:

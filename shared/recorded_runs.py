@@ -19,6 +19,7 @@ import numpy as np
 
 from shared.config import PlannerModel
 from shared.errors import ConfigError
+from shared.flight import FlightModel
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 ENCODER_COLUMNS = (
@@ -193,9 +194,8 @@ def chain_contacts(t_s: list[float], v_mps: list[float], launch_deg: list[float]
     plans.json rounds ``contact_x`` to 1e-6 m, which moves the thesis feedback's forces by up to 6e-6 Nm;
     chaining at full precision reproduces the logged commands to < 1e-6 Nm.
     """
-    foot_dx = pm.flight_r_m * math.cos(math.radians(pm.flight_theta_deg))
+    fm = FlightModel.from_config(pm)
     xs = [x0_m]
     for t, v, ang in zip(t_s, v_mps, launch_deg):
-        b = math.radians(ang)
-        xs.append(xs[-1] + pm.takeoff_r_m * math.cos(b) - foot_dx + v * t * math.cos(b))
+        xs.append(fm.landing_x(xs[-1], math.radians(ang), v, t))
     return xs
