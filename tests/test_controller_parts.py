@@ -55,7 +55,7 @@ def test_an_enabled_behaviour_needs_its_value(field: str, value: str) -> None:
 
 def test_planner_radii_must_match_the_controllers() -> None:
     tuned = load_robot(resolve_robot_path("sim_tuned"))
-    with pytest.raises(ConfigError, match="triggers.takeoff_r_m") as ei:
+    with pytest.raises(ConfigError, match=r"triggers\.takeoff_r_m") as ei:
         override(tuned, "triggers.takeoff_r_m", "0.22")
     assert ei.value.field == "planner.takeoff_r_m"
     with pytest.raises(ConfigError) as ei:
