@@ -61,7 +61,7 @@ services:
 
   estimator:
     <<: *hopper
-    command: ["hopper-estimator", "--connect", "tls/router:7447", "--robot", "sim_tuned"]
+    command: ["hopper-estimator", "--connect", "tls/router:7447", "--robot", "sim_tuned", "--time-mode", "lockstep"]
     environment: {<<: *bus, HOPPER_ZENOH_USER: estimator}
     secrets: [{source: estimator_password, target: estimator.password}, {source: ca, target: ca.pem}]
 

@@ -189,7 +189,7 @@ def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, ov
     args += robot_args
     if name in ("sim", "planner"):
         args += ["--course", str(course_path)]
-    if name in ("sim", "motor_bridge", "controller"):  # lockstep: all three run on the sim's clock
+    if name in ("sim", "motor_bridge", "controller", "estimator"):  # lockstep: the loop runs on the sim's clock
         args += ["--time-mode", "realtime" if realtime else "lockstep"]
     return args
 

@@ -108,6 +108,19 @@ def test_status_reports_the_deadline_accounting_of_every_estimate(bench: tuple[E
     assert 0.0 < info["lateness_p50_ms"] <= info["lateness_p99_ms"] <= info["lateness_max_ms"]
 
 
+def test_a_lockstep_estimator_keeps_no_deadlines(router: ZenohSettings, wait_until: Callable[..., Any]) -> None:
+    """On the sim's clock the loop waits for every stage: wall-clock latency is no missed deadline, none is reported."""
+    with EstimatorService(ROBOT, router, deadlines=False) as est, Service("bench", router) as client:
+        b = Bench(client)
+        b.wait_matched(wait_until)
+        for i in range(10):
+            b.pub.put(sample(i))
+        wait_until(lambda: len(b.got()) == 10, timeout=10.0, what="10 estimates")
+        info = wait_until(b.info, timeout=10.0, what="the estimator's status")
+        assert est.deadlines is None
+        assert not any(k.startswith(("deadline_", "lateness_")) for k in info), info
+
+
 def test_bad_input_is_counted_flagged_and_survived(bench: tuple[EstimatorService, Bench],
                                                    wait_until: Callable[..., Any]) -> None:
     est, b = bench

@@ -7,6 +7,11 @@ missing, non-finite and stale samples are counted by the core and flagged ``vali
 status queryable's ``info`` carries those counts plus ``input_stale`` (1 while no sample arrived for
 ``estimator.input_staleness_s``) and ``stale_periods``.  Nothing is published while the input is
 stale: the next sample after a gap comes out invalid.
+
+``--time-mode realtime`` (the default) accounts each estimate against a deadline of one control period (its
+latency from the joint state's arrival to the published estimate, in the status); ``lockstep`` (on the sim's
+clock, as ``hopper run`` starts it) keeps no deadlines: there the loop waits for every stage, so wall-clock
+latency is no miss.
 """
 
 from __future__ import annotations
@@ -32,12 +37,14 @@ PLAN_QUERY_TIMEOUT_S = 0.5
 class EstimatorService:
     """The estimator process: owns the session and the core.  Use as a context manager."""
 
-    def __init__(self, robot: RobotConfig, settings: ZenohSettings) -> None:
+    def __init__(self, robot: RobotConfig, settings: ZenohSettings, *, deadlines: bool = True) -> None:
         self.core = EstimatorCore(robot)
         self.staleness_s = robot.estimator.input_staleness_s
         self.svc = Service("estimator", settings, info=self._info)
-        self.deadlines = DeadlineStats(1.0 / robot.control.rate_hz)  # each estimate within one control period
-        self.svc.track(self.deadlines)
+        # each estimate within one control period (real time only: in lockstep the loop waits for every stage)
+        self.deadlines = DeadlineStats(1.0 / robot.control.rate_hz) if deadlines else None
+        if self.deadlines is not None:
+            self.svc.track(self.deadlines)
         self._lock = threading.Lock()
         self._rx_ns = 0
         self._stale = False
@@ -68,7 +75,8 @@ class EstimatorService:
             self._rx_ns = time.monotonic_ns()
         assert self._pub is not None
         self._pub.put(est)
-        self.deadlines.since(t0)  # a tick per joint state: its latency to the published estimate
+        if self.deadlines is not None:
+            self.deadlines.since(t0)  # a tick per joint state: its latency to the published estimate
 
     def _on_plan(self, plan: m.Plan) -> None:
         with self._lock:
@@ -110,12 +118,15 @@ class EstimatorService:
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
     add_common_args(parser)
+    parser.add_argument("--time-mode", choices=["realtime", "lockstep"], default="realtime",
+                        help="realtime: account each estimate against one control period (default); lockstep: the "
+                             "sim's clock, no deadlines")
 
 
 def run(args: argparse.Namespace) -> int:
     setup_logging("estimator", args.log_level)
     common = load_common(args)
-    with EstimatorService(common.robot, common.zenoh) as service:
+    with EstimatorService(common.robot, common.zenoh, deadlines=args.time_mode == "realtime") as service:
         service.svc.install_signal_handlers()
         service.run_until_stopped()
     return 0
