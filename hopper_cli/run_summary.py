@@ -166,6 +166,9 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
     """Build the summary from a log's records (in log-time order)."""
     s = RunSummary()
     plan: m.Plan | None = None
+    plans: dict[int, m.Plan] = {}  # every plan logged, by id
+    adopted_id = -1  # the plan the controller flies (its plan_adopted event may be logged before the plan itself)
+    launched: dict[int, int] = {}  # jump index -> id of the plan it was launched on, until that plan is logged
     last_foot: m.FootState | None = None
     foot_by_stamp: dict[int, m.FootState] = {}
     jumps: dict[int, JumpSummary] = {}
@@ -197,6 +200,11 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
                 s.n_certified_replans += int(msg.status == "optimal")
                 s.n_planned = msg.first_jump + len(msg.jumps)  # a replan may change the number of jumps
             plan = msg
+        if isinstance(msg, m.Plan):
+            plans[msg.plan_id] = msg
+            for k in [k for k, pid in launched.items() if pid == msg.plan_id]:  # launched before its plan was logged
+                _launch(jumps, k, msg)
+                del launched[k]
         elif isinstance(msg, m.FootState):
             last_foot = msg
             foot_by_stamp[msg.stamp_ns] = msg
@@ -204,7 +212,7 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
                 foot_by_stamp.pop(next(iter(foot_by_stamp)))
             if msg.stamp_ns in touchdowns:  # logged after the event it caused
                 _landed(jumps.get(touchdowns.pop(msg.stamp_ns)), msg, surface_tol_m)
-        elif isinstance(msg, m.JointCommand) and active is not None and last_foot is not None:
+        elif isinstance(msg, m.JointCommand) and active in jumps and last_foot is not None:
             js = jumps[active]
             th, tk = _command_torque(msg, (last_foot.hip_pos_rad, last_foot.knee_pos_rad),
                                      (last_foot.hip_vel_radps, last_foot.knee_vel_radps))
@@ -212,14 +220,17 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
             js.peak_tau_knee_nm = max(js.peak_tau_knee_nm, abs(tk))
         elif isinstance(msg, m.SafetyEvent):
             s.safety_events[msg.kind] = s.safety_events.get(msg.kind, 0) + 1
+        elif isinstance(msg, m.ControllerEvent) and msg.event == Ev.PLAN_ADOPTED:
+            adopted_id = round(msg.values.get("plan_id", -1.0))
         elif isinstance(msg, m.ControllerEvent) and msg.event == Ev.TRANSITION:
-            if msg.to_state == State.EXERTION and plan is not None:
-                idx = msg.jump - plan.first_jump
-                if 0 <= idx < len(plan.jumps):
-                    pj = plan.jumps[idx]
-                    jumps[msg.jump] = JumpSummary(jump=msg.jump + 1, x_planned=pj.x_land_m, z_planned=pj.z_land_m,
-                                                  surface_planned=pj.surface, planned_flight_time_s=pj.t_s)
-                    active = msg.jump
+            if msg.to_state == State.EXERTION:
+                # judged against the plan the controller adopted (the last plan logged if it names none)
+                launch_plan = plans.get(adopted_id) if adopted_id >= 0 else plan
+                if launch_plan is not None:
+                    _launch(jumps, msg.jump, launch_plan)
+                elif adopted_id >= 0:
+                    launched[msg.jump] = adopted_id  # that plan is not logged yet: filled in when it is
+                active = msg.jump
             elif msg.to_state == State.FLIGHT:
                 launch_time[msg.jump - 1] = msg.stamp_ns
             elif msg.to_state == State.TOUCHDOWN:
@@ -250,6 +261,15 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
         s.reached_goal = (len(s.jumps) == s.n_planned and math.isfinite(last.x_measured)
                           and abs(last.x_measured - goal_x_m) <= goal_tol_m)
     return s
+
+
+def _launch(jumps: dict[int, JumpSummary], k: int, plan: m.Plan) -> None:
+    """Jump index ``k`` was launched on ``plan``: its planned landing (nothing if the plan does not hold it)."""
+    idx = k - plan.first_jump
+    if 0 <= idx < len(plan.jumps) and k not in jumps:
+        pj = plan.jumps[idx]
+        jumps[k] = JumpSummary(jump=k + 1, x_planned=pj.x_land_m, z_planned=pj.z_land_m, surface_planned=pj.surface,
+                               planned_flight_time_s=pj.t_s)
 
 
 def _landed(js: JumpSummary | None, foot: m.FootState | None, surface_tol_m: float) -> None:

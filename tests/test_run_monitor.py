@@ -93,3 +93,26 @@ def test_the_summary_measures_a_landing_in_the_estimate_of_its_event_even_when_l
     (jump,) = summarize(records).jumps
     assert jump.x_measured == 0.503 and abs(jump.error_m - 0.003) < 1e-12
     assert abs(jump.flight_time_s - 0.3) < 1e-12
+
+
+def test_the_summary_judges_a_launch_logged_before_its_plan_against_the_plan_the_controller_adopted() -> None:
+    """The controller can adopt a plan and launch on the same tick, and the recorder may log its events before the
+    planner's Plan (two publishers): the jump still counts, against the adopted plan, not a stale earlier one."""
+    ms = 1_000_000
+    ev = t.CONTROLLER_EVENTS.key()
+    msgs: list[tuple[str, m.Message]] = [
+        (t.PLAN.key(), _plan(1, 0, [0.5, 0.9])),
+        (ev, _ev("plan_adopted", "STAGING", 0, plan_id=1.0, first_jump=0.0, n_jumps=2.0)),
+        (ev, dataclasses.replace(_ev("transition", "EXERTION", 0), stamp_ns=2 * ms)),
+        (ev, dataclasses.replace(_ev("transition", "TOUCHDOWN", 1), stamp_ns=400 * ms)),
+        (t.FOOT_STATE.key(), _foot_state(400 * ms, 0.49)),
+        (ev, _ev("plan_adopted", "STAGING", 1, plan_id=2.0, first_jump=1.0, n_jumps=2.0)),  # a replan ...
+        (ev, dataclasses.replace(_ev("transition", "EXERTION", 1), stamp_ns=800 * ms)),  # ... launched on at once
+        (t.PLAN.key(), _plan(2, 1, [0.95])),  # logged after the launch
+        (ev, dataclasses.replace(_ev("transition", "TOUCHDOWN", 2), stamp_ns=1200 * ms)),
+        (t.FOOT_STATE.key(), _foot_state(1200 * ms, 0.96)),
+    ]
+    records = [LogRecord(key, i, msg.stamp_ns, i, m.encode(msg), msg) for i, (key, msg) in enumerate(msgs)]
+    s = summarize(records, goal_x_m=0.95)
+    assert [(j.jump, j.x_planned, j.x_measured) for j in s.jumps] == [(1, 0.5, 0.49), (2, 0.95, 0.96)]
+    assert s.reached_goal
