@@ -90,8 +90,12 @@ def test_foreign_session_floods_a_secure_run_which_flies_as_if_alone(tmp_path: P
     keys = {name: {r.key for r in read_log(log, decode=False)} for name, log in logs.items()}
     assert keys["attacked"] == keys["alone"], keys["attacked"] ^ keys["alone"]  # no stop, course, sim fault...
     assert max(tk.tick for tk in read_messages(logs["attacked"], t.SIM_TICK.key())) < HUGE_TICK
-    plans = {name: [p.plan_id for p in read_messages(log, t.PLAN.key())] for name, log in logs.items()}
-    assert FORGED_PLAN_ID not in plans["attacked"] and plans["attacked"] == plans["alone"]
+    plans = {name: read_messages(log, t.PLAN.key()) for name, log in logs.items()}
+    assert FORGED_PLAN_ID not in [p.plan_id for p in plans["attacked"]]
+    # the same plans: plan ids count from each planner start's epoch (unique across restarts), so compare them
+    # from the run's first id, and the jumps themselves
+    same = {name: [(p.plan_id - ps[0].plan_id, p.first_jump, p.jumps) for p in ps] for name, ps in plans.items()}
+    assert same["attacked"] == same["alone"]
     arms = [a.operator for a in read_messages(logs["attacked"], t.ARM.key())] if t.ARM.key() in keys["attacked"] \
         else []
     assert INTRUDER not in arms
