@@ -733,6 +733,12 @@ def _any_checker() -> msgspec.msgpack.Decoder[Any]:
     return _ANY[0]
 
 
+def warm_up() -> None:
+    """Build every message type's codec now (at start-up), not on its first message: building one costs ~1-5 ms,
+    which inside a real-time loop (the first status query, the first plan) is a missed tick."""
+    _any_checker()
+
+
 def _msgspec_field(exc: Exception) -> str:
     """The field a msgspec error names (``$.hip.kp_nm_per_rad`` -> ``hip.kp_nm_per_rad``)."""
     text = str(exc)

@@ -143,6 +143,7 @@ class SetupReport:
 
 
 _state: dict[str, SetupReport] = {}  # this process's report (one process = one service)
+_freeze_count = [0]  # objects frozen by finish_startup (gc.get_freeze_count() is O(heap), too slow for a status)
 
 
 def _why(exc: OSError) -> str:
@@ -243,6 +244,7 @@ def finish_startup() -> None:
         gc.collect()
         gc.freeze()
         _state["frozen"] = report
+        _freeze_count[0] = gc.get_freeze_count()  # O(frozen objects): ~5 ms, so counted once, here
 
 
 def process_info() -> dict[str, float]:
@@ -251,7 +253,7 @@ def process_info() -> dict[str, float]:
     not freed since the last collection: a leak shows as growth), ``gc_frozen`` (objects frozen after start-up)."""
     report = _state.get("report")
     out = {"gc_disabled": float(not gc.isenabled()), "gc_pending": float(gc.get_count()[0]),
-           "gc_frozen": float(gc.get_freeze_count())}
+           "gc_frozen": float(_freeze_count[0])}  # gc.get_freeze_count() walks the heap: 5 ms
     if report is not None:
         out.update(rt_fifo=float(report.fifo), rt_priority=float(report.settings.priority if report.fifo else 0),
                    rt_refused=float(len(report.refused)))

@@ -186,6 +186,7 @@ class Service:
         self._token = self.session.liveliness().declare_token(t.ALIVE.key(self.ns, service=self.name))
         self.log.info("up (zenoh %s, connect=%s listen=%s)", self.settings.mode,
                       ",".join(self.settings.connect), ",".join(self.settings.listen))
+        m.warm_up()  # no first-use codec builds inside the loop
         realtime.finish_startup()  # the "frozen" gc policy: the start-up heap is frozen once the session is up
         return self
 

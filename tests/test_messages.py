@@ -369,3 +369,12 @@ def test_unknown_field_in_place_of_a_missing_optional_one_is_rejected() -> None:
         with pytest.raises(DecodeError) as ei:
             decode(_pack(d))
         assert ei.value.field == "bogus"
+
+
+def test_warm_up_builds_every_codec_before_the_first_message() -> None:
+    """Codecs are built at start-up (Service.__enter__), not on a type's first message inside the loop."""
+    m._CODECS.clear()
+    m._ANY.clear()
+    m.warm_up()
+    assert set(m._CODECS) == set(m.MESSAGE_TYPES.values())
+    assert m._ANY

@@ -309,3 +309,16 @@ def test_linux_sched_really_applies_fifo_to_a_thread_or_is_refused_cleanly() -> 
     finally:
         done.set()
         th.join(10.0)
+
+
+def test_process_info_never_walks_the_frozen_heap(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A status query mid-run must not cost a tick: gc.get_freeze_count() walks every frozen object (5 ms in a
+    service: it made every process miss the tick of the end-of-run status query), so the count is taken once, at
+    finish_startup, and process_info reports that."""
+    monkeypatch.setattr(realtime, "_freeze_count", [1234])
+
+    def walk() -> int:
+        raise AssertionError("process_info walked the frozen heap")
+
+    monkeypatch.setattr(gc, "get_freeze_count", walk)
+    assert realtime.process_info()["gc_frozen"] == 1234.0
