@@ -798,3 +798,26 @@ def test_a_foot_that_stops_falling_ends_flight_when_the_descent_rule_is_on() -> 
     for vz in (-0.6, 0.02):
         off.step(dataclasses.replace(flying, foot_vx_mps=0.3, foot_vz_mps=vz))
     assert off.state is State.FLIGHT
+
+
+def test_a_foot_that_stood_up_away_from_the_start_replans_the_first_jump_from_there() -> None:
+    """In real time the leg is unpowered until armed and stands up wherever it settled (6.6 cm behind the course's
+    start in `hopper run --realtime --course course0`): the first jump is replanned from the foot, not flown from
+    the start it is not at (that landed 6 cm short)."""
+    robot = robot_with(control={"feedback": "replan", "replan_drift": ReplanDrift(True, 0.01, 2)})
+    core = ControllerCore(robot, make_plan(2))
+    cmd, events = core.step(dataclasses.replace(LAUNCH, t_s=1.0, foot_x_m=-0.066, foot_z_m=0.0))
+    assert cmd.state == State.STAGING.value
+    assert cmd.replan is not None and cmd.replan.next_jump == 0 and cmd.replan.x_m == -0.066
+    assert [e.event for e in events] == ["takeoff_drift", "replan_request"]
+    answer = make_plan(2, plan_id=2)
+    answer = dataclasses.replace(answer, request_id=cmd.replan.request_id,
+                                 jumps=(dataclasses.replace(answer.jumps[0], x_takeoff_m=-0.066),
+                                        *answer.jumps[1:]))
+    _, events = core.step(dataclasses.replace(LAUNCH, t_s=1.01, foot_x_m=-0.066, foot_z_m=0.0, plan=answer))
+    assert "plan_adopted" in [e.event for e in events] and core.plan_id == 2
+    cmd, _ = core.step(dataclasses.replace(LAUNCH, t_s=1.02, foot_x_m=-0.066, foot_z_m=0.0))
+    assert cmd.state == State.EXERTION.value and cmd.replan is None
+    # at the start (within 1 cm): no replan, the course plan flies as it is
+    fresh = ControllerCore(robot, make_plan(2))
+    assert fresh.step(dataclasses.replace(LAUNCH, t_s=1.0, foot_x_m=0.005, foot_z_m=0.0))[0].state == "EXERTION"

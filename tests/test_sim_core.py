@@ -148,3 +148,24 @@ def test_two_runs_with_the_same_frames_are_identical() -> None:
     first, second = run(), run()
     assert first == second
     assert len(set(first[2::3])) > 300  # the runs really moved
+
+
+def test_real_time_stepping_answers_a_frame_with_the_state_of_now() -> None:
+    """Real time: the sim steps physics up to the frame's arrival (step_substeps), so a frame mid-tick gets the
+    state of that moment and its command acts from then on; a tick stepped in pieces is the tick stepped whole."""
+    whole, pieces = SimCore(ROBOT), SimCore(ROBOT)
+    for core in (whole, pieces):
+        send(core, torque_cmd(HIP_ID, 2.0))
+        send(core, torque_cmd(KNEE_ID, -3.0))
+    whole.step()
+    n = pieces.substeps
+    assert not pieces.step_substeps(n // 2)
+    assert pieces.tick == 0 and pieces.time_ns == (n // 2) * pieces.substep_ns
+    mid = send(pieces, CTRL[KNEE_ID].make_query())  # a query mid-tick: the state of now, not of the tick's start
+    start = send(SimCore(ROBOT), CTRL[KNEE_ID].make_query())
+    assert mid is not None and start is not None
+    assert mid[int(Register.VELOCITY)] != start[int(Register.VELOCITY)]
+    assert pieces.step_substeps(n)  # at most to the end of this tick
+    assert pieces.tick == 1 and pieces.substep_in_tick == 0 and pieces.time_ns == whole.time_ns
+    assert pieces.data.qpos.tolist() == whole.data.qpos.tolist()
+    assert pieces.data.qvel.tolist() == whole.data.qvel.tolist()

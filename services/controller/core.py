@@ -206,7 +206,7 @@ class ControllerCore:
             return self._hold("numeric", inp), events
         drift_ask, self._drift_ask = self._drift_ask, False
         if self.robot.control.feedback == "replan" and (entered is State.STAGING or drift_ask):
-            ask = self._plans.ask(self.k, inp.t_s, inp.foot_x_m, inp.foot_z_m)
+            ask = self._plans.ask(self.k, inp.t_s, inp.foot_x_m, inp.foot_z_m, drift=drift_ask)
             if ask is not None:
                 self._event(Ev.REPLAN_REQUEST, State.STAGING.value,
                             {"request_id": float(ask.request_id), "x_m": ask.x_m, "z_m": ask.z_m})

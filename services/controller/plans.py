@@ -133,10 +133,11 @@ class PlanBook:
         self.pending = None
         return p
 
-    def ask(self, k: int, t_s: float, x_m: float, z_m: float) -> ReplanAsk | None:
+    def ask(self, k: int, t_s: float, x_m: float, z_m: float, drift: bool = False) -> ReplanAsk | None:
         """A request for the rest of the course from the foot at (``x_m``, ``z_m``) before jump ``k``, now pending
-        (None before the first or after the last jump, or without a usable foot position)."""
-        if not 0 < k < len(self.jumps) or not finite(x_m, z_m):
+        (None before the first jump unless the foot ``drift``-ed off its take-off point -- it stood up away from the
+        course's start --, after the last jump, or without a usable foot position)."""
+        if not (0 < k or (drift and k == 0)) or not k < len(self.jumps) or not finite(x_m, z_m):
             return None
         rid = self._next_request
         self._next_request += 1
@@ -147,7 +148,7 @@ class PlanBook:
         """The foot's distance (m) from jump ``k``'s take-off point when it is beyond ``control.replan_drift`` and
         that jump may still ask again (the ask is counted); else None."""
         d = self.robot.control.replan_drift
-        if not d.enabled or not 0 < k < len(self.jumps) or not finite(x_m, z_m):
+        if not d.enabled or not 0 <= k < len(self.jumps) or not finite(x_m, z_m):
             return None
         j = self.jumps[k]
         drift = math.hypot(x_m - j.x_takeoff_m, z_m - j.z_takeoff_m)

@@ -75,7 +75,9 @@ class SimCore:
         self.substeps = robot.sim.substeps
         self.period_ns = round(1e9 / robot.sim.rate_hz)
         self.substep_s = self.model.opt.timestep
+        self.substep_ns = self.period_ns // self.substeps
         self.tick = 0
+        self.substep_in_tick = 0  # physics steps done of the current tick (real time only; lockstep: always 0)
         servos = robot.servos
         self.joints = {servos.hip.id: _Joint(HIP, JointUnits.from_config(servos.hip)),
                        servos.knee.id: _Joint(KNEE, JointUnits.from_config(servos.knee))}
@@ -106,11 +108,11 @@ class SimCore:
 
     @property
     def time_ns(self) -> int:
-        return self.tick * self.period_ns
+        return self.tick * self.period_ns + self.substep_in_tick * self.substep_ns
 
     @property
     def time_s(self) -> float:
-        return self.tick * self.period_ns * 1e-9
+        return self.time_ns * 1e-9
 
     @property
     def all_commanded(self) -> bool:
@@ -193,6 +195,9 @@ class SimCore:
     # ---------------------------------------------------------------------------------- time
     def step(self) -> None:
         """Advance one control period: ``substeps`` physics steps, servo torques recomputed before each."""
+        if self.substep_in_tick:  # real time, mid-tick: the rest of this tick
+            self.step_substeps(self.substeps - self.substep_in_tick)
+            return
         m, d = self.model, self.data
         qpos, qvel, qfrc = d.qpos, d.qvel, d.qfrc_applied
         t0 = self.time_s
@@ -206,3 +211,27 @@ class SimCore:
         mujoco.mj_fwdPosition(m, d)  # positions and contacts of the new state (mj_step leaves those of its start)
         self.tick += 1
         self._pending.clear()
+
+    def step_substeps(self, n: int) -> bool:
+        """Real time: advance ``n`` physics steps, at most to the end of the current tick; True if that tick ended.
+
+        A real-time sim steps up to the wall clock before it answers each frame: the reply carries the state of
+        now (not of the last tick boundary) and the frame's command acts from now on, as a servo does.  Stepping a
+        whole period at each boundary instead added 0-4 ms to the state's age and 0-4 ms before a command acted."""
+        m, d = self.model, self.data
+        qpos, qvel, qfrc = d.qpos, d.qvel, d.qfrc_applied
+        drives = [(j.dof, j.units, self.servos[sid]) for sid, j in self.joints.items()]
+        for _ in range(max(0, min(n, self.substeps - self.substep_in_tick))):
+            now = self.time_s
+            for dof, units, servo in drives:
+                tau = servo.torque_nm(units.servo_rev(qpos[dof]), units.servo_rps(qvel[dof]), now)
+                qfrc[dof] = units.joint_torque(tau)
+            mujoco.mj_step(m, d)
+            self.substep_in_tick += 1
+        mujoco.mj_fwdPosition(m, d)
+        if self.substep_in_tick < self.substeps:
+            return False
+        self.substep_in_tick = 0
+        self.tick += 1
+        self._pending.clear()
+        return True

@@ -116,6 +116,9 @@ class SimShell:
     def advance(self) -> None:
         """Step one control period and publish the tick and the truth (caller holds the lock)."""
         self.core.step()
+        self._publish_tick()
+
+    def _publish_tick(self) -> None:
         tick, now_ns = self.core.tick, self.core.time_ns
         self._tick_pub.put(m.SimTick(stamp_ns=now_ns, seq=self._tick_pub.next_seq(), tick=tick, sim_time_ns=now_ns))
         self.publish_truth()
@@ -167,28 +170,41 @@ class SimShell:
                     next_free = max(next_free + period_s, time.monotonic() - period_s)
 
     def run_realtime(self, stop: threading.Event) -> None:
-        """Answer frames as they come and step on the monotonic clock, in this one thread (no GIL hand-off between
-        a stepping and a receiving thread); the clock starts at the first frame (as in lockstep, the rig stands
-        still until the bridge talks to it).  A step more than a period late re-anchors the clock (no burst)."""
-        period_s = self.core.period_ns * 1e-9
-        deadline: float | None = None
+        """Step physics with the wall clock, in this one thread (no GIL hand-off between a stepping and a receiving
+        thread): before each frame is answered the sim steps up to now (``SimCore.step_substeps``, one physics step
+        of resolution), so the reply is the state of now and the command acts from now, as on the rig; at each tick
+        boundary it publishes the tick and the truth.  The clock starts at the first frame (as in lockstep, the rig
+        stands still until the bridge talks to it).  More than two periods behind (a stall) re-anchors the clock:
+        counted in ``overruns``, never made up in a burst."""
+        core = self.core
+        sub_ns = core.substep_ns
+        start: int | None = None  # monotonic ns of the physics step count's zero
+        done = 0  # physics steps since start
         while not stop.is_set():
-            now = time.monotonic()
-            if deadline is not None and now >= deadline:
-                with self.lock:
-                    if not self.paused:
-                        self.advance()
-                deadline += period_s
-                if time.monotonic() - deadline > period_s:
+            timeout = RECV_POLL_S
+            if start is not None:
+                boundary_ns = start + (done + core.substeps - core.substep_in_tick) * sub_ns
+                timeout = min(RECV_POLL_S, max(0.0, (boundary_ns - time.monotonic_ns()) * 1e-9))
+            msg = self.bus.recv(timeout)
+            now = time.monotonic_ns()
+            if start is not None:
+                due = (now - start) // sub_ns
+                if due - done > 2 * core.substeps:
                     self.counts["overruns"] += 1
-                    deadline = time.monotonic() + period_s
-                continue
-            msg = self.bus.recv(RECV_POLL_S if deadline is None else min(RECV_POLL_S, deadline - now))
+                    start, due = now - (done + 1) * sub_ns, done + 1
+                with self.lock:
+                    while done < due:
+                        k = min(due - done, core.substeps - core.substep_in_tick)
+                        done += k
+                        if self.paused:
+                            continue
+                        if core.step_substeps(k):
+                            self._publish_tick()
             if msg is not None:
                 with self.lock:
                     self.on_frame(msg)
-                if deadline is None:
-                    deadline = time.monotonic() + period_s
+                if start is None:
+                    start = time.monotonic_ns()
 
 
 # ------------------------------------------------------------------------------------------- CLI
