@@ -137,7 +137,7 @@ class PlanBook:
         """A request for the rest of the course from the foot at (``x_m``, ``z_m``) before jump ``k``, now pending
         (None before the first jump unless the foot ``drift``-ed off its take-off point -- it stood up away from the
         course's start --, after the last jump, or without a usable foot position)."""
-        if not (0 < k or (drift and k == 0)) or not k < len(self.jumps) or not finite(x_m, z_m):
+        if not (k > 0 or (drift and k == 0)) or not k < len(self.jumps) or not finite(x_m, z_m):
             return None
         rid = self._next_request
         self._next_request += 1
