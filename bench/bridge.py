@@ -36,7 +36,7 @@ from moteus.transport_device import Frame, TransportDevice
 
 from hopper_cli.procs import terminate
 from services.motor_bridge.core import SERVO_NAMES, AuxEncoderSource, BridgeCore, ServoReply
-from services.motor_bridge.main import make_controllers
+from services.motor_bridge.moteus_io import make_controllers
 from services.sim.model import default_start_pose
 from services.sim.servos import decode_request, encode_reply
 from shared import messages as m

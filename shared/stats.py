@@ -18,12 +18,13 @@ Two forms:
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-__all__ = ["Histogram", "Summary", "percentile", "percentiles", "summarize"]
+__all__ = ["Histogram", "Summary", "Windows", "percentile", "percentiles", "summarize"]
 
 
 def percentiles(values: Iterable[float], qs: Sequence[float]) -> list[float]:
@@ -153,3 +154,22 @@ class Histogram:
         p50, p99 = self.percentiles((0.5, 0.99))
         n = self.count
         return Summary(n, self.total / n if n else math.nan, p50, p99, float(self.max) if n else math.nan)
+
+
+class Windows:
+    """The last ``size`` durations (ns) of each named phase of a loop; :meth:`info` gives their p50 / p99 / max in
+    microseconds as ``<phase>_p50_us`` ... (a phase with no sample yet: no keys)."""
+
+    def __init__(self, phases: Iterable[str], size: int) -> None:
+        self._samples: dict[str, collections.deque[int]] = {p: collections.deque(maxlen=size) for p in phases}
+
+    def add(self, phase: str, duration_ns: int) -> None:
+        self._samples[phase].append(duration_ns)
+
+    def info(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for phase, samples in self._samples.items():
+            window = list(samples)
+            for name, v in zip(("p50", "p99", "max"), percentiles(window, (0.5, 0.99, 1.0))) if window else ():
+                out[f"{phase}_{name}_us"] = v * 1e-3
+        return out

@@ -11,7 +11,6 @@ import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import moteus
@@ -19,7 +18,7 @@ import pytest
 from moteus.protocol import Mode
 
 from services.motor_bridge.core import ServoCommand
-from services.motor_bridge.main import BridgeService
+from services.motor_bridge.moteus_io import command_frame
 from services.sim.servos import ServoParams, SimServo, decode_request
 from shared.config import CONFIG_DIR, load_robot
 
@@ -29,7 +28,7 @@ LAST_GOOD_TO_SAFE_S = 0.05  # issue 16: zero torque or damping within 50 ms of t
 
 @pytest.mark.parametrize("robot_file", ["thesis_leg_v2", "sim_tuned"])
 def test_servo_watchdog_damps_within_50_ms_of_the_bridges_last_frame(robot_file: str) -> None:
-    """The bridge's own frame (BridgeService._frame, with servos.watchdog_timeout_s) into a simulated moteus: it
+    """The bridge's own frame (moteus_io.command_frame, with servos.watchdog_timeout_s) into a simulated moteus: it
     holds the commanded torque until the watchdog, then damps (mode TIMEOUT); checked on the sim's 2 ms ticks,
     the clock of both clock modes' servos (lockstep: sim time; realtime: the sim runs on the wall clock)."""
     robot = load_robot(CONFIG_DIR / "robots" / f"{robot_file}.toml")
@@ -39,8 +38,8 @@ def test_servo_watchdog_damps_within_50_ms_of_the_bridges_last_frame(robot_file:
                                  stall_torque_nm=sim.servo_stall_torque_nm,
                                  no_load_speed_rps=sim.servo_no_load_speed_rps))
     ctl = moteus.Controller(id=robot.servos.hip.id, transport=object())
-    cmd = BridgeService._frame(SimpleNamespace(servos=robot.servos),  # type: ignore[arg-type]
-                               ctl, ServoCommand(stop=False, torque_nm=-5.19, max_torque_nm=10.0))
+    cmd = command_frame(ctl, ServoCommand(stop=False, torque_nm=-5.19, max_torque_nm=10.0),
+                        robot.servos.watchdog_timeout_s)
     arb = cmd.destination | (0x8000 if cmd.reply_required else 0) | (cmd.source << 8) | (cmd.can_prefix << 16)
     req = decode_request(arb, bytes(cmd.data), frozenset({robot.servos.hip.id}))
     assert req is not None

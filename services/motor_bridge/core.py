@@ -351,6 +351,7 @@ class BridgeCore:
         self._measured: dict[str, _Measured] = {}
         self._clamped_last_tick = False
         self._clamps_this_tick = 0
+        self.modes = dict.fromkeys(SERVO_NAMES, -1)  # the servos' last reported modes (for the events)
 
     # ---------------------------------------------------------------------------------- inputs
     def on_controller_alive(self, alive: bool) -> None:
@@ -536,6 +537,7 @@ class BridgeCore:
             return None, []
         events = self._check_faults(replies)
         state = self._joint_state(replies, stamp_ns)
+        self.modes = {"hip": state.hip_mode, "knee": state.knee_mode}
         self._remember(state.seq, stamp_ns)
         if self.armed:
             trip = self.guard.check(state)
@@ -545,6 +547,18 @@ class BridgeCore:
                 events += self._pending
                 self._pending = []
         return state, events
+
+    def on_startup_replies(self, replies: Mapping[str, ServoReply]) -> str:
+        """The replies to a start-up stop cycle: '' when both servos report STOPPED without fault, else what is
+        wrong (the bridge stops them again until they do)."""
+        self.modes = {name: r.mode for name, r in replies.items()}
+        return ", ".join(f"{name} mode {r.mode} fault {r.fault}" for name, r in replies.items()
+                         if r.mode != Mode.STOPPED or r.fault != 0)
+
+    def event_message(self, ev: Event, stamp_ns: int, seq: int, source: str) -> m.SafetyEvent:
+        """``ev`` as the bus message, with the safe state and the servos' last modes."""
+        return m.SafetyEvent(stamp_ns=stamp_ns, seq=seq, source=source, kind=ev.kind, reason=ev.reason,
+                             safe_state=self.cfg.safe_mode, hip_mode=self.modes["hip"], knee_mode=self.modes["knee"])
 
     def _check_faults(self, replies: Mapping[str, ServoReply]) -> list[Event]:
         if self.state is BridgeState.FAULTED:
