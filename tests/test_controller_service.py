@@ -249,7 +249,7 @@ def test_lockstep_holds_each_answer_until_its_plan_arrives(router: ZenohSettings
     with running(router, wait_until, robot, with_plan=False, time_mode="lockstep") as (ctl, t):
         assert "controller" in plan_wait_tokens(t.svc)  # shown from the start: no plan yet
         seq = t.send(STAGED)
-        wait_until(lambda: ctl.plan_waits == 1, what="the controller waiting for its first plan")
+        wait_until(lambda: ctl.plans.waits == 1, what="the controller waiting for its first plan")
         assert t.commands.empty()  # holds its answer (a realtime controller would send a no_plan hold)
         t.plan.put(plan())
         first = t.answer(seq)
@@ -262,12 +262,12 @@ def test_lockstep_holds_each_answer_until_its_plan_arrives(router: ZenohSettings
         req = t.replans.get(timeout=TIMEOUT)
         assert "controller" in plan_wait_tokens(t.svc)  # shown with the request, before the next estimate
         seq = t.send(LAUNCH)
-        wait_until(lambda: ctl.plan_waits == 2, what="the controller waiting for the replan")
+        wait_until(lambda: ctl.plans.waits == 2, what="the controller waiting for the replan")
         t.plan.put(plan(first_jump=1, n=1, plan_id=2, v=2.4, request_id=req.request_id + 7))  # answers another ask
         t.plan.put(plan(first_jump=1, n=1, plan_id=3, v=2.6, request_id=req.request_id))
         cmd = t.answer(seq)
         assert cmd.state == "EXERTION" and ctl.core.plan_id == 3  # launched with the answer, on the next tick
-        assert t.commands.empty() and ctl.plan_wait_timeouts == 0  # one answer per estimate: no stale re-ticks
+        assert t.commands.empty() and ctl.plans.wait_timeouts == 0  # one answer per estimate: no stale re-ticks
         wait_until(lambda: "controller" not in plan_wait_tokens(t.svc), what="the token gone")
 
 
@@ -277,8 +277,8 @@ def test_lockstep_plan_wait_times_out_and_ticks_on(router: ZenohSettings, wait_u
     robot = robot_with(lockstep_plan_wait_s=0.2)
     with running(router, wait_until, robot, with_plan=False, time_mode="lockstep") as (ctl, t):
         cmd = t.step(STAGED)
-        assert cmd.state == HOLD_LABEL and ctl.plan_wait_timeouts == 1
-        assert t.step(STAGED).state == HOLD_LABEL and ctl.plan_waits == 1
+        assert cmd.state == HOLD_LABEL and ctl.plans.wait_timeouts == 1
+        assert t.step(STAGED).state == HOLD_LABEL and ctl.plans.waits == 1
 
 
 def test_rate_trigger_repeats_the_latest_estimate_until_it_is_stale(router: ZenohSettings,

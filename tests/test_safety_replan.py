@@ -11,7 +11,7 @@ from typing import Any
 from test_controller_service import CYCLE, LAUNCH, STAGED, TIMEOUT, plan, robot_with, running
 
 from hopper_cli.run import Monitor
-from services.controller.main import REPLAN_RESEND_S
+from services.controller.inbox import REPLAN_RESEND_S
 from shared import messages as m
 from shared.zenoh_config import ZenohSettings
 
@@ -31,7 +31,7 @@ def test_an_unanswered_replan_request_is_sent_again(router: ZenohSettings, wait_
         again = t.replans.get(timeout=TIMEOUT + 2 * REPLAN_RESEND_S)
         assert (again.request_id, again.stamp_ns, again.next_jump, again.x_m) == (
             first.request_id, first.stamp_ns, first.next_jump, first.x_m) and again.seq > first.seq
-        assert ctl.replan_resends >= 1 and t.commands.empty()  # still holding its answer
+        assert ctl.plans.resends >= 1 and t.commands.empty()  # still holding its answer
         t.plan.put(plan(first_jump=1, n=1, plan_id=3, v=2.6, request_id=first.request_id))  # a planner is back
         cmd = t.answer(seq)
         assert cmd.state == "EXERTION" and ctl.core.plan_id == 3
