@@ -14,8 +14,8 @@ from services.planner.bound import CellToGo
 from services.planner.cli import as_json
 from services.planner.core import Planner, PlanOptions, plan
 from services.planner.course_model import snap_start
+from services.planner.jobs import to_message
 from services.planner.jump import JumpModel, point_height
-from services.planner.main import to_message
 from services.planner.polish import _EdgeRows, _terms
 from shared.config import (
     Course,

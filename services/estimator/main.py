@@ -26,12 +26,12 @@ from services.estimator.core import EstimatorCore
 from shared import messages as m
 from shared import topics
 from shared.config import RobotConfig
+from shared.lockstep import add_time_mode_arg
+from shared.plan_query import fetch_plan
 from shared.realtime import DeadlineStats
 from shared.runtime import Publisher, Service, setup_logging
 from shared.service_cli import add_common_args, load_common, run_main
 from shared.zenoh_config import ZenohSettings
-
-PLAN_QUERY_TIMEOUT_S = 0.5
 
 
 class EstimatorService:
@@ -57,7 +57,7 @@ class EstimatorService:
             self._pub = svc.publisher(topics.FOOT_STATE)
             svc.subscribe(topics.PLAN, self._on_plan)
             svc.subscribe(topics.JOINT_STATE, self._on_state)
-            self._fetch_plan()
+            fetch_plan(svc, self._on_plan)  # once: no planner, no reply, no wait
         except BaseException:
             svc.close()
             raise
@@ -82,12 +82,6 @@ class EstimatorService:
         with self._lock:
             self.core.set_plan(plan)
         self.svc.log.info("plan %d: %d jumps from jump %d", plan.plan_id, len(plan.jumps), plan.first_jump)
-
-    def _fetch_plan(self) -> None:
-        """Ask the planner once for its current plan (no planner: no reply, no wait)."""
-        for plan in self.svc.query(topics.PLAN_QUERY, PLAN_QUERY_TIMEOUT_S):
-            assert isinstance(plan, m.Plan)
-            self._on_plan(plan)
 
     def _info(self) -> dict[str, float]:
         with self._lock:
@@ -118,9 +112,8 @@ class EstimatorService:
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
     add_common_args(parser)
-    parser.add_argument("--time-mode", choices=["realtime", "lockstep"], default="realtime",
-                        help="realtime: account each estimate against one control period (default); lockstep: the "
-                             "sim's clock, no deadlines")
+    add_time_mode_arg(parser, "realtime", "realtime: account each estimate against one control period (default); "
+                                          "lockstep: the sim's clock, no deadlines")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -32,6 +32,7 @@ from services.sim.servos import (
     encoder_rev,
     register_values,
 )
+from shared import messages as m
 from shared.config import Course, EncoderSource, RobotConfig
 from shared.joint_units import JointUnits
 
@@ -52,6 +53,12 @@ class Truth:
     contact: bool
     pitch_pos_rad: float
     yaw_pos_rad: float
+
+    def message(self, seq: int) -> m.SimTruth:
+        """As the bus message (stamped with sim time)."""
+        return m.SimTruth(stamp_ns=self.sim_time_ns, seq=seq, sim_time_s=self.sim_time_ns * 1e-9,
+                          foot_x_m=self.foot_x_m, foot_z_m=self.foot_z_m, hip_z_m=self.hip_z_m, contact=self.contact,
+                          pitch_rad=self.pitch_pos_rad, yaw_rad=self.yaw_pos_rad)
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,6 +148,14 @@ class SimCore:
             value, rate = rates[angle]
             out[pos_reg] = encoder_rev(value, enc.sign, enc.zero_offset_rad)
             out[vel_reg] = encoder_rev(rate, enc.sign, 0.0)
+        return out
+
+    def status(self) -> dict[str, float]:
+        """Tick, sim time and each servo's mode and fault, for the status queryable."""
+        out = {"tick": float(self.tick), "sim_time_s": self.time_s}
+        for sid, servo in self.servos.items():
+            out[f"servo{sid}_mode"] = float(servo.mode)
+            out[f"servo{sid}_fault"] = float(servo.fault)
         return out
 
     def truth(self) -> Truth:

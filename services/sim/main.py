@@ -1,6 +1,6 @@
 """``hopper-sim``: the MuJoCo rig with simulated moteus servos, on the bus.
 
-The servos answer moteus CAN-FD frames on a ``hopper_zenoh`` python-can bus (sender ``sim``, channel
+The servos answer moteus CAN-FD frames on the servo link (:mod:`.links`: a ``hopper_zenoh`` python-can bus, channel
 ``servos.channel``), exactly as the real servos answer the bridge on socketcan.  Time modes:
 
 * ``lockstep`` (default, deterministic): each frame is applied and answered at once with the state at
@@ -25,25 +25,19 @@ import time
 
 import can
 
-from services.sim import fdcanusb_pty
+from services.sim.cli import build_parser
 from services.sim.core import SimCore
+from services.sim.links import can_drops, open_servo_bus
 from shared import messages as m
 from shared import topics as t
-from shared.can_cycle import CycleServerBus
-from shared.errors import ConfigError
+from shared.lockstep import Peers
 from shared.runtime import Publisher, Service, setup_logging
-from shared.service_cli import add_common_args, load_common, run_main
+from shared.service_cli import load_common, run_main
 
 log = logging.getLogger("hopper.sim")
 RECV_POLL_S = 0.05  # longest wait for a frame before checking the stop event
 BAD_LOG_INTERVAL_S = 1.0
 
-
-
-def can_drops(bus: can.BusABC) -> int:
-    """Bad CAN messages a bus dropped, with those of the bus it serves too (``CycleServerBus.inner``)."""
-    inner = getattr(bus, "inner", None)
-    return int(getattr(bus, "dropped_bad", 0)) + (can_drops(inner) if inner is not None else 0)
 
 class SimShell:
     """Owns the core, the CAN bus and the publishers; all core access is under :attr:`lock`."""
@@ -59,8 +53,7 @@ class SimShell:
         self._bad_log_next = 0.0
         self._tick_pub: Publisher[m.SimTick] = svc.publisher(t.SIM_TICK)
         self._truth_pub: Publisher[m.SimTruth] = svc.publisher(t.SIM_TRUTH)
-        self._plan_waits: set[str] = set()
-        self._plan_wait_end = 0.0  # monotonic s when the last plan wait ended
+        self._plan_waits = Peers()  # a plan-wait token's end counts as the last frame (changed_s: monotonic s)
         svc.subscribe(t.SIM_CONTROL, self.on_control)
         svc.watch_tokens(t.PLAN_WAIT, self.on_plan_wait)
 
@@ -103,14 +96,13 @@ class SimShell:
     def on_plan_wait(self, name: str, present: bool) -> None:
         """A plan-wait token came or went (zenoh callback thread): the loop waits on the planner, not stalled."""
         with self.lock:
-            (self._plan_waits.add if present else self._plan_waits.discard)(name)
-            self._plan_wait_end = time.monotonic()
+            self._plan_waits.update(name, present)
 
     def _stalled(self, now: float, last_frame: float | None, stall_s: float) -> bool:
         """Frames have flowed, and for ``stall_s`` none came and no plan wait was on."""
         if stall_s <= 0.0 or last_frame is None or self._plan_waits:
             return False
-        return now - max(last_frame, self._plan_wait_end) >= stall_s
+        return now - max(last_frame, self._plan_waits.changed_s) >= stall_s
 
     # ---------------------------------------------------------------------------------- outputs
     def advance(self) -> None:
@@ -124,22 +116,13 @@ class SimShell:
         self.publish_truth()
 
     def publish_truth(self) -> None:
-        tr = self.core.truth()
-        self._truth_pub.put(m.SimTruth(stamp_ns=tr.sim_time_ns, seq=self._truth_pub.next_seq(),
-                                       sim_time_s=tr.sim_time_ns * 1e-9, foot_x_m=tr.foot_x_m, foot_z_m=tr.foot_z_m,
-                                       hip_z_m=tr.hip_z_m, contact=tr.contact, pitch_rad=tr.pitch_pos_rad,
-                                       yaw_rad=tr.yaw_pos_rad))
+        self._truth_pub.put(self.core.truth().message(self._truth_pub.next_seq()))
 
     def info(self) -> dict[str, float]:
         """Status-queryable values: counters, tick, sim time, servo modes and faults."""
         with self.lock:
-            out = {k: float(v) for k, v in self.counts.items()}
-            out.update(tick=float(self.core.tick), sim_time_s=self.core.time_s, paused=float(self.paused))
-            out["can_dropped_bad"] = float(can_drops(self.bus))  # undecodable CAN messages (the buses')
-            for sid, servo in self.core.servos.items():
-                out[f"servo{sid}_mode"] = float(servo.mode)
-                out[f"servo{sid}_fault"] = float(servo.fault)
-            return out
+            return {**{k: float(v) for k, v in self.counts.items()}, **self.core.status(), "paused": float(self.paused),
+                    "can_dropped_bad": float(can_drops(self.bus))}  # undecodable CAN messages (the buses')
 
     # ---------------------------------------------------------------------------------- loops
     def run_lockstep(self, stop: threading.Event, stall_s: float) -> None:
@@ -207,24 +190,6 @@ class SimShell:
                     start = time.monotonic_ns()
 
 
-# ------------------------------------------------------------------------------------------- CLI
-def build_parser(parser: argparse.ArgumentParser) -> None:
-    add_common_args(parser, course=True)
-    parser.add_argument("--time-mode", choices=["lockstep", "realtime"], default="lockstep",
-                        help="lockstep: advance one period per tick of frames (default); realtime: wall clock")
-    parser.add_argument("--channel", default=None, help="CAN channel (default servos.channel)")
-    parser.add_argument("--flat", action="store_true", help="no obstacles (ignore --course)")
-    fdcanusb_pty.add_args(parser)
-
-
-def _open_bus(channel: str, endpoint: str, namespace: str | None, security: str | None = None) -> can.BusABC:
-    try:
-        return can.Bus(interface="hopper_zenoh", channel=channel, zenoh_connect=endpoint, sender="sim",
-                       namespace=namespace, zenoh_security=security)
-    except can.CanError as exc:
-        raise ConfigError("--connect", f"cannot open the CAN link: {exc}", endpoint, source="cli") from None
-
-
 def run(args: argparse.Namespace) -> int:
     setup_logging("sim", args.log_level)
     common = load_common(args)
@@ -236,14 +201,7 @@ def run(args: argparse.Namespace) -> int:
     def info() -> dict[str, float]:
         return shell.info() if shell is not None else {}
 
-    if not common.zenoh.connect:
-        raise ConfigError("--connect", "the sim's CAN link needs a router endpoint to connect to", [], source="cli")
-    pty_bus = fdcanusb_pty.open_bus(args)  # hardware rehearsal: the servos behind a simulated fdcanusb
-    bus = pty_bus if pty_bus is not None else _open_bus(channel, common.zenoh.connect[0], common.zenoh.namespace,
-                                                        str(common.zenoh.security.dir) if common.zenoh.security
-                                                        else None)
-    if pty_bus is None:  # answer the bridge on either link: a message per frame, or one per moteus cycle
-        bus = CycleServerBus(channel, common.zenoh, inner=bus)
+    bus = open_servo_bus(args, channel, common.zenoh)
     try:
         with Service("sim", common.zenoh, info=info) as svc:
             svc.install_signal_handlers()

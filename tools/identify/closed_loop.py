@@ -26,8 +26,8 @@ from services.motor_bridge.core import SERVO_NAMES, BridgeCore, ServoCommand, Se
 from services.planner.core import PlanOptions
 from services.planner.core import plan as solve_plan
 from services.planner.core import replan as solve_replan
+from services.planner.jobs import to_message
 from services.planner.jump import JumpModel, flight
-from services.planner.main import to_message
 from services.sim.core import SimCore
 from services.sim.replay import torque_writes
 from services.sim.servos import register_values
