@@ -1,10 +1,11 @@
-"""The command the core sends: PD targets + feedforward per joint, limited to the servos' torque limit."""
+"""What the core sends: the command (PD targets + feedforward per joint, limited to the servos' torque limit) and
+its events."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from services.controller.leg import finite, toward
 from services.controller.plans import ReplanAsk
@@ -27,6 +28,42 @@ class Command:
     tau_knee_nm: float
     clipped: bool
     replan: ReplanAsk | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """A transition or notable happening, with the values that triggered it and a detail word.
+
+    Names: :class:`~shared.messages.ControllerEventName`; ``jump`` is k after the event.  A ``transition`` carries
+    r, theta, foot speed and measured torques, on entry to EXERTION also v_des, v_real, force, stroke (detail: the
+    speed's source, ``plan`` or ``feedback``), on entry to TOUCHDOWN the threshold and ``placement_deg`` (detail:
+    the rule); ``hold`` (detail: the reason) and ``resume``; ``stop``; ``torque_clip`` (first tick of a clipping
+    episode); ``plan_adopted``/``_ignored``/``_rejected``; ``replan_request``/``_timeout``; ``takeoff_drift``.
+    """
+
+    event: str
+    from_state: str
+    to_state: str
+    jump: int
+    values: dict[str, float] = field(default_factory=dict)
+    detail: str = ""
+
+
+class ClipEpisodes:
+    """Counts the commands the torque limit changed; a clipping episode's first tick is worth an event."""
+
+    def __init__(self, limit_nm: float) -> None:
+        self.limit_nm = limit_nm
+        self.total = 0
+        self._clipping = False
+
+    def count(self, cmd: Command) -> dict[str, float] | None:
+        """The event values when ``cmd`` starts a clipping episode, else None."""
+        first = cmd.clipped and not self._clipping
+        self.total += cmd.clipped
+        self._clipping = cmd.clipped
+        return {"hip_tau_nm": cmd.tau_hip_nm, "knee_tau_nm": cmd.tau_knee_nm, "limit_nm": self.limit_nm,
+                "count": float(self.total)} if first else None
 
 
 def limited_command(label: str, jump: int, hip: JointTarget, knee: JointTarget, *, q: tuple[float, float],

@@ -7,30 +7,24 @@ limit comes from the robot config.  The parts: :mod:`.leg` (the polar leg state,
 each tick, so a replay of recorded joint values reproduces the rig's commands exactly), :mod:`.plans` (plan
 adoption, replan requests), :mod:`.launch` (launch speed and exertion force, ``tau = J(q)^T F``),
 :mod:`.placement` (flight foot placement), :mod:`.touchdown` (the rule that saw a landing) and :mod:`.command`
-(torque limit, target slew).  Targets are set on entry to a state; the jump index k goes up on entry to FLIGHT;
-speed thresholds are strict (``<``), radius/angle windows inclusive.
-
-Events (:class:`~shared.messages.ControllerEventName`; ``jump`` is k after the event): a ``transition`` carries
-r, theta, foot speed and measured torques, on entry to EXERTION also v_des, v_real, force, stroke (detail: the
-speed's source, ``plan`` or ``feedback``), on entry to TOUCHDOWN the threshold and ``placement_deg`` (detail:
-the rule); ``hold`` (detail: the reason) and ``resume``; ``stop``; ``torque_clip`` (first tick of a clipping
-episode); ``plan_adopted``/``_ignored``/``_rejected``; ``replan_request``/``_timeout``; ``takeoff_drift``.
-Units: Nm, rad unless a name says ``_deg``, m, m/s, s.
+(torque limit, target slew, the events: :class:`~services.controller.command.Event`), :mod:`.gates` (the hold
+check).  Targets are set on entry to a state; the jump index k goes up on entry to FLIGHT; speed thresholds are
+strict (``<``), radius/angle windows inclusive.  Units: Nm, rad unless a name says ``_deg``, m, m/s, s.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from services.controller import resume
-from services.controller.command import Command, TargetRamp, limited_command
-from services.controller.gates import AlignTimer, standing
+from services.controller.command import ClipEpisodes, Command, Event, TargetRamp, limited_command
+from services.controller.gates import AlignTimer, hold_reason, standing
 from services.controller.launch import Launcher, LaunchTable
 from services.controller.leg import LegSample, checked_targets, finite, leg_sample
 from services.controller.placement import FootPlacement
-from services.controller.plans import Offer, PlanBook, ReplanAsk, plan_usable
+from services.controller.plans import Offer, PlanBook, ReplanAsk
 from services.controller.touchdown import TouchdownRules
 from shared.config import RobotConfig, StateGains
 from shared.kinematics import LegGeometry, leg_ik
@@ -46,38 +40,27 @@ NAN = float("nan")
 
 @dataclass(frozen=True, slots=True)
 class Inputs:
-    """One tick of input.
+    """One tick of input: the controller's part of one estimate (:func:`inputs_from_estimate`; a replay of recorded
+    joint values fills the joint fields only), and what the shell knows about freshness, stops and new plans."""
 
-    :param t_s: time of this tick in s (monotonic or log time); only used for the replan deadline.
-    :param hip_pos_rad: joint angles (joint side), velocities (rad/s), measured torques (Nm), boom yaw (rad).
-    :param foot_x_m: the estimator's foot x/z in the parkour frame (m), used by the ``replan`` mode.
-    :param hip_x_m: the estimator's hip x/z in the parkour frame (m), used by the flight foot placement.
-    :param foot_vx_mps: the estimator's foot velocity in the parkour frame (m/s), used by the standing launch
-        and descent touchdown rules.
-    :param valid: False when the estimator marked the sample invalid.
-    :param age_s: age of the sample when this tick runs, measured by the shell (s).
-    :param stop: a stop request arrived (latched by the core).
-    :param plan: a Plan that arrived since the last tick, or None.
-    """
-
-    t_s: float
-    hip_pos_rad: float
+    t_s: float  # time of this tick (monotonic or log time, s); only the replan deadline and ramps use it
+    hip_pos_rad: float  # joint angles (joint side), velocities (rad/s), measured torques (Nm), boom yaw (rad)
     knee_pos_rad: float
     hip_vel_radps: float
     knee_vel_radps: float
     hip_tau_nm: float
     knee_tau_nm: float
     yaw_pos_rad: float
-    foot_x_m: float = NAN
+    foot_x_m: float = NAN  # the estimator's foot and hip in the parkour frame (m): replan, resume, placement
     foot_z_m: float = NAN
     hip_x_m: float = NAN
     hip_z_m: float = NAN
-    foot_vx_mps: float = NAN
+    foot_vx_mps: float = NAN  # the foot's velocity there (m/s): standing launch, descent touchdown rule
     foot_vz_mps: float = NAN
-    valid: bool = True
-    age_s: float = 0.0
-    stop: bool = False
-    plan: Plan | None = None
+    valid: bool = True  # False when the estimator marked the sample invalid
+    age_s: float = 0.0  # age of the sample when this tick runs, measured by the shell (s)
+    stop: bool = False  # a stop request arrived (latched by the core)
+    plan: Plan | None = None  # a Plan that arrived since the last tick
 
 
 def inputs_from_estimate(fs: FootState, t_s: float, *, age_s: float = 0.0, stop: bool = False,
@@ -87,18 +70,6 @@ def inputs_from_estimate(fs: FootState, t_s: float, *, age_s: float = 0.0, stop:
                   fs.knee_tau_nm, fs.yaw_pos_rad, foot_x_m=fs.foot_x_m, foot_z_m=fs.foot_z_m, hip_x_m=fs.hip_x_m,
                   hip_z_m=fs.hip_z_m, foot_vx_mps=fs.vx_mps, foot_vz_mps=fs.vz_mps, valid=fs.valid, age_s=age_s,
                   stop=stop, plan=plan)
-
-
-@dataclass(frozen=True, slots=True)
-class Event:
-    """A transition or notable happening, with the values that triggered it and a detail word."""
-
-    event: str
-    from_state: str
-    to_state: str
-    jump: int
-    values: dict[str, float] = field(default_factory=dict)
-    detail: str = ""
 
 
 class ControllerCore:
@@ -115,11 +86,7 @@ class ControllerCore:
         self.robot = robot
         self._leg = LegGeometry.from_config(robot.geometry)
         self._tr = robot.triggers
-        st = robot.states
-        self._gains: dict[State, StateGains] = {
-            State.STAGING: st.staging, State.EXERTION: st.exertion, State.FLIGHT: st.flight,
-            State.TOUCHDOWN: st.touchdown, State.REPOSITION: st.reposition,
-        }
+        self._gains: dict[State, StateGains] = {s: getattr(robot.states, s.name.lower()) for s in State}
         self._radius, flight_theta_deg = checked_targets(robot, self._leg)
         self._limit = robot.servos.torque_limit_nm
         self._launcher = Launcher(robot, self._radius[State.FLIGHT])
@@ -127,7 +94,7 @@ class ControllerCore:
         self._touchdown = TouchdownRules(robot.triggers)
         self.state = State.STAGING
         self.k = 0
-        self.clip_count = 0
+        self._clips = ClipEpisodes(self._limit)
         self._target: tuple[float, float] | None = None
         self._force = (0.0, 0.0)
         self._align = AlignTimer(robot.triggers.align_timeout)
@@ -139,7 +106,6 @@ class ControllerCore:
         self._hold_reason = ""
         self._hold_q: tuple[float, float] | None = None
         self._last_q: tuple[float, float] | None = None
-        self._clipping = False
         self._events: list[Event] = []
         self._joining: Plan | None = None  # a fresh core's first plan, until the foot is at one of its take-offs
         self._join_refused = ""
@@ -162,6 +128,11 @@ class ControllerCore:
         """The id of the replan request the core waits on (the launch waits for its answer), or None."""
         p = self._plans.pending
         return None if p is None else p.request_id
+
+    @property
+    def clip_count(self) -> int:
+        """Ticks whose command the torque limit changed."""
+        return self._clips.total
 
     @property
     def hold_reason(self) -> str:
@@ -190,7 +161,10 @@ class ControllerCore:
         late = self._plans.timed_out(inp.t_s)
         if late is not None:
             self._event(Ev.REPLAN_TIMEOUT, self.state.value, {"request_id": float(late.request_id)})
-        reason = self._hold_check(inp)
+        reason = hold_reason((inp.hip_pos_rad, inp.knee_pos_rad, inp.hip_vel_radps, inp.knee_vel_radps,
+                              inp.hip_tau_nm, inp.knee_tau_nm, inp.yaw_pos_rad), stopped=self._stopped,
+                             valid=inp.valid, age_s=inp.age_s, staleness_s=self.robot.control.input_staleness_s,
+                             has_plan=self.plan_id >= 0)
         if reason:
             return self._hold(reason, inp), events
         if self._hold_reason:
@@ -228,23 +202,19 @@ class ControllerCore:
         self._event(Ev(verdict.value), self.state.value, values)
 
     def _join(self, inp: Inputs) -> None:
-        """A fresh core's first plan: fly it from the jump the foot stands at, never the course again from jump 0
-        (:mod:`services.controller.resume`); hold while the foot is at no take-off point of it.  Inputs without a
-        foot position (a rig without boom encoders) cannot be judged: there a course plan is flown from its start."""
+        """A fresh core's first plan: fly it from the jump the foot stands at (:func:`.resume.join`), or hold."""
         plan = self._joining
         assert plan is not None
-        if not inp.valid:  # wait for an estimate to judge by
-            return
-        d = resume.decide(plan, inp.foot_x_m, inp.foot_z_m, self.robot.control.resume_tol_m)
-        if finite(inp.foot_x_m, inp.foot_z_m) and d.action == "refuse":
-            if d.reason != self._join_refused:
+        step, d = resume.join(plan, inp.valid, inp.foot_x_m, inp.foot_z_m, self.robot.control.resume_tol_m)
+        if step in ("wait", "refuse"):
+            if step == "refuse" and d.reason != self._join_refused:
                 self._join_refused = d.reason
                 self._event(Ev.RESUME_REFUSED, HOLD_LABEL, {"plan_id": float(plan.plan_id)}, detail=d.reason)
             return
         self._joining = None
-        if not finite(inp.foot_x_m, inp.foot_z_m) or (d.action == "start" and plan.first_jump == 0):
+        if step == "offer":
             self._offer_plan(plan, inp.t_s)
-        elif not plan_usable(plan):
+        elif step == "reject":
             self._event(Ev.PLAN_REJECTED, self.state.value, {"plan_id": float(plan.plan_id)})
         else:
             self._plans.resume(plan)
@@ -255,18 +225,6 @@ class ControllerCore:
                 "t_s": inp.t_s, "resumed_at_jump": float(d.next_jump)})
 
     # ------------------------------------------------------------------------------ safety
-    def _hold_check(self, inp: Inputs) -> str:
-        if self._stopped:
-            return "stop"
-        if not inp.valid or not finite(inp.hip_pos_rad, inp.knee_pos_rad, inp.hip_vel_radps,
-                                       inp.knee_vel_radps, inp.hip_tau_nm, inp.knee_tau_nm, inp.yaw_pos_rad):
-            return "invalid"
-        if not inp.age_s <= self.robot.control.input_staleness_s:  # NaN age counts as stale
-            return "stale"
-        if self.plan_id < 0:
-            return "no_plan"
-        return ""
-
     def _hold(self, reason: str, inp: Inputs) -> Command:
         """Safe posture: REPOSITION gains at the current joint target, else where the leg is (or last was)."""
         if reason != self._hold_reason:
@@ -366,9 +324,8 @@ class ControllerCore:
         st = self.state
         g = self._gains[st]
         if st is State.EXERTION:  # tau = J(q)^T F with J of this tick's measured angles
-            fa, fb = self._force
-            tau_ff = (leg.j00 * fa + leg.j10 * fb, leg.j01 * fa + leg.j11 * fb)
-            return self._finish(st.value, (inp.hip_pos_rad, inp.knee_pos_rad), tau_ff, inp, kp=g.kp, kd=g.kd)
+            return self._finish(st.value, (inp.hip_pos_rad, inp.knee_pos_rad), leg.jt_force(*self._force), inp,
+                                kp=g.kp, kd=g.kd)
         if st is State.FLIGHT and self._placement is not None:
             theta = self._placement.step(inp.t_s, (inp.hip_x_m, inp.hip_z_m), (inp.foot_x_m, inp.foot_z_m),
                                          (leg.r_m, leg.theta_rad))
@@ -386,11 +343,7 @@ class ControllerCore:
                               JointTarget(q_des[1], 0.0, kp[1], kd[1], tau_ff[1]),
                               q=(inp.hip_pos_rad, inp.knee_pos_rad), qd=(inp.hip_vel_radps, inp.knee_vel_radps),
                               limit_nm=self._limit, fold=self.robot.servos.pd_in == "bridge")
-        if cmd.clipped:
-            self.clip_count += 1
-            if not self._clipping:
-                self._event(Ev.TORQUE_CLIP, label, {"hip_tau_nm": cmd.tau_hip_nm, "knee_tau_nm": cmd.tau_knee_nm,
-                                                    "limit_nm": self._limit, "count": float(self.clip_count)},
-                            from_state=label)
-        self._clipping = cmd.clipped
+        first = self._clips.count(cmd)
+        if first:
+            self._event(Ev.TORQUE_CLIP, label, first, from_state=label)
         return cmd

@@ -1,4 +1,5 @@
-"""Two optional conditions of the STAGING and REPOSITION triggers (off in the thesis)."""
+"""The hold check of every tick, and two optional conditions of the STAGING and REPOSITION triggers (off in the
+thesis)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,19 @@ import math
 
 from services.controller.leg import finite
 from shared.config import AlignTimeout, StandingLaunch
+
+
+def hold_reason(values: tuple[float, ...], *, stopped: bool, valid: bool, age_s: float, staleness_s: float,
+                has_plan: bool) -> str:
+    """Why this tick holds the safe posture ('' when it runs): a latched stop, an invalid or non-finite sample
+    (``values``: the joint values and boom yaw), a stale one (a NaN age counts as stale), no plan yet."""
+    if stopped:
+        return "stop"
+    if not valid or not finite(*values):
+        return "invalid"
+    if not age_s <= staleness_s:
+        return "stale"
+    return "" if has_plan else "no_plan"
 
 
 def standing(cfg: StandingLaunch, foot_vx_mps: float, foot_vz_mps: float) -> bool:

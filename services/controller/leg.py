@@ -23,6 +23,10 @@ class LegSample:
     j10: float
     j11: float
 
+    def jt_force(self, fa: float, fb: float) -> tuple[float, float]:
+        """The joint torques ``tau = J(q)^T F`` (Nm) of the foot force (``fa``, ``fb``) (N) at this sample."""
+        return (self.j00 * fa + self.j10 * fb, self.j01 * fa + self.j11 * fb)
+
 
 def leg_sample(q1: float, q2: float, qd1: float, qd2: float, *, l1: float, l2: float) -> LegSample:
     """r, theta = arccos(-b/r), |J q_dot| and J from joint angles (rad), velocities (rad/s), links (m)."""

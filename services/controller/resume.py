@@ -9,7 +9,9 @@ plan's take-off points (the course start for jump 0, each landing for the next j
   (its global index, so events, replans and the run's bookkeeping keep their jump numbers);
 - ``refuse``: the foot is at none of them (between jumps, past the goal, no valid estimate): hold, no jump.
 
-Pure: no clock, no I/O.
+:func:`join` is the core's step while it joins: wait for a valid estimate, refuse (hold), offer the plan as a
+plan of the course (the foot at its start, or no foot position to judge by: a rig without boom encoders flies a
+course plan from its start), reject an unusable plan, or resume at a later jump.  Pure: no clock, no I/O.
 """
 
 from __future__ import annotations
@@ -18,9 +20,12 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from services.controller.leg import finite
+from services.controller.plans import plan_usable
 from shared.messages import Plan
 
 Action = Literal["start", "resume", "refuse"]
+JoinStep = Literal["wait", "refuse", "offer", "reject", "resume"]
 
 
 @dataclass(frozen=True)
@@ -50,3 +55,16 @@ def decide(plan: Plan, foot_x_m: float, foot_z_m: float, tol_m: float) -> Decisi
         return Decision("start", k, f"{where}: at the take-off of plan {plan.plan_id}'s first jump {k + 1}")
     return Decision("resume", k, f"{where}: resuming plan {plan.plan_id} at jump {k + 1} of "
                                  f"{plan.first_jump + len(plan.jumps)}")
+
+
+def join(plan: Plan, valid: bool, foot_x_m: float, foot_z_m: float, tol_m: float) -> tuple[JoinStep, Decision]:
+    """A fresh core's step with its first ``plan`` on an estimate (``valid``, foot at ``foot_x/z_m``)."""
+    if not valid:  # wait for an estimate to judge by
+        return "wait", Decision("refuse", -1, "no valid estimate yet")
+    d = decide(plan, foot_x_m, foot_z_m, tol_m)
+    known = finite(foot_x_m, foot_z_m)
+    if known and d.action == "refuse":
+        return "refuse", d
+    if not known or (d.action == "start" and plan.first_jump == 0):
+        return "offer", d
+    return ("reject" if not plan_usable(plan) else "resume"), d
