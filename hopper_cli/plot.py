@@ -44,24 +44,19 @@ from shared.config import (
 )
 from shared.errors import HopperError
 from shared.flight import FlightModel
+from shared.landings import contact_touchdowns, label_touchdowns, landings
 from shared.mcap_io import read_log
 from shared.messages import HOLD_LABEL
-from shared.messages import ControllerEventName as Ev
 from shared.messages import ControllerState as State
 
 FIGURES = ("trajectory.png", "torques.png", "foot_xz.png")
 WANTED = (t.JOINT_STATE, t.FOOT_STATE, t.JOINT_COMMAND, t.SIM_TRUTH, t.PLAN, t.COURSE, t.CONTROLLER_EVENTS)
-TOUCHDOWN = State.TOUCHDOWN
-FLIGHT = State.FLIGHT
-CYCLE = tuple(State)
-TRANSITION_EVENT = Ev.TRANSITION
 STATE_COLOURS = {State.STAGING: "tab:blue", State.EXERTION: "tab:red", State.FLIGHT: "tab:green",
                  State.TOUCHDOWN: "tab:orange", State.REPOSITION: "tab:purple", HOLD_LABEL: "tab:gray"}
 SPARE_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 ARC_POINTS = 60
 ARC_MISMATCH_WARN_M = 0.02
 CLOCK_SLACK_S = 1.0
-MIN_AIRBORNE_S = 0.1  # contact lost for less than this is stance flicker, not a flight
 SAME_CLOCK_FRACTION = 0.9
 
 
@@ -294,49 +289,20 @@ def _measured_tau(data: dict[type, _Stamped], base: _TimeBase) -> tuple[np.ndarr
             np.array([j.knee_tau_nm for j in joints.msgs])[order])
 
 
-def _is_landing(e: m.ControllerEvent) -> bool:
-    return e.event == TRANSITION_EVENT and e.from_state.upper() == FLIGHT and e.to_state.upper() == TOUCHDOWN
-
-
-def _landing_indices(states: Sequence[str]) -> list[int]:
-    """Indices of the labels where FLIGHT turns into TOUCHDOWN; labels outside the jump cycle (HOLD) are skipped."""
-    out, last = [], ""
-    for i, s in enumerate(states):
-        if s not in CYCLE:
-            continue
-        if s == TOUCHDOWN and last == FLIGHT:
-            out.append(i)
-        last = s
-    return out
-
-
 def _touchdown_times(data: dict[type, _Stamped], commands: Commands | None,
                      base: _TimeBase) -> list[tuple[float, int]]:
     """(time [s], log time [ns]) of each measured landing (FLIGHT -> TOUCHDOWN): the commands' state labels (timed
     by the state they answer), else the controller's transition events, else the estimator's contact edges."""
     if commands is not None:
-        return [(float(commands.t_s[i]), int(commands.log_ns[i])) for i in _landing_indices(commands.states)]
+        return [(float(commands.t_s[i]), int(commands.log_ns[i])) for i in label_touchdowns(commands.states)]
     events = data.get(m.ControllerEvent, _Stamped())
-    landings = [(e, ln) for e, ln in zip(events.msgs, events.log_ns) if _is_landing(e)]
-    if landings:
-        ts = base.times([e.stamp_ns for e, _ in landings], [ln for _, ln in landings])
-        return sorted((float(tt), ln) for tt, (_, ln) in zip(ts, landings))
+    landed = landings(zip(events.msgs, events.log_ns), event=lambda p: p[0])
+    if landed:
+        ts = base.times([e.stamp_ns for e, _ in landed], [ln for _, ln in landed])
+        return sorted((float(tt), ln) for tt, (_, ln) in zip(ts, landed))
     feet = data.get(m.FootState, _Stamped())
-    return _contact_landings(sorted(zip(feet.msgs, feet.log_ns), key=lambda p: p[0].stamp_ns), base.t0_ns)
-
-
-def _contact_landings(pairs: Sequence[tuple[m.FootState, int]], t0_ns: int) -> list[tuple[float, int]]:
-    """Contact rising edges after at least MIN_AIRBORNE_S without contact (stance flicker is no landing)."""
-    out: list[tuple[float, int]] = []
-    lift_ns: int | None = None
-    for f, ln in pairs:
-        if not f.contact:
-            lift_ns = f.stamp_ns if lift_ns is None else lift_ns
-            continue
-        if lift_ns is not None and f.stamp_ns - lift_ns >= MIN_AIRBORNE_S * 1e9:
-            out.append(((f.stamp_ns - t0_ns) * 1e-9, ln))
-        lift_ns = None
-    return out
+    edges = contact_touchdowns(sorted(zip(feet.msgs, feet.log_ns), key=lambda p: p[0].stamp_ns))
+    return [((f.stamp_ns - base.t0_ns) * 1e-9, ln) for f, ln in edges]
 
 
 def _touchdowns(times: list[tuple[float, int]], foot: Track) -> list[Touchdown]:

@@ -35,6 +35,7 @@ from shared import topics as t
 from shared.arming import ArmWatch, arm_bridge
 from shared.config import RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
+from shared.landings import JumpBook
 from shared.mcap_io import read_log, repair
 from shared.messages import ControllerEventName as Ev
 from shared.messages import ControllerState as State
@@ -86,11 +87,8 @@ class Monitor:
     finished: threading.Event = field(default_factory=threading.Event)
     failure: str = ""
     lines: list[str] = field(default_factory=list)
-    _launched: dict[int, int] = field(default_factory=dict)  # jump index -> id of the plan it was launched on
-    _plans: dict[int, m.Plan] = field(default_factory=dict)  # every plan seen, by id
-    # the plan the controller flies: the last it adopted (its event may come before the plan itself), or the first
-    # plan seen before any adoption
-    _adopted_id: int = -1
+    # the plan each jump was launched on: the one the controller adopted (its event may come before the plan itself)
+    _book: JumpBook = field(default_factory=JumpBook)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     surface_tol_m: float = SURFACE_TOL_M
     watched: set[str] = field(default_factory=set)  # the services this run started: only their deaths fail it
@@ -99,9 +97,7 @@ class Monitor:
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
-            self._plans[plan.plan_id] = plan
-            if self._adopted_id < 0:
-                self._adopted_id = plan.plan_id
+            self._book.on_plan(plan)
             if plan.status == "infeasible":
                 self.fail(f"the planner found no plan: {plan.message}")
             else:
@@ -109,21 +105,19 @@ class Monitor:
                          f"total flight {plan.objective_s:.4f} s, status {plan.status}, gap {plan.gap:.1e}")
 
     def on_event(self, ev: m.ControllerEvent) -> None:
-        if ev.event == Ev.PLAN_ADOPTED:  # the controller's plan: its jumps and their number count (a replan can
-            with self._lock:            # add or drop jumps; a plan the controller ignored counts for nothing)
-                self._adopted_id = round(ev.values.get("plan_id", -1.0))
-                if "n_jumps" in ev.values:
-                    self.n_jumps = round(ev.values["n_jumps"])
+        with self._lock:  # the controller's plan: its jumps and their number count (a replan can add or drop
+            landing = self._book.on_event(ev)  # jumps; a plan the controller ignored counts for nothing)
+            if ev.event == Ev.PLAN_ADOPTED and self._book.n_jumps is not None:
+                self.n_jumps = self._book.n_jumps
+        if ev.event == Ev.PLAN_ADOPTED:
             self.plan_adopted.set()
             return
         if ev.event != Ev.TRANSITION:
             return
         with self._lock:
             self.state, self.jump = ev.to_state, ev.jump
-            if ev.to_state == State.EXERTION:  # the plan itself may still be on its way: looked up at the touchdown
-                self._launched[ev.jump] = self._adopted_id
-            if ev.to_state == State.TOUCHDOWN:
-                self._touchdown(ev.jump)
+            if landing is not None:  # the plan it was launched on may have come after the launch: looked up now
+                self._touchdown(landing.k + 1)
             # done once the last landing has settled (REPOSITION); the final alignment to the last staging
             # angle moves no further along the course (and never ends after a backflip)
             if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state in (State.REPOSITION, State.STAGING):
@@ -131,11 +125,8 @@ class Monitor:
 
     def planned(self, k: int) -> tuple[float, float]:
         """Planned landing (x, z in m) of jump index ``k`` on the plan it was launched on; NaN if unknown."""
-        plan = self._plans.get(self._launched.get(k, -1))
-        if plan is None or not 0 <= k - plan.first_jump < len(plan.jumps):
-            return math.nan, math.nan
-        pj = plan.jumps[k - plan.first_jump]
-        return pj.x_land_m, pj.z_land_m
+        pj = self._book.planned(k)
+        return (math.nan, math.nan) if pj is None else (pj.x_land_m, pj.z_land_m)
 
     def _touchdown(self, jump: int) -> None:
         """Report the landing of ``jump`` (1-based); a landing off the planned surface ends the run."""
@@ -340,7 +331,7 @@ def _arm(svc: Service, mon: Monitor, pg: ProcessGroup, say: Callable[[str], None
                 raise HopperError(f"not armed: no sign of {what} within {timeout_s:.0f} s")
     watch = ArmWatch()
     svc.subscribe(t.BRIDGE_EVENTS, watch.on_event)
-    answer = arm_bridge(svc, watch, f"hopper run: bridge ready, plan {mon._adopted_id} adopted",
+    answer = arm_bridge(svc, watch, f"hopper run: bridge ready, plan {mon._book.adopted_id} adopted",
                         timeout_s=max(1.0, deadline - time.monotonic()), operator="hopper run")
     say(f"armed: {answer.reason}")
 

@@ -12,6 +12,7 @@ from typing import Any
 
 from shared import messages as m
 from shared import topics as t
+from shared.landings import JumpBook
 from shared.mcap_io import LogRecord
 from shared.messages import ControllerEventName as Ev
 from shared.messages import ControllerState as State
@@ -166,13 +167,10 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
     """Build the summary from a log's records (in log-time order)."""
     s = RunSummary()
     plan: m.Plan | None = None
-    plans: dict[int, m.Plan] = {}  # every plan logged, by id
-    adopted_id = -1  # the plan the controller flies (its plan_adopted event may be logged before the plan itself)
-    launched: dict[int, int] = {}  # jump index -> id of the plan it was launched on, until that plan is logged
+    book = JumpBook()  # which plan each jump was launched on, lift-offs and landings (shared/landings.py)
     last_foot: m.FootState | None = None
     foot_by_stamp: dict[int, m.FootState] = {}
     jumps: dict[int, JumpSummary] = {}
-    launch_time: dict[int, int] = {}
     touchdowns: dict[int, int] = {}  # event stamp -> jump index, for a touchdown whose FootState is not logged yet
     last_seq: dict[str, int] = {}
     first_ns = last_ns = None
@@ -201,10 +199,8 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
                 s.n_planned = msg.first_jump + len(msg.jumps)  # a replan may change the number of jumps
             plan = msg
         if isinstance(msg, m.Plan):
-            plans[msg.plan_id] = msg
-            for k in [k for k, pid in launched.items() if pid == msg.plan_id]:  # launched before its plan was logged
+            for k in book.on_plan(msg):  # launched before its plan was logged
                 _launch(jumps, k, msg)
-                del launched[k]
         elif isinstance(msg, m.FootState):
             last_foot = msg
             foot_by_stamp[msg.stamp_ns] = msg
@@ -220,31 +216,24 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
             js.peak_tau_knee_nm = max(js.peak_tau_knee_nm, abs(tk))
         elif isinstance(msg, m.SafetyEvent):
             s.safety_events[msg.kind] = s.safety_events.get(msg.kind, 0) + 1
-        elif isinstance(msg, m.ControllerEvent) and msg.event == Ev.PLAN_ADOPTED:
-            adopted_id = round(msg.values.get("plan_id", -1.0))
-        elif isinstance(msg, m.ControllerEvent) and msg.event == Ev.TRANSITION:
-            if msg.to_state == State.EXERTION:
-                # judged against the plan the controller adopted (the last plan logged if it names none)
-                launch_plan = plans.get(adopted_id) if adopted_id >= 0 else plan
+        elif isinstance(msg, m.ControllerEvent):
+            landing = book.on_event(msg)
+            if msg.event == Ev.TRANSITION and msg.to_state == State.EXERTION:
+                launch_plan = book.plan_of(msg.jump)  # the adopted plan (else the last logged), once it is logged
                 if launch_plan is not None:
                     _launch(jumps, msg.jump, launch_plan)
-                elif adopted_id >= 0:
-                    launched[msg.jump] = adopted_id  # that plan is not logged yet: filled in when it is
                 active = msg.jump
-            elif msg.to_state == State.FLIGHT:
-                launch_time[msg.jump - 1] = msg.stamp_ns
-            elif msg.to_state == State.TOUCHDOWN:
-                j = msg.jump - 1
-                js_opt = jumps.get(j)
-                if js_opt is not None and j in launch_time:
-                    js_opt.flight_time_s = (msg.stamp_ns - launch_time[j]) * 1e-9
+            elif landing is not None:
+                js_opt = jumps.get(landing.k)
+                if js_opt is not None and math.isfinite(landing.flight_time_s):
+                    js_opt.flight_time_s = landing.flight_time_s
                 # the estimate the controller saw the landing in (the event carries its stamp); the recorder may
                 # log the event before that estimate
                 foot = foot_by_stamp.get(msg.stamp_ns)
                 if foot is not None:
                     _landed(js_opt, foot, surface_tol_m)
                 else:
-                    touchdowns[msg.stamp_ns] = j
+                    touchdowns[msg.stamp_ns] = landing.k
                     _landed(js_opt, last_foot, surface_tol_m)  # until that estimate comes (none: the log ended)
     s.jumps = [jumps[k] for k in sorted(jumps)]
     s.safe_state_events = s.safety_events.get("safe_state", 0)

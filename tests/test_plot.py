@@ -18,6 +18,7 @@ from hopper_cli import plot
 from shared import messages as m
 from shared import topics as t
 from shared.config import load_course, load_robot
+from shared.landings import contact_touchdowns, label_touchdowns
 from shared.mcap_io import McapLogWriter
 from shared.typed_config import override
 
@@ -359,7 +360,7 @@ def test_make_plots_takes_a_course_by_name(full_log: Path, tmp_path: Path) -> No
 def test_a_hold_inside_touchdown_is_not_a_second_landing() -> None:
     labels = ["STAGING", "EXERTION", "FLIGHT", "TOUCHDOWN", "HOLD", "TOUCHDOWN", "REPOSITION", "HOLD", "STAGING",
               "EXERTION", "FLIGHT", "HOLD", "TOUCHDOWN", "TOUCHDOWN"]
-    assert plot._landing_indices(labels) == [3, 12]
+    assert label_touchdowns(labels) == [3, 12]
 
 
 def test_contact_flicker_in_stance_is_not_a_landing() -> None:
@@ -372,5 +373,5 @@ def test_contact_flicker_in_stance_is_not_a_landing() -> None:
     # stance with two 20 ms dropouts, a 400 ms flight, stance again
     contact = [True] * 100 + [False] * 4 + [True] * 50 + [False] * 4 + [True] * 50 + [False] * 80 + [True] * 50
     pairs = [foot(5 * i, c) for i, c in enumerate(contact)]
-    landings = plot._contact_landings(pairs, 0)
+    landings = [(f.stamp_ns * 1e-9, ms) for f, ms in contact_touchdowns(pairs)]
     assert [round(ts, 3) for ts, _ in landings] == [5 * (100 + 4 + 50 + 4 + 50 + 80) * 1e-3]
