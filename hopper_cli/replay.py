@@ -29,22 +29,20 @@ import functools
 import logging
 import math
 import queue
-import signal
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 
 import zenoh
 
 from hopper_cli.logtools import log_keys, retarget_key, split_key
 from shared import messages as m
 from shared import topics as t
-from shared.errors import DecodeError, HopperError
+from shared.errors import HopperError
 from shared.mcap_io import McapLogWriter, read_log
-from shared.runtime import Service, setup_logging, wait_alive
+from shared.runtime import Publisher, Service, service_status, setup_logging, stop_on_signals, wait_alive
 from shared.service_cli import add_log_level_arg
 from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_args
 
@@ -157,23 +155,11 @@ def _routes(path: Path, keep: Callable[[str, t.Topic], bool], to_ns: str | None,
     return out
 
 
-def _declare(session: zenoh.Session, topic: t.Topic, key: str) -> zenoh.Publisher:
-    """A publisher with the registry's QoS for ``topic``."""
-    cc = zenoh.CongestionControl.BLOCK if topic.block else zenoh.CongestionControl.DROP
-    return session.declare_publisher(key, encoding="application/msgpack", congestion_control=cc,
-                                     priority=getattr(zenoh.Priority, topic.priority), express=topic.express)
-
-
-def _matched(pub: zenoh.Publisher) -> bool:
-    status = pub.matching_status
-    return bool(getattr(status, "matching", status))
-
-
-def _wait_matching(pubs: dict[str, zenoh.Publisher], timeout_s: float) -> list[str]:
+def _wait_matching(pubs: dict[str, Publisher[m.Message]], timeout_s: float) -> list[str]:
     """Wait until every publisher has a subscriber (or the timeout); returns the keys without one."""
     deadline = time.monotonic() + timeout_s
     while True:
-        missing = [k for k, p in pubs.items() if not _matched(p)]
+        missing = [k for k, p in pubs.items() if not p.has_subscribers()]
         if not missing or time.monotonic() >= deadline:
             return missing
         time.sleep(POLL_S)  # poll interval of a bounded condition wait
@@ -212,7 +198,7 @@ def replay(path: str | Path, settings: ZenohSettings, *, speed: float | None = 1
         raise HopperError(f"{p}: no replayable messages (check --topics)")
     stats = ReplayStats()
     with Service("replay", settings) as svc:
-        pubs = {r.key: _declare(svc.session, r.topic, r.key) for r in routes.values()}
+        pubs: dict[str, Publisher[m.Message]] = {r.key: Publisher(svc, r.topic, r.key) for r in routes.values()}
         unmatched = _wait_matching(pubs, match_timeout_s)
         if unmatched:
             log.info("no subscriber yet for %s; replaying anyway", ", ".join(unmatched))
@@ -226,7 +212,7 @@ def replay(path: str | Path, settings: ZenohSettings, *, speed: float | None = 1
             if (delay > 0 and stop.wait(delay)) or stop.is_set():
                 break
             key = routes[rec.key].key
-            pubs[key].put(rec.payload)
+            pubs[key].put_raw(rec.payload)
             stats.published[key] = stats.published.get(key, 0) + 1
         stats.wall_s = time.monotonic() - t_start
     return stats
@@ -284,13 +270,7 @@ class _Outputs:
 
 
 def _status(svc: Service, name: str, timeout_s: float = STATUS_TIMEOUT_S) -> m.ServiceStatus | None:
-    for rep in svc.session.get(t.STATUS.key(svc.ns, service=name), timeout=timeout_s):
-        if rep.ok is not None:
-            try:
-                return m.decode(rep.ok.payload.to_bytes(), m.ServiceStatus)
-            except DecodeError:
-                return None
-    return None
+    return service_status(svc.session, name, svc.ns, timeout_s)
 
 
 class _ServiceReplay:
@@ -305,7 +285,7 @@ class _ServiceReplay:
         self._uncounted: set[str] = set()
         self._misses = 0
 
-    def start(self, pubs: dict[str, zenoh.Publisher], alive_timeout_s: float) -> None:
+    def start(self, pubs: dict[str, Publisher[m.Message]], alive_timeout_s: float) -> None:
         """Wait for the service, its input subscriptions and a status round trip; note its receive counters."""
         missing = wait_alive(self.svc.session, {self.name}, alive_timeout_s, self.svc.ns)
         if missing:
@@ -377,7 +357,7 @@ def replay_service(path: str | Path, service: str, out: str | Path, settings: Ze
     t_start = time.monotonic()
     with Service(f"replay-{service}", settings) as svc, McapLogWriter(out) as writer:
         outputs = _Outputs(svc, io, writer)
-        pubs = {r.key: _declare(svc.session, r.topic, r.key) for r in routes.values()}
+        pubs: dict[str, Publisher[m.Message]] = {r.key: Publisher(svc, r.topic, r.key) for r in routes.values()}
         run = _ServiceReplay(svc, service, io, outputs, io.timeout_s if timeout_s is None else timeout_s)
         run.start(pubs, alive_timeout_s)
         run.result.ignored = outputs.discard()
@@ -391,7 +371,7 @@ def replay_service(path: str | Path, service: str, out: str | Path, settings: Ze
             outputs.until(time.monotonic() + pacer.delay_s(rec.log_time_ns))
             route = routes[rec.key]
             outputs.log_ns = rec.log_time_ns + 1
-            pubs[route.key].put(rec.payload)
+            pubs[route.key].put_raw(rec.payload)
             if with_inputs:
                 writer.write(route.key, rec.payload, rec.log_time_ns, rec.publish_time_ns, rec.sequence)
             run.result.inputs += 1
@@ -443,24 +423,12 @@ def _check_args(args: argparse.Namespace) -> None:
         raise HopperError(f"{args.record}: the recording must not overwrite the replayed log")
 
 
-def _stop_on_signals() -> threading.Event:
-    """An event that SIGINT and SIGTERM set (the replay then ends cleanly, closing its log)."""
-    stop = threading.Event()
-
-    def _handler(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
-    return stop
-
-
 def run(args: argparse.Namespace) -> int:
     _check_args(args)
     setup_logging("replay", args.log_level)
     settings = settings_from_args(args)
     speed = None if args.fast else args.speed
-    stop = _stop_on_signals()
+    stop = stop_on_signals(threading.Event())  # the replay then ends cleanly, closing its log
     if args.service:
         res = replay_service(args.log, args.service, args.record, settings, timeout_s=args.timeout,
                              lockstep=not args.no_lockstep, speed=speed, with_inputs=args.with_inputs, stop=stop)

@@ -213,13 +213,7 @@ class Service:
 
     def install_signal_handlers(self) -> None:
         """SIGINT and SIGTERM set :attr:`stop_event` (main thread only)."""
-
-        def _handler(signum: int, frame: FrameType | None) -> None:
-            self.log.info("signal %s: stopping", signal.Signals(signum).name)
-            self.stop_event.set()
-
-        signal.signal(signal.SIGINT, _handler)
-        signal.signal(signal.SIGTERM, _handler)
+        stop_on_signals(self.stop_event, self.log)
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until stopped; True if the stop event fired."""
@@ -417,9 +411,30 @@ def wait_alive(session: zenoh.Session, services: set[str], timeout: float, names
     return missing
 
 
-def query_status(session: zenoh.Session, namespace: str | None = None, timeout: float = 1.0) -> Iterator[Any]:
-    """Every service's :class:`ServiceStatus` (bad replies are skipped)."""
-    for rep in session.get(t.STATUS.pattern(namespace), target=zenoh.QueryTarget.ALL,
+def stop_on_signals(stop: threading.Event, log: logging.Logger | None = None) -> threading.Event:
+    """SIGINT and SIGTERM set ``stop`` (main thread only; ``log`` says which signal); returns ``stop``."""
+
+    def _handler(signum: int, frame: FrameType | None) -> None:
+        if log is not None:
+            log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+    return stop
+
+
+def service_status(session: zenoh.Session, service: str, namespace: str | None = None,
+                   timeout: float = 1.0) -> m.ServiceStatus | None:
+    """One service's :class:`ServiceStatus` (None: no good reply within ``timeout``)."""
+    return next(query_status(session, namespace, timeout, service=service), None)
+
+
+def query_status(session: zenoh.Session, namespace: str | None = None, timeout: float = 1.0,
+                 service: str | None = None) -> Iterator[Any]:
+    """Every service's :class:`ServiceStatus` (or ``service``'s only; bad replies are skipped)."""
+    key = t.STATUS.pattern(namespace) if service is None else t.STATUS.key(namespace, service=service)
+    for rep in session.get(key, target=zenoh.QueryTarget.ALL,
                            consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
         if rep.ok is None:
             continue
