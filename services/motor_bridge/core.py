@@ -358,6 +358,9 @@ class BridgeCore:
         """The controller's liveliness token appeared (True) or went away (False: latched, a restart needs an arm)."""
         if self.controller_alive and not alive:
             self.latch("controller liveliness token gone: a restarted controller needs a new arm")
+            # its last command is never used again: an arm without a session binds to the next controller to
+            # command (not the dead one's session), and a lockstep bridge waits for the new one's first command
+            self._command = None
         self.controller_alive = alive
 
     def on_arm(self, req: m.ArmRequest) -> Event:

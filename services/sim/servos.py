@@ -111,6 +111,8 @@ class SimServo:
         self.fault = 0
         self.refused = 0
         self.unsupported = 0
+        self.last_command_s = math.nan  # sim time of the last frame that (re)started the watchdog
+        self.timeout_at_s = math.nan  # sim time the watchdog last tripped
         self._set_defaults(0.0, 0.0)
 
     def _set_defaults(self, now_s: float, pos_rev: float) -> None:
@@ -161,6 +163,7 @@ class SimServo:
         self._arm(now_s)
 
     def _arm(self, now_s: float) -> None:
+        self.last_command_s = now_s
         timeout = self.p.default_timeout_s if self.timeout_s == 0.0 else self.timeout_s
         self._deadline_s = math.inf if math.isnan(timeout) else now_s + timeout
 
@@ -173,6 +176,7 @@ class SimServo:
         """Enter TIMEOUT once the last command's watchdog expired."""
         if now_s > self._deadline_s and self.mode in (Mode.POSITION, *DAMPING_MODES):
             self.mode = int(Mode.TIMEOUT)
+            self.timeout_at_s = now_s
 
     def torque_nm(self, pos_rev: float, vel_rps: float, now_s: float) -> float:
         """Servo output torque now (Nm, servo side), after the watchdog check."""
