@@ -192,22 +192,42 @@ def kill_run(service: str, clock: str, out: Path, *, at: str = "EXERTION:2", cou
             _kill_and_wait(res, proc, out, sec=sec, port=port, state=state, nth=nth, service=service,
                            up_timeout_s=up_timeout_s, run_timeout_s=run_timeout_s)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(10)
+            if proc.poll() is None:  # as Ctrl-C: hopper run stops its services (a SIGKILL would orphan them)
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(60)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(10)
     finally:
         shutil.rmtree(sec_tmp, ignore_errors=True)
     return res
 
 
+def _join(settings: ZenohSettings, proc: subprocess.Popen[bytes], out: Path, timeout_s: float) -> Service:
+    """The bench's session on the run's bus, as soon as its router takes clients (before the arm)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if proc.poll() is not None:
+            raise HopperError(f"hopper run ended (code {proc.returncode}) before its router was up: "
+                              f"{_last_line((out / 'run.stderr').read_text(errors='replace'))}")
+        svc = Service("faults_bench", settings)
+        try:
+            return svc.__enter__()
+        except HopperError:
+            if time.monotonic() > deadline:
+                raise
+        time.sleep(0.1)  # poll interval while hopper run starts its router
+
+
 def _kill_and_wait(res: Outcome, proc: subprocess.Popen[bytes], out: Path, *, sec: bus_security.Security, port: int,
                    state: str, nth: int, service: str, up_timeout_s: float, run_timeout_s: float) -> None:
-    pids = _wait_pids(out, proc, up_timeout_s)
     watch = _Watch(state=state, nth=nth)
     settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), security=sec, user="viewer")
-    with Service("faults_bench", settings) as svc:
+    with _join(settings, proc, out, up_timeout_s) as svc:
         svc.subscribe(t.CONTROLLER_EVENTS, watch.on_controller)
         svc.subscribe(t.BRIDGE_EVENTS, watch.on_bridge)
+        pids = _wait_pids(out, proc, up_timeout_s)
         deadline = time.monotonic() + run_timeout_s
         while not watch.entered.wait(0.05):
             if proc.poll() is not None or time.monotonic() > deadline:
@@ -274,3 +294,49 @@ def table(outcomes: list[Outcome]) -> str:
         rows.append(f"| {o.clock} | {o.service} | {o.at} | {fig} | {wall} | {safe} | "
                     f"{'n/a' if ok is None else 'yes' if ok else 'NO'} | {o.message} |")
     return "\n".join(rows)
+
+
+@dataclass
+class Runaway:
+    """An injected runaway (``control.fault_flip_torque``: the controller's torque negated) and the guard."""
+
+    clock: str
+    armed_to_trip_s: float = math.nan  # the bridge's arm (the loop's first possible torque) to the guard's latch
+    reason: str = ""  # the guard's trip
+    safe_after: bool = False  # a safe-state entry followed the latch ...
+    stayed_latched: bool = False  # ... and no arm or recovery until the end of the run
+    message: str = ""
+    rc: int | None = None
+    out: str = ""
+
+
+def runaway_run(clock: str, out: Path, *, course: str = "course0", extra: tuple[str, ...] = (),
+                run_timeout_s: float = 180.0) -> Runaway:
+    """``hopper run`` with the controller's torque sign flipped: when does the bridge's divergence guard latch, and does
+    the bridge stay SAFE after it?  Read from run.mcap's bridge events (stamps on the bridge's clock)."""
+    if clock not in CLOCKS:
+        raise HopperError(f"unknown clock {clock!r}: one of {list(CLOCKS)}")
+    out.mkdir(parents=True, exist_ok=True)
+    res = Runaway(clock, out=str(out))
+    argv = [script_path("hopper"), "run", "--course", course, "--out", str(out), "--no-plots", "--keep-going",
+            "--quiet", "--timeout-s", str(run_timeout_s), *CLOCKS[clock], "--set", "control.fault_flip_torque=true",
+            *extra]
+    with (out / "run.stdout").open("wb") as so, (out / "run.stderr").open("wb") as se:
+        proc = subprocess.run(argv, stdout=so, stderr=se, stdin=subprocess.DEVNULL, timeout=run_timeout_s + 120.0,
+                              check=False)
+    res.rc = proc.returncode
+    res.message = _last_line((out / "run.stderr").read_text(errors="replace"))
+    events: list[m.SafetyEvent] = []
+    with contextlib.suppress(HopperError, OSError):
+        events = [r.msg for r in read_log(out / "run.mcap", keys=[t.BRIDGE_EVENTS.key()])]
+    armed = next((e for e in events if e.kind == "armed"), None)
+    trip = next((e for e in events if e.kind == "latched" and "divergence guard" in e.reason), None)
+    if armed is None or trip is None:
+        return res
+    res.armed_to_trip_s = (trip.stamp_ns - armed.stamp_ns) * 1e-9
+    res.reason = trip.reason
+    later = [e for e in events if e.stamp_ns >= trip.stamp_ns and e is not trip]
+    before = [e.kind for e in events if e.stamp_ns <= trip.stamp_ns and e.kind in ("safe_state", "recovered")]
+    res.safe_after = (before[-1:] == ["safe_state"]) or any(e.kind == "safe_state" for e in later)  # SAFE at or after
+    res.stayed_latched = not any(e.kind in ("armed", "recovered") for e in later)
+    return res

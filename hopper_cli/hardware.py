@@ -68,6 +68,8 @@ def check(robot: RobotConfig, overrides: list[str], *, rehearsal: bool) -> None:
         raise ConfigError("servos.interface", f"{robot.servos.interface!r} is the simulator's CAN link; on the rig "
                           "choose the servos' transport with --transport fdcanusb[:PATH] | pi3hat | socketcan:can0 | "
                           "auto (or set it in the robot file), or rehearse with --rehearsal", robot.servos.interface)
+    if robot.control.fault_flip_torque:
+        raise ConfigError("control.fault_flip_torque", "fault injection (a runaway loop) never runs on the rig", True)
     sim_sets = [o for o in overrides if o.strip().startswith("sim.")]
     if sim_sets:
         raise ConfigError("--set", "sim.* settings have no effect on hardware", sim_sets[0], source="cli")

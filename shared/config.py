@@ -392,6 +392,8 @@ class Control:
     # a fresh (restarted) controller flies its first plan from the jump whose take-off point the foot is within this
     # distance of (m), and holds if none (services/controller/resume.py)
     resume_tol_m: float = field(default=0.15, metadata=_within(0.0, 1.0, "m", gt=True))
+    # fault injection (bench/faults.py runaway, issue 16): every command's torque negated at the state it answers
+    fault_flip_torque: bool = False
 
     def validate(self) -> None:
         if self.launch_model == "table":
@@ -517,6 +519,18 @@ class Safety:
     max_reverse_speed_mps: float = field(default=0.4, metadata=_within(0.0, 10.0, "m/s", gt=True))
     guard_persist_s: float = field(default=0.1, metadata=_within(0.0, 0.25, "s"))
     plan_margin_m: float = field(default=0.5, metadata=_within(0.0, 10.0, "m", gt=True))
+    # joint angles the leg never leaves in a course (rad, joint side, lo < hi): thesis runs hip -5.55..1.58 (backflip),
+    # knee -2.65..0.00, the sim at rest knee -2.90; a flipped-torque loop spun them past (bench/faults.py --runaway)
+    hip_range_rad: tuple[float, float] = (-6.0, 2.5)
+    knee_range_rad: tuple[float, float] = (-3.3, 0.5)
+
+    def validate(self) -> None:
+        for name in ("hip_range_rad", "knee_range_rad"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ConfigError(name, "must be two finite angles, lower first", [lo, hi])
+            if not (lo >= -POSITION_LIMIT_MAX_RAD and hi <= POSITION_LIMIT_MAX_RAD):
+                raise ConfigError(name, f"must lie within +-{POSITION_LIMIT_MAX_RAD} rad", [lo, hi])
 
 
 @dataclass(frozen=True)

@@ -1,28 +1,23 @@
 """Faults end safe, fast (issue 16): when the bridge or the router dies, nothing commands the servos any more and
 only their own watchdog ends the torque; it is set with every command, so it trips within 50 ms of the last frame.
-A killed router is named by ``hopper run`` (it was reported as whichever liveliness token went first)."""
+A process kill per clock mode (the rest of the matrix: ``bench/faults.py``): the router in lockstep (the servo
+watchdog, in sim time) and the controller in real time (the bridge's damping, in wall time); ``hopper run`` names
+the dead service (a killed router was reported as whichever liveliness token went first)."""
 
 from __future__ import annotations
 
-import json
-import os
-import signal
-import subprocess
-import sys
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import moteus
 import pytest
 from moteus.protocol import Mode
 
+from hopper_cli import faults
 from services.motor_bridge.core import ServoCommand
 from services.motor_bridge.moteus_io import command_frame
 from services.sim.servos import ServoParams, SimServo, decode_request
 from shared.config import CONFIG_DIR, load_robot
 
-BIN = Path(sys.executable).parent
 LAST_GOOD_TO_SAFE_S = 0.05  # issue 16: zero torque or damping within 50 ms of the last good command
 
 
@@ -57,25 +52,31 @@ def test_servo_watchdog_damps_within_50_ms_of_the_bridges_last_frame(robot_file:
           f"(watchdog {robot.servos.watchdog_timeout_s * 1e3:.0f} ms)")
 
 
-def _start_run(out: Path, *extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([str(BIN / "hopper"), "run", "--course", "course0", "--out", str(out), "--no-plots",
-                             "--keep-going", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+@pytest.mark.slow
+def test_killed_router_is_named_by_hopper_run(tmp_path: Path) -> None:
+    """Lockstep, the router SIGKILLed in the push of jump 2: the CAN path dies with it, so only the servos' own
+    watchdog ends the torque: within 50 ms of sim time after their last frame (the sim runs on at once when the bridge's
+    token goes, instead of freezing with the torque on); ``hopper run`` names the router."""
+    res = faults.kill_run("router", "lockstep", tmp_path, at="EXERTION:2")
+    err = (tmp_path / "run.stderr").read_text()
+    print(faults.table([res]))
+    assert res.rc == 1 and "Traceback" not in err, err[-3000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("hopper run: FAILED:") and "the router died" in last and "code -9" in last, last
+    assert res.safe.startswith("servo watchdog"), res.safe
+    assert 0 < res.last_good_to_safe_ms <= LAST_GOOD_TO_SAFE_S * 1e3, res
 
 
 @pytest.mark.slow
-def test_killed_router_is_named_by_hopper_run(tmp_path: Path, wait_until: Callable[..., Any]) -> None:
-    proc = _start_run(tmp_path)
-    try:
-        pids_file = tmp_path / "pids.json"
-        pids = wait_until(lambda: pids_file.exists() and json.loads(pids_file.read_text()), timeout=120.0,
-                          what="the stack to come up (pids.json)")
-        wait_until(lambda: (tmp_path / "run.mcap").stat().st_size > 100_000, timeout=60.0, what="the run logging")
-        os.kill(pids["router"], signal.SIGKILL)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=10)
-    assert proc.returncode == 1 and "Traceback" not in err, err[-3000:]
-    last = err.strip().splitlines()[-1]
-    assert last.startswith("hopper run: FAILED:") and "the router died" in last and "code -9" in last, last
+def test_killed_controller_in_real_time_damps_within_50_ms(tmp_path: Path) -> None:
+    """Real time (sim_rt), the controller SIGKILLed in the push of jump 2: the bridge damps (its safe state, latched:
+    a new controller needs an arm) within 50 ms of wall time after the last good command, and ``hopper run`` names
+    the controller.  Measured on the bridge's clock: its safe-state event against the joint state the last command
+    answered (run.mcap)."""
+    res = faults.kill_run("controller", "realtime", tmp_path, at="EXERTION:2")
+    err = (tmp_path / "run.stderr").read_text()
+    print(faults.table([res]))
+    assert res.rc == 1 and "Traceback" not in err, err[-3000:]
+    assert res.message.startswith("hopper run: FAILED:") and res.names_service, res.message
+    assert res.safe.startswith(("bridge safe_state (damping)", "bridge latched (damping)")), res.safe
+    assert 0 < res.last_good_to_safe_ms <= LAST_GOOD_TO_SAFE_S * 1e3, res

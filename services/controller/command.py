@@ -66,14 +66,24 @@ class ClipEpisodes:
                 "count": float(self.total)} if first else None
 
 
+def flipped(t: JointTarget, q: float, qd: float) -> JointTarget:
+    """The target whose PD torque at ``(q, qd)`` is ``t``'s negated, with the same (non-negative) gains: targets
+    mirrored about the measured state, feedforward negated (``control.fault_flip_torque``: an injected runaway)."""
+    return JointTarget(2.0 * q - t.q_des_rad, 2.0 * qd - t.qd_des_radps, t.kp_nm_per_rad, t.kd_nms_per_rad,
+                       -t.tau_ff_nm)
+
+
 def limited_command(label: str, jump: int, hip: JointTarget, knee: JointTarget, *, q: tuple[float, float],
-                    qd: tuple[float, float], limit_nm: float, fold: bool = True) -> Command:
+                    qd: tuple[float, float], limit_nm: float, fold: bool = True, flip: bool = False) -> Command:
     """The command of ``hip`` and ``knee`` at the measured joint angles ``q`` and velocities ``qd``, each torque
     limited to ``limit_nm`` by moving the feedforward so that PD + feedforward equals the limit at this sample.
 
     ``fold`` False (``servos.pd_in = "servo"``: the PD runs in the servo and moves on from this sample, so a moved
     feedforward would stay on as a bias): the servo's own ``maximum_torque`` limits and the clip is only counted.
+    ``flip`` (fault injection only): both torques negated at this sample (:func:`flipped`), a runaway loop.
     """
+    if flip and all(map(math.isfinite, (*q, *qd))):
+        hip, knee = flipped(hip, q[0], qd[0]), flipped(knee, q[1], qd[1])
     th, tk = hip.torque_nm(q[0], qd[0]), knee.torque_nm(q[1], qd[1])
     clipped = False
     if abs(th) > limit_nm:  # False for NaN: an unusable measurement has nothing to limit against

@@ -342,7 +342,8 @@ class ControllerCore:
         cmd = limited_command(label, self.k, JointTarget(q_des[0], 0.0, kp[0], kd[0], tau_ff[0]),
                               JointTarget(q_des[1], 0.0, kp[1], kd[1], tau_ff[1]),
                               q=(inp.hip_pos_rad, inp.knee_pos_rad), qd=(inp.hip_vel_radps, inp.knee_vel_radps),
-                              limit_nm=self._limit, fold=self.robot.servos.pd_in == "bridge")
+                              limit_nm=self._limit, fold=self.robot.servos.pd_in == "bridge",
+                              flip=self.robot.control.fault_flip_torque)
         first = self._clips.count(cmd)
         if first:
             self._event(Ev.TORQUE_CLIP, label, first, from_state=label)

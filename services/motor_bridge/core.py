@@ -30,7 +30,8 @@ The bridge moves the servos only while **armed**: an explicit :class:`~shared.me
 - ``safety.max_safe_entries`` safe-state entries within ``safety.safe_entry_window_s`` (a loop that flips);
 - the divergence guard (:class:`Guard`): a joint speed over ``safety.max_joint_speed_radps``, a boom speed along the
   course over ``safety.max_boom_speed_mps`` forward or ``safety.max_reverse_speed_mps`` backward, each for
-  ``safety.guard_persist_s``, or the foot further than ``safety.plan_margin_m`` outside every plan's x range;
+  ``safety.guard_persist_s``, a joint outside ``safety.hip_range_rad`` / ``knee_range_rad`` as long, or the foot
+  further than ``safety.plan_margin_m`` outside every plan's x range;
 - a disarm request.
 
 IDLE sends moteus stop; SAFE and FAULTED send the configured safe state (``servos.safe_mode``:
@@ -249,9 +250,11 @@ class Guard:
 
     Per joint state: a joint speed over ``max_joint_speed_radps``, a boom speed along the course (yaw rate x
     parkour radius) over ``max_boom_speed_mps`` forward or ``max_reverse_speed_mps`` backward, each sustained for
-    ``guard_persist_s`` (single noisy samples do not trip it); the foot further than ``plan_margin_m`` outside the x
-    range of every plan seen (not checked before a plan).  The boom and foot checks need ``kinematics`` (the
-    parkour radius and the foot position) and boom encoders: NaN readings are not checked.
+    ``guard_persist_s`` (single noisy samples do not trip it); a joint angle outside ``hip_range_rad`` /
+    ``knee_range_rad`` as long (a leg flailing at speeds that change sign too often to be sustained); the foot
+    further than ``plan_margin_m`` outside the x range of every plan seen (not checked before a plan).  The boom and
+    foot checks need ``kinematics`` (the parkour radius and the foot position) and boom encoders: NaN readings are not
+    checked.
     """
 
     def __init__(self, safety: config.Safety, kinematics: RigKinematics | None = None) -> None:
@@ -292,6 +295,10 @@ class Guard:
             if self._sustained(name, abs(v) > c.max_joint_speed_radps, now):
                 return (f"{name} joint speed {v:+.1f} rad/s beyond {c.max_joint_speed_radps} rad/s for "
                         f"{(now - self._since[name]) * 1e-9:.3f} s")
+        for name, q, (lo, hi) in (("hip", s.hip_pos_rad, c.hip_range_rad), ("knee", s.knee_pos_rad, c.knee_range_rad)):
+            if self._sustained(f"{name}_range", math.isfinite(q) and not lo <= q <= hi, now):
+                return (f"{name} at {q:+.2f} rad, outside its range {lo:g} to {hi:g} rad for "
+                        f"{(now - self._since[f'{name}_range']) * 1e-9:.3f} s")
         boom_mps = s.yaw_vel_radps * self.radius_m
         if self._sustained("forward", boom_mps > c.max_boom_speed_mps, now):
             return f"boom speed {boom_mps:+.2f} m/s beyond {c.max_boom_speed_mps} m/s forward"
