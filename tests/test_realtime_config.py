@@ -31,8 +31,8 @@ def test_robot_files_put_the_control_path_above_planner_and_recorder(name: str) 
     for svc in CONTROL_PATH:
         ps = rt.for_service(svc)
         assert ps is not None and ps.policy == "fifo" and ps.priority >= 50 and ps.gc == "frozen", svc
-    planner = rt.for_service("planner")  # certifies in the background: below everything
-    assert planner is not None and planner.policy == "normal" and planner.nice > 0 and planner.gc == "enabled"
+    planner = rt.for_service("planner")  # certifies in the background: below every fifo loop, above normal processes
+    assert planner is not None and planner.policy == "normal" and planner.nice < 0 and planner.gc == "enabled"
     recorder, loop = rt.for_service("recorder"), rt.for_service("motor_bridge")  # below the loop, above normal
     assert recorder is not None and loop is not None and recorder.policy == "fifo"
     assert 0 < recorder.priority < loop.priority and recorder.gc == "enabled"
@@ -91,7 +91,7 @@ def test_apply_realtime_obeys_enabled_and_lockstep(clean_state: object) -> None:
 def test_describe_realtime_is_one_line() -> None:
     robot = load_robot(resolve_robot_path("sim_tuned"))
     line = describe_realtime(robot, ["router", "planner", "foxglove"])
-    assert line.startswith("scheduling: router FIFO 54, planner nice 10") and "\n" not in line
+    assert line.startswith("scheduling: router FIFO 54, planner nice -5") and "\n" not in line
     assert "OS defaults in lockstep" in describe_realtime(robot, ["router"], lockstep=True)
 
 
