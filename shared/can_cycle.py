@@ -23,9 +23,7 @@ import asyncio
 import collections
 import contextlib
 import logging
-import os
 import select
-import threading
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -37,6 +35,7 @@ from moteus.transport_device import Frame, TransportDevice
 from shared import messages as m
 from shared import topics as t
 from shared.errors import DecodeError
+from shared.pipe_queue import PipeQueue
 from shared.zenoh_config import ZenohSettings, open_session
 
 log = logging.getLogger("hopper.can_cycle")
@@ -250,19 +249,13 @@ class CycleServerBus(can.BusABC):
         self._can_protocol = can.CanProtocol.CAN_FD
         self.inner = inner
         self.cycles = 0
-        self.dropped_rx = 0
-        self._rx: collections.deque[m.CanCycle] = collections.deque()
-        self._rx_max = max(1, rx_queue_size)
-        self._lock = threading.Lock()
+        self._rx: PipeQueue[m.CanCycle] = PipeQueue(rx_queue_size)
         self._closed = False
         self._serving: m.CanCycle | None = None  # the cycle whose frames are being answered
         self._frames: collections.deque[can.Message] = collections.deque()
         self._replies: list[m.CanFrameData] = []
         self._expected = 0
         self._from_inner = False
-        self._rfd, self._wfd = os.pipe()
-        os.set_blocking(self._rfd, False)
-        os.set_blocking(self._wfd, False)
         self._link = _Link(settings, channel, sender, role)
         self._link.listen(self._on_cycle)
         super().__init__(channel, **kwargs)
@@ -271,16 +264,14 @@ class CycleServerBus(can.BusABC):
     def dropped_bad(self) -> int:
         return self._link.dropped_bad
 
+    @property
+    def dropped_rx(self) -> int:
+        """Cycles dropped because the receive queue was full."""
+        return self._rx.dropped
+
     def _on_cycle(self, msg: m.CanCycle) -> None:
-        """zenoh receive thread: queue the cycle and signal the pipe."""
-        with self._lock:
-            if self._closed:
-                return
-            if len(self._rx) >= self._rx_max:
-                self.dropped_rx += 1
-                return
-            self._rx.append(msg)
-            os.write(self._wfd, b"\x00")
+        """zenoh receive thread: queue the cycle (its pipe byte wakes the sim's select)."""
+        self._rx.put(msg)
 
     def _flush(self) -> None:
         """Send the collected replies of the cycle being served (nothing if it asked for none)."""
@@ -291,11 +282,9 @@ class CycleServerBus(can.BusABC):
     def _next_cycle(self) -> bool:
         """Start serving the next received cycle that holds frames; False if none is queued."""
         while True:
-            with self._lock:
-                if not self._rx:
-                    return False
-                os.read(self._rfd, 1)
-                msg = self._rx.popleft()
+            msg = self._rx.get()
+            if msg is None:
+                return False
             self.cycles += 1
             if msg.frames:  # an empty cycle asks nothing
                 break
@@ -312,9 +301,9 @@ class CycleServerBus(can.BusABC):
         if not self._frames and self._serving is not None:
             self._flush()  # some frame of the last cycle got no reply
         if not self._frames and not self._next_cycle():
-            fds = [self._rfd] + ([self.inner.fileno()] if self.inner is not None else [])
+            fds = [self._rx.fileno()] + ([self.inner.fileno()] if self.inner is not None else [])
             ready, _, _ = select.select(fds, [], [], timeout)
-            if not (self._rfd in ready and self._next_cycle()):
+            if not (self._rx.fileno() in ready and self._next_cycle()):
                 msg = self.inner.recv(0.0) if self.inner is not None and self.inner.fileno() in ready else None
                 self._from_inner = msg is not None
                 return msg, False
@@ -338,13 +327,10 @@ class CycleServerBus(can.BusABC):
     def shutdown(self) -> None:
         if self._closed:
             return
-        with self._lock:
-            self._closed = True
-            self._rx.clear()
+        self._closed = True
+        self._rx.close()
         self._link.close()
-        for fd in (self._rfd, self._wfd):
-            with contextlib.suppress(OSError):
-                os.close(fd)
+        self._rx.close_fds()
         if self.inner is not None:
             self.inner.shutdown()
         super().shutdown()

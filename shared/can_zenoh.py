@@ -18,13 +18,10 @@ through :mod:`shared.zenoh_config` (loopback router, no scouting).
 
 from __future__ import annotations
 
-import collections
-import contextlib
 import itertools
 import logging
 import os
 import select
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -37,6 +34,7 @@ import zenoh
 from shared import messages as m
 from shared import topics as t
 from shared.errors import DecodeError, HopperError
+from shared.pipe_queue import PipeQueue
 from shared.security import Security
 from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, open_session
 
@@ -98,22 +96,16 @@ class ZenohCanBus(can.BusABC):
         self.sent = 0
         self.received = 0
         self.dropped_bad = 0
-        self.dropped_rx = 0
         self._seq = 0
-        self._rx_max = max(1, rx_queue_size)
-        self._rx: collections.deque[can.Message] = collections.deque()
-        self._lock = threading.Lock()
+        self._rx: PipeQueue[can.Message] = PipeQueue(rx_queue_size)
         self._closed = False
-        self._rfd, self._wfd = os.pipe()
-        os.set_blocking(self._rfd, False)
-        os.set_blocking(self._wfd, False)
         try:
             settings = ZenohSettings(mode="client", connect=_endpoints(zenoh_connect), namespace=namespace)
             if zenoh_security:
                 settings = replace(settings, security=Security(Path(zenoh_security)))
             self._session = open_session(settings, self.sender)
         except (HopperError, zenoh.ZError) as exc:
-            self._close_fds()
+            self._rx.close_fds()
             raise can.CanInitializationError(f"hopper_zenoh: cannot join the bus: {exc}") from None
         key = t.CAN_FRAMES.key(namespace, channel=channel)
         # Own frames stay out of this session's subscriber unless asked for (saves a decode per frame sent).
@@ -139,15 +131,8 @@ class ZenohCanBus(can.BusABC):
             return
         if frame.sender == self.sender and not self.receive_own_messages:
             return
-        with self._lock:
-            if self._closed:
-                return
-            if len(self._rx) >= self._rx_max:
-                self.dropped_rx += 1
-                return
-            self._rx.append(msg)
+        if self._rx.put(msg):
             self.received += 1
-            os.write(self._wfd, b"\x00")
 
     def _to_message(self, frame: m.CanFrame) -> can.Message:
         msg = can.Message(timestamp=time.time(), arbitration_id=frame.arbitration_id,
@@ -161,21 +146,19 @@ class ZenohCanBus(can.BusABC):
         if self._closed:
             raise can.CanOperationError("hopper_zenoh: bus is shut down")
         if not self._rx:
-            ready, _, _ = select.select([self._rfd], [], [], timeout)
+            ready, _, _ = select.select([self._rx.fileno()], [], [], timeout)
             if not ready:
                 return None, False
-        with self._lock:
-            if not self._rx:
-                return None, False
-            try:
-                os.read(self._rfd, 1)
-            except BlockingIOError:
-                return None, False
-            return self._rx.popleft(), False
+        return self._rx.get(), False
+
+    @property
+    def dropped_rx(self) -> int:
+        """Frames dropped because the receive queue was full."""
+        return self._rx.dropped
 
     def fileno(self) -> int:
         """Readable while received frames are queued (one byte per frame)."""
-        return self._rfd
+        return self._rx.fileno()
 
     # ------------------------------------------------------------------------------------ tx
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -201,22 +184,16 @@ class ZenohCanBus(can.BusABC):
         """Leave the segment and close the session (idempotent)."""
         if self._closed:
             return
-        with self._lock:
-            self._closed = True
-            self._rx.clear()
+        self._closed = True
+        self._rx.close()
         for obj in (self._sub, self._pub):
             try:
                 obj.undeclare()
             except zenoh.ZError as exc:
                 log.debug("undeclare failed: %s", exc)
         self._session.close()
-        self._close_fds()
+        self._rx.close_fds()
         super().shutdown()
-
-    def _close_fds(self) -> None:
-        for fd in (self._rfd, self._wfd):
-            with contextlib.suppress(OSError):
-                os.close(fd)
 
     @staticmethod
     def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
