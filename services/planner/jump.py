@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from shared.config import PlannerModel
+from shared.flight import FlightModel
 
 FloatArray = NDArray[np.float64]
 
@@ -42,11 +43,12 @@ class JumpModel:
     @classmethod
     def from_config(cls, pm: PlannerModel) -> JumpModel:
         """Derive foot and knee offsets from the flight posture and the planner's 0.17/0.16 link pair."""
+        fm = FlightModel.from_config(pm)  # gravity, take-off radius and the foot's offset: the one flight model
         thf = math.radians(pm.flight_theta_deg)
         l1, l2, rf = pm.knee_l1_m, pm.knee_l2_m, pm.flight_r_m
         alpha = math.acos((l2**2 - l1**2 - rf**2) / (-2.0 * l1 * rf))
         gamma = alpha - (thf - math.pi / 2.0)
-        return cls(g=pm.g_mps2, r=pm.takeoff_r_m, dx_foot=rf * math.cos(thf), dz_foot=rf * math.sin(thf),
+        return cls(g=fm.g_mps2, r=fm.takeoff_r_m, dx_foot=fm.foot_dx_m, dz_foot=fm.foot_dz_m,
                    dx_knee=l1 * math.sin(gamma), dz_knee=l1 * math.cos(gamma),
                    t_min=pm.t_min_s, t_max=pm.t_max_s, v_min=pm.v_min_mps, v_max=pm.v_max_mps,
                    th_min=math.radians(pm.theta_min_deg), th_max=math.radians(pm.theta_max_deg))
