@@ -16,7 +16,6 @@ from services.sim.servos import (
     decode_request,
     encode_reply,
     encoder_rev,
-    fast_parse,
     register_values,
 )
 from shared.joint_units import JointUnits
@@ -212,64 +211,3 @@ def test_joint_units_follow_the_bridge_convention(gear: float, sign: int, zero: 
     assert u.servo_rps(q) == pytest.approx(sign * gear * q / (2 * math.pi))
     assert u.joint_torque(1.5) == pytest.approx(sign * gear * 1.5)
     assert encoder_rev(q, sign, zero) == pytest.approx((sign * q + zero) / (2 * math.pi))
-
-
-def _same(a: object, b: object) -> bool:
-    """Equal, NaN equal to NaN (moteus writes NaN for 'no position')."""
-    return repr(a) == repr(b)
-
-
-def test_fast_parse_decodes_every_builder_frame_as_moteus_does() -> None:
-    """The sim's request parser (fast_parse) against moteus' parse_registers on the frames moteus' own builders
-    make, with random values, resolutions and queries: the same writes (scaled) and reads, in the same order."""
-    import random
-
-    rng = random.Random(7)
-    res_choices = (moteus.INT8, moteus.INT16, moteus.INT32, moteus.F32, moteus.IGNORE)
-    checked = 0
-    for _ in range(400):
-        qr = moteus.QueryResolution()
-        for name in ("mode", "position", "velocity", "torque", "voltage", "temperature", "fault"):
-            setattr(qr, name, rng.choice(res_choices))
-        pr = moteus.PositionResolution()
-        for name in ("position", "velocity", "feedforward_torque", "kp_scale", "kd_scale", "maximum_torque",
-                     "stop_position", "watchdog_timeout"):
-            setattr(pr, name, rng.choice(res_choices))
-        c = moteus.Controller(id=1, transport=object(), query_resolution=qr, position_resolution=pr)
-
-        def val() -> float | None:
-            return rng.choice([None, math.nan, rng.uniform(-50, 50), rng.uniform(-1, 1), 0.0])
-
-        frames = [c.make_position(position=val(), velocity=val(), feedforward_torque=val(), kp_scale=val(),
-                                  kd_scale=val(), maximum_torque=val(), watchdog_timeout=val(),
-                                  query=rng.random() < 0.8),
-                  c.make_stop(query=rng.random() < 0.5), c.make_brake(query=True), c.make_query()]
-        for f in frames:
-            data = bytes(f.data)
-            for blob in (data, data + bytes([0x50]) * rng.randrange(0, 8)):  # the transports' NOP padding
-                ref = parse_registers(blob)
-                fast = fast_parse(blob)
-                assert fast is not None, blob.hex()
-                writes, query = fast
-                assert _same(writes, {int(k): v for k, v in ref.command.items()}), blob.hex()
-                assert query == [(int(r), int(res)) for r, res in ref.query], blob.hex()
-                checked += 1
-    assert checked >= 3000
-
-
-def test_fast_parse_leaves_garbage_and_other_subframes_to_moteus() -> None:
-    """Truncated or random payloads, replies and unknown commands: fast_parse returns None (moteus decides) or
-    exactly what moteus gives; it never raises."""
-    import random
-
-    rng = random.Random(11)
-    good = bytes(moteus.Controller(id=1, transport=object()).make_position(position=0.5, query=True).data)
-    blobs = [good[:k] for k in range(len(good))] + [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40)))
-                                                   for _ in range(2000)] + [bytes([0x21, 0x00, 0x05])]
-    for blob in blobs:
-        fast = fast_parse(blob)
-        if fast is None:
-            continue
-        ref = parse_registers(blob)  # fast_parse accepted it: moteus parses it the same, without error
-        assert _same(fast[0], {int(k): v for k, v in ref.command.items()}), blob.hex()
-        assert fast[1] == [(int(r), int(res)) for r, res in ref.query], blob.hex()

@@ -14,6 +14,7 @@ import moteus
 
 from services.motor_bridge.core import SERVO_NAMES, EncoderSource, ServoCommand, ServoReply
 from shared.config import Servos
+from shared.moteus_frames import fast_parse_message
 from shared.stats import Windows
 
 log = logging.getLogger("hopper.motor_bridge")
@@ -37,11 +38,14 @@ def make_controllers(servos: Servos, encoders: EncoderSource, transport: moteus.
 def command_frame(controller: moteus.Controller, cmd: ServoCommand, watchdog_timeout_s: float) -> Any:
     """The library's frame for one servo command: a stop, or a position command with ``watchdog_timeout``."""
     if cmd.stop:
-        return controller.make_stop(query=True)
-    return controller.make_position(position=cmd.position_rev, velocity=cmd.velocity_rps,
-                                    feedforward_torque=cmd.torque_nm, kp_scale=cmd.kp_scale,
-                                    kd_scale=cmd.kd_scale, maximum_torque=cmd.max_torque_nm,
-                                    watchdog_timeout=watchdog_timeout_s, query=True)
+        frame = controller.make_stop(query=True)
+    else:
+        frame = controller.make_position(position=cmd.position_rev, velocity=cmd.velocity_rps,
+                                         feedforward_torque=cmd.torque_nm, kp_scale=cmd.kp_scale,
+                                         kd_scale=cmd.kd_scale, maximum_torque=cmd.max_torque_nm,
+                                         watchdog_timeout=watchdog_timeout_s, query=True)
+    frame.parse = fast_parse_message  # the reply parsed as moteus parses it, ~10x cheaper (shared/moteus_frames)
+    return frame
 
 
 def replies_by_name(results: Iterable[Any], ids: dict[str, int]) -> Replies | None:

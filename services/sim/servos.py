@@ -31,14 +31,14 @@ from __future__ import annotations
 
 import io
 import math
-import struct
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from moteus import multiplex as mp
-from moteus.protocol import Mode, Register, Writer, parse_registers, scale_register
+from moteus.protocol import Mode, Register, Writer, parse_registers
 
 from shared.config import RobotConfig, Servo
+from shared.moteus_frames import fast_parse
 
 TAU = 2.0 * math.pi
 REPLY_FLAG = 0x8000
@@ -279,7 +279,7 @@ def decode_request(arbitration_id: int, data: bytes, servo_ids: frozenset[int]) 
         return None
     fast = fast_parse(data)
     if fast is not None:
-        writes, query = fast
+        writes, query = fast.writes, fast.query
     else:  # anything but plain writes and reads (and garbage): moteus' own parser decides
         try:
             regs = parse_registers(data)
@@ -287,78 +287,3 @@ def decode_request(arbitration_id: int, data: bytes, servo_ids: frozenset[int]) 
             raise ValueError(f"bad moteus frame for servo {dest}: {type(exc).__name__}: {exc}") from None
         writes, query = {int(k): v for k, v in regs.command.items()}, [(int(r), int(res)) for r, res in regs.query]
     return Request(dest, source, arbitration_id >> 16, bool(arbitration_id & REPLY_FLAG), writes, query)
-
-
-# ------------------------------------------------------------------------------ fast request parser
-# moteus.protocol.parse_registers costs ~140 us of CPU per request frame (a generator of dataclasses over a
-# stream object), the largest cost of a simulated servo's answer.  The bridge's frames hold only register writes,
-# reads and NOP padding: fast_parse walks exactly those (the same multiplex rules as moteus.multiplex.parse_frame)
-# with one struct unpack per block, and gives up (None: moteus parses it) on anything else or anything malformed.
-# Values are scaled by moteus' own scale_register; a float register whose scaling is the identity is taken as is.
-_BLOCK = [struct.Struct(f"<{n}{c}") for c in "bhif" for n in range(65)]  # [type * 65 + count]
-_SIZES = (1, 2, 4, 4)
-_NOP = 0x50
-_IDENTITY: dict[int, bool] = {}
-_PROBES = (1.5, -2.25, 1e-3, 123456.789, 1e30, -1e30, 0.0)
-
-
-def _float_identity(reg: int) -> bool:
-    """scale_register(reg, F32, v) is v for every probe (then it is v * 1.0 or v: the identity)."""
-    known = _IDENTITY.get(reg)
-    if known is None:
-        known = _IDENTITY[reg] = all(type(r := scale_register(reg, mp.F32, v)) is float and r == v
-                                     for v in _PROBES)
-    return known
-
-
-def _varuint(data: bytes, i: int) -> tuple[int, int] | None:
-    result = shift = 0
-    for k in range(5):
-        if i + k >= len(data):
-            return None
-        b = data[i + k]
-        result |= (b & 0x7F) << shift
-        shift += 7
-        if not b & 0x80:
-            return result, i + k + 1
-    return None
-
-
-def fast_parse(data: bytes) -> tuple[dict[int, float], list[tuple[int, int]]] | None:
-    """The writes ({register: scaled value}) and reads ([(register, resolution)]) of a request frame, exactly as
-    ``parse_registers(data)`` gives ``command`` and ``query``; None when the frame holds anything else."""
-    writes: dict[int, float] = {}
-    query: list[tuple[int, int]] = []
-    i, n = 0, len(data)
-    while i < n:
-        cmd = data[i]
-        i += 1
-        if cmd == _NOP:
-            continue
-        upper = cmd & 0xF0
-        if upper not in (mp.WRITE_BASE, mp.READ_BASE):
-            return None
-        res, length = (cmd >> 2) & 3, cmd & 3
-        if length == 0:
-            got = _varuint(data, i)
-            if got is None:
-                return None
-            length, i = got
-            if length == 0:
-                continue
-        got = _varuint(data, i)
-        if got is None or length > 64:
-            return None
-        start, i = got
-        if upper == mp.READ_BASE:
-            query.extend((start + k, res) for k in range(length))
-            continue
-        end = i + length * _SIZES[res]
-        if end > n:
-            return None
-        raw = _BLOCK[res * 65 + length].unpack_from(data, i)
-        i = end
-        for k, v in enumerate(raw):
-            reg = start + k
-            writes[reg] = v if res == mp.F32 and _float_identity(reg) else scale_register(reg, res, v)
-    return writes, query
