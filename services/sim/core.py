@@ -19,10 +19,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import mujoco
-from moteus.protocol import Register
+from moteus.protocol import Mode, Register
 
 from services.sim import model as mdl
 from services.sim.servos import (
+    UNDER_COMMAND,
     Readout,
     Reply,
     ServoParams,
@@ -62,6 +63,25 @@ class Truth:
 
 
 @dataclass(frozen=True, slots=True)
+class ModeChange:
+    """A servo's mode changed (``at_s``: sim time; a watchdog trip: when it tripped, ``after_command_ms`` after the
+    servo's last command frame)."""
+
+    servo_id: int
+    old: int
+    new: int
+    at_s: float
+    watchdog: bool
+    after_command_ms: float
+
+    def describe(self) -> str:
+        if self.watchdog:
+            return (f"servo {self.servo_id}: mode {self.old} -> {self.new} (watchdog timeout) at sim t = "
+                    f"{self.at_s:.4f} s, {self.after_command_ms:.1f} ms after its last command frame")
+        return f"servo {self.servo_id}: mode {self.old} -> {self.new} at sim t = {self.at_s:.4f} s"
+
+
+@dataclass(frozen=True, slots=True)
 class _Joint:
     dof: int
     units: JointUnits
@@ -91,6 +111,7 @@ class SimCore:
         self.servos = {servos.hip.id: SimServo(ServoParams.from_config(robot, servos.hip)),
                        servos.knee.id: SimServo(ServoParams.from_config(robot, servos.knee))}
         self.servo_ids = frozenset(self.servos)
+        self._modes = {sid: servo.mode for sid, servo in self.servos.items()}  # as last reported by mode_changes
         self._encoders = self._encoder_map(robot)
         self._pending: set[int] = set()
         self._foot_geom = self.model.geom(mdl.FOOT_GEOM).id
@@ -120,6 +141,24 @@ class SimCore:
     @property
     def time_s(self) -> float:
         return self.time_ns * 1e-9
+
+    @property
+    def under_command(self) -> bool:
+        """A servo holds a mode whose torque only a frame or its watchdog ends (position or damping)."""
+        return any(s.mode in UNDER_COMMAND for s in self.servos.values())
+
+    def mode_changes(self) -> list[ModeChange]:
+        """The servos' mode changes since the last call."""
+        out = []
+        for sid, servo in self.servos.items():
+            old = self._modes[sid]
+            if servo.mode == old:
+                continue
+            self._modes[sid] = servo.mode
+            trip = servo.mode == Mode.TIMEOUT
+            out.append(ModeChange(sid, old, servo.mode, servo.timeout_at_s if trip else self.time_s, trip,
+                                  (servo.timeout_at_s - servo.last_command_s) * 1e3 if trip else math.nan))
+        return out
 
     @property
     def all_commanded(self) -> bool:

@@ -1,19 +1,11 @@
 """``hopper-sim``: the MuJoCo rig with simulated moteus servos, on the bus.
 
-The servos answer moteus CAN-FD frames on the servo link (:mod:`.links`: a ``hopper_zenoh`` python-can bus, channel
-``servos.channel``), exactly as the real servos answer the bridge on socketcan.  Time modes:
-
-* ``lockstep`` (default, deterministic): each frame is applied and answered at once with the state at
-  sim time t_k; when every servo has had its frame of the tick the sim advances one control period
-  (``1 / sim.rate_hz``, ``sim.substeps`` physics steps) and publishes ``SIM_TICK`` (tick k+1) and
-  ``SIM_TRUTH``.  If no frame arrives for ``sim.lockstep_stall_s`` of wall time (the bridge died), the sim
-  runs on in real time until frames come back, so the servos' own watchdogs still fire; the time a lockstep
-  controller shows its plan-wait token (``topics.PLAN_WAIT``: the loop waits on the planner) does not count.
-  When the bridge's liveliness token goes while a servo is under command (killed, or its router gone), it runs on at
-  once: the servos' own watchdogs then end the torque ``servos.watchdog_timeout_s`` of sim time after the last frame.
-* ``realtime``: the sim steps on a monotonic timer at ``sim.rate_hz`` and answers frames at any time from
-  its current state.
-
+The servos answer moteus CAN-FD frames on the servo link (:mod:`.links`), exactly as the real servos answer the
+bridge on socketcan.  ``lockstep`` (default, deterministic): each frame is applied and answered at once with the
+state at sim time t_k; when every servo has had its frame of the tick the sim advances one control period
+(``1 / sim.rate_hz``, ``sim.substeps`` physics steps) and publishes ``SIM_TICK`` (tick k+1) and ``SIM_TRUTH``;
+without frames it runs on in real time as :mod:`.lockstep` says, so the servos' own watchdogs still fire.
+``realtime``: the sim steps physics with the monotonic clock and answers frames from the state of now.
 ``SIM_CONTROL`` requests: ``inject_fault`` (servo id, fault code), ``pause``, ``resume``.
 """
 
@@ -26,22 +18,19 @@ import threading
 import time
 
 import can
-from moteus.protocol import Mode
 
 from services.sim.cli import build_parser
 from services.sim.core import SimCore
 from services.sim.links import can_drops, open_servo_bus
-from services.sim.servos import DAMPING_MODES
+from services.sim.lockstep import FrameWatch
 from shared import messages as m
 from shared import topics as t
-from shared.lockstep import Peers
 from shared.runtime import Publisher, Service, setup_logging
 from shared.service_cli import load_common, run_main
 
 log = logging.getLogger("hopper.sim")
 RECV_POLL_S = 0.05  # longest wait for a frame before checking the stop event
 BRIDGE = "motor_bridge"  # the service whose frames drive the lockstep clock
-UNDER_COMMAND = (int(Mode.POSITION), *DAMPING_MODES)  # servo modes whose torque only a frame or the watchdog ends
 BAD_LOG_INTERVAL_S = 1.0
 
 
@@ -59,9 +48,7 @@ class SimShell:
         self._bad_log_next = 0.0
         self._tick_pub: Publisher[m.SimTick] = svc.publisher(t.SIM_TICK)
         self._truth_pub: Publisher[m.SimTruth] = svc.publisher(t.SIM_TRUTH)
-        self._plan_waits = Peers()  # a plan-wait token's end counts as the last frame (changed_s: monotonic s)
-        self._bridge_gone = False  # the bridge's liveliness token went (and has not come back)
-        self._modes = {sid: servo.mode for sid, servo in core.servos.items()}
+        self.watch = FrameWatch(BRIDGE)
         svc.subscribe(t.SIM_CONTROL, self.on_control)
         svc.watch_tokens(t.PLAN_WAIT, self.on_plan_wait)
         svc.watch_alive(self.on_alive)
@@ -104,42 +91,18 @@ class SimShell:
             self.counts["controls"] += 1
 
     def on_plan_wait(self, name: str, present: bool) -> None:
-        """A plan-wait token came or went (zenoh callback thread): the loop waits on the planner, not stalled."""
         with self.lock:
-            self._plan_waits.update(name, present)
+            self.watch.on_plan_wait(name, present)
 
     def on_alive(self, name: str, alive: bool) -> None:
-        """A liveliness token came or went (zenoh callback thread): the bridge's going orphans the servos."""
-        if name == BRIDGE:
-            with self.lock:
-                self._bridge_gone = not alive
-
-    def _orphaned(self, last_frame: float | None) -> bool:
-        """Lockstep: the bridge is gone while a servo is under command -- without frames the clock would stand with
-        the torque on; running on lets the servo watchdogs end it (caller holds the lock)."""
-        return (self._bridge_gone and last_frame is not None
-                and any(s.mode in UNDER_COMMAND for s in self.core.servos.values()))
+        with self.lock:
+            self.watch.on_alive(name, alive)
 
     def _log_modes(self) -> None:
         """One line per servo mode change, with sim time (caller holds the lock); a watchdog timeout says how long
         after the servo's last command frame (sim time) it tripped -- the fault benches read these lines."""
-        for sid, servo in self.core.servos.items():
-            old = self._modes[sid]
-            if servo.mode == old:
-                continue
-            self._modes[sid] = servo.mode
-            if servo.mode == Mode.TIMEOUT:
-                log.warning("servo %d: mode %d -> %d (watchdog timeout) at sim t = %.4f s, %.1f ms after its last "
-                            "command frame", sid, old, servo.mode, servo.timeout_at_s,
-                            (servo.timeout_at_s - servo.last_command_s) * 1e3)
-            else:
-                log.info("servo %d: mode %d -> %d at sim t = %.4f s", sid, old, servo.mode, self.core.time_s)
-
-    def _stalled(self, now: float, last_frame: float | None, stall_s: float) -> bool:
-        """Frames have flowed, and for ``stall_s`` none came and no plan wait was on."""
-        if stall_s <= 0.0 or last_frame is None or self._plan_waits:
-            return False
-        return now - max(last_frame, self._plan_waits.changed_s) >= stall_s
+        for c in self.core.mode_changes():
+            log.log(logging.WARNING if c.watchdog else logging.INFO, "%s", c.describe())
 
     # ---------------------------------------------------------------------------------- outputs
     def advance(self) -> None:
@@ -172,12 +135,12 @@ class SimShell:
         while not stop.is_set():
             now = time.monotonic()
             with self.lock:
-                orphaned = next_free is None and self._orphaned(last_frame)
+                orphaned = next_free is None and self.watch.orphaned(last_frame, self.core.under_command)
             if orphaned:
                 self.counts["stalls"] += 1
                 log.warning("%s gone with servos under command: running on in real time", BRIDGE)
                 next_free = now
-            elif next_free is None and self._stalled(now, last_frame, stall_s):
+            elif next_free is None and self.watch.stalled(now, last_frame, stall_s):
                 self.counts["stalls"] += 1
                 log.warning("no frames for %.2f s: running on in real time", stall_s)
                 next_free = now

@@ -45,6 +45,7 @@ REPLY_FLAG = 0x8000
 REPORTED_VOLTAGE_V = 24.0  # telemetry constants: the sim has no electrical or thermal model
 REPORTED_TEMPERATURE_C = 30.0
 DAMPING_MODES = (int(Mode.ZERO_VELOCITY), int(Mode.BRAKE))
+UNDER_COMMAND = (int(Mode.POSITION), *DAMPING_MODES)  # modes whose torque only a frame or the watchdog ends
 
 _POSITION_REGS = (Register.POSITION, Register.ABS_POSITION, Register.ENCODER_0_POSITION,
                   Register.ENCODER_1_POSITION, Register.ENCODER_2_POSITION, Register.CONTROL_POSITION)
