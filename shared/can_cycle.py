@@ -34,6 +34,7 @@ from moteus.transport_device import Frame, TransportDevice
 
 from shared import messages as m
 from shared import topics as t
+from shared.can_zenoh import can_message, frame_fields
 from shared.errors import DecodeError
 from shared.pipe_queue import PipeQueue
 from shared.zenoh_config import ZenohSettings, open_session
@@ -290,9 +291,7 @@ class CycleServerBus(can.BusABC):
                 break
         self._serving, self._replies = msg, []
         self._expected = sum(1 for f in msg.frames if f.arbitration_id & REPLY_REQUIRED)
-        self._frames.extend(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=f.is_extended_id,
-                                        is_fd=f.is_fd, bitrate_switch=f.bitrate_switch, channel=self.channel,
-                                        is_rx=True, timestamp=time.time()) for f in msg.frames)
+        self._frames.extend(can_message(f, self.channel, is_rx=True) for f in msg.frames)
         return True
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -318,9 +317,7 @@ class CycleServerBus(can.BusABC):
             return
         if self._serving is None:
             raise can.CanOperationError("CAN cycle link: a reply with no cycle to answer")
-        self._replies.append(m.CanFrameData(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
-                                            is_extended_id=msg.is_extended_id, is_fd=msg.is_fd,
-                                            bitrate_switch=msg.bitrate_switch))
+        self._replies.append(m.CanFrameData(**frame_fields(msg)))
         if not self._frames and len(self._replies) >= self._expected:
             self._flush()
 

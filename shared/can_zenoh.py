@@ -55,6 +55,18 @@ def _endpoints(zenoh_connect: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(zenoh_connect)
 
 
+def can_message(f: m.CanFrame | m.CanFrameData, channel: str, is_rx: bool) -> can.Message:
+    """A frame off the bus as python-can's message (stamped with the wall clock, as python-can's own buses do)."""
+    return can.Message(timestamp=time.time(), arbitration_id=f.arbitration_id, is_extended_id=f.is_extended_id,
+                       is_fd=f.is_fd, bitrate_switch=f.bitrate_switch, data=f.data, channel=channel, is_rx=is_rx)
+
+
+def frame_fields(msg: can.Message) -> dict[str, Any]:
+    """The fields of python-can's message that :class:`~shared.messages.CanFrame` and ``CanFrameData`` carry."""
+    return {"arbitration_id": msg.arbitration_id, "data": bytes(msg.data), "is_extended_id": msg.is_extended_id,
+            "is_fd": msg.is_fd, "bitrate_switch": msg.bitrate_switch}
+
+
 def _check_frame(msg: can.Message) -> None:
     """Raise ``ValueError`` for a frame this link cannot carry faithfully."""
     if msg.is_remote_frame or msg.is_error_frame:
@@ -135,10 +147,7 @@ class ZenohCanBus(can.BusABC):
             self.received += 1
 
     def _to_message(self, frame: m.CanFrame) -> can.Message:
-        msg = can.Message(timestamp=time.time(), arbitration_id=frame.arbitration_id,
-                          is_extended_id=frame.is_extended_id, is_fd=frame.is_fd,
-                          bitrate_switch=frame.bitrate_switch, data=frame.data, channel=self.channel,
-                          is_rx=frame.sender != self.sender)
+        msg = can_message(frame, self.channel, is_rx=frame.sender != self.sender)
         _check_frame(msg)
         return msg
 
@@ -172,9 +181,7 @@ class ZenohCanBus(can.BusABC):
             _check_frame(msg)
         except ValueError as exc:
             raise can.CanOperationError(f"hopper_zenoh: {exc}") from None
-        frame = m.CanFrame(stamp_ns=time.monotonic_ns(), seq=self._seq, sender=self.sender,
-                           arbitration_id=msg.arbitration_id, data=bytes(msg.data),
-                           is_extended_id=msg.is_extended_id, is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)
+        frame = m.CanFrame(stamp_ns=time.monotonic_ns(), seq=self._seq, sender=self.sender, **frame_fields(msg))
         self._seq += 1
         self._pub.put(m.encode(frame))
         self.sent += 1
