@@ -96,11 +96,7 @@ def inputs_from(msg: m.JointState | m.FootState, plan: m.Plan | None) -> Inputs:
 
 def _torque_at(cmd: m.JointCommand, st: m.JointState | m.FootState) -> tuple[float, float]:
     """The torque a command gives at a measured state (Nm)."""
-    h, k = cmd.hip, cmd.knee
-    return (h.kp_nm_per_rad * (h.q_des_rad - st.hip_pos_rad) + h.kd_nms_per_rad * (h.qd_des_radps - st.hip_vel_radps)
-            + h.tau_ff_nm,
-            k.kp_nm_per_rad * (k.q_des_rad - st.knee_pos_rad) + k.kd_nms_per_rad * (k.qd_des_radps - st.knee_vel_radps)
-            + k.tau_ff_nm)
+    return cmd.hip.torque_nm(st.hip_pos_rad, st.hip_vel_radps), cmd.knee.torque_nm(st.knee_pos_rad, st.knee_vel_radps)
 
 
 @dataclass
