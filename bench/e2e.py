@@ -14,6 +14,8 @@
    - ``loop``:     tick start -> command received (the command reaches the bridge over the same router).
 
    p50 and p99 in ms.  Targets: loop p50 <= 0.3 ms, p99 <= 1 ms.
+3. **What the bus allows**, measured in the same run right after each real-time run: a plain zenoh ping-pong
+   (64 B, no codec, no Service) between this process and an echo child through a ``hopper-router``.
 
 Every process stays on 127.0.0.1 (``hopper run`` picks a free port); each run is bounded by ``--timeout-s``.
 """
@@ -91,8 +93,8 @@ def _latencies(log: Path) -> dict[str, list[float]]:
     return out
 
 
-def realtime(rate_hz: float, substeps: int, seconds: float) -> None:
-    extra = ["--realtime", "--set", f"control.rate_hz={rate_hz}", "--set", f"sim.rate_hz={rate_hz}",
+def realtime(rate_hz: float, substeps: int, seconds: float, robot: str = "sim_rt") -> None:
+    extra = ["--realtime", "--robot", robot, "--set", f"control.rate_hz={rate_hz}", "--set", f"sim.rate_hz={rate_hz}",
              "--set", f"sim.substeps={substeps}"]
     with tempfile.TemporaryDirectory() as d:
         out = Path(d)
@@ -109,17 +111,93 @@ def realtime(rate_hz: float, substeps: int, seconds: float) -> None:
         print(f"  hopper run: {err}")
 
 
+_ECHO = r"""
+import sys, zenoh
+from shared.zenoh_config import ZenohSettings, open_session
+with open_session(ZenohSettings(connect=(sys.argv[1],)), "echo") as s:
+    pong = s.declare_publisher("bench/raw/pong", congestion_control=zenoh.CongestionControl.BLOCK,
+                               priority=zenoh.Priority.REAL_TIME, express=True)
+    s.declare_subscriber("bench/raw/ping", zenoh.handlers.Callback(lambda smp: pong.put(smp.payload), indirect=False))
+    print("ready", flush=True)
+    sys.stdin.read()  # until the bench closes our stdin
+"""
+
+
+def plain_zenoh_rtt(n: int = 2000) -> tuple[float, float]:
+    """(p50, p99) ms of a plain zenoh ping-pong through a hopper-router on a free 127.0.0.1 port."""
+    import socket
+
+    import zenoh
+
+    from shared.zenoh_config import ZenohSettings, open_session
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    bindir = Path(sys.executable).parent
+    router = subprocess.Popen([str(bindir / "hopper-router"), "--listen", endpoint], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+    echo = None
+    try:
+        deadline = time.monotonic() + 20.0
+        while True:  # until the router accepts (bounded)
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                    break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the bench router did not start") from None
+                time.sleep(0.05)
+        echo = subprocess.Popen([sys.executable, "-c", _ECHO, endpoint], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        assert echo.stdout is not None
+        echo.stdout.readline()  # "ready"
+        with open_session(ZenohSettings(connect=(endpoint,)), "bench") as ses:
+            sub = ses.declare_subscriber("bench/raw/pong", zenoh.handlers.FifoChannel(16))
+            pub = ses.declare_publisher("bench/raw/ping", congestion_control=zenoh.CongestionControl.BLOCK,
+                                        priority=zenoh.Priority.REAL_TIME, express=True)
+            payload = bytes(64)
+            deadline = time.monotonic() + 20.0
+            while True:  # until the echo path is routed (bounded)
+                pub.put(payload)
+                if sub.try_recv() is not None:
+                    break
+                if time.monotonic() > deadline:
+                    raise RuntimeError("no echo from the bench's echo child")
+                time.sleep(0.01)  # poll interval of the handshake, bounded by the deadline
+            while sub.try_recv() is not None:
+                pass
+            samples = []
+            for _ in range(n):
+                t0 = time.perf_counter_ns()
+                pub.put(payload)
+                sub.recv()
+                samples.append((time.perf_counter_ns() - t0) * 1e-6)
+        return _pct(samples)
+    finally:
+        if echo is not None:
+            if echo.stdin is not None:
+                echo.stdin.close()
+            echo.wait(10.0)
+        router.terminate()
+        router.wait(10.0)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--course", default="seed_parkour", help="lockstep course (default %(default)s)")
     p.add_argument("--lockstep-timeout-s", type=float, default=240.0)
     p.add_argument("--realtime-s", type=float, default=20.0, help="wall length of each real-time run")
     p.add_argument("--skip-lockstep", action="store_true")
+    p.add_argument("--robot", default="sim_rt", help="robot of the real-time runs (default %(default)s)")
     args = p.parse_args(argv)
     if not args.skip_lockstep:
         lockstep(args.course, args.lockstep_timeout_s)
-    realtime(500.0, 4, args.realtime_s)
-    realtime(1000.0, 2, args.realtime_s)
+    for rate_hz, substeps in ((500.0, 4), (1000.0, 2)):
+        realtime(rate_hz, substeps, args.realtime_s, args.robot)
+        p50, p99 = plain_zenoh_rtt()
+        print(f"  plain zenoh round trip (same router setup, right after): p50 {p50:6.3f} ms  p99 {p99:6.3f} ms")
     return 0
 
 
