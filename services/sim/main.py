@@ -161,9 +161,10 @@ class SimShell:
 
     def run_realtime(self, stop: threading.Event) -> None:
         """Step physics with the wall clock, in this one thread (no GIL hand-off between a stepping and a receiving
-        thread): before each frame is answered the sim steps up to now (``SimCore.step_substeps``, one physics step
-        of resolution), so the reply is the state of now and the command acts from now, as on the rig; at each tick
-        boundary it publishes the tick and the truth.  The clock starts at the first frame (as in lockstep, the rig
+        thread): it steps at every physics step's time while idle and, before each frame is answered, up to now
+        (``SimCore.step_substeps``, one physics step of resolution), so the reply is the state of now and the command
+        acts from now, as on the rig, and the frame's answer waits for at most one step; at each tick boundary it
+        publishes the tick and the truth.  The clock starts at the first frame (as in lockstep, the rig
         stands still until the bridge talks to it).  More than two periods behind (a stall) re-anchors the clock:
         counted in ``overruns``, never made up in a burst."""
         core = self.core
@@ -173,8 +174,8 @@ class SimShell:
         while not stop.is_set():
             timeout = RECV_POLL_S
             if start is not None:
-                boundary_ns = start + (done + core.substeps - core.substep_in_tick) * sub_ns
-                timeout = min(RECV_POLL_S, max(0.0, (boundary_ns - time.monotonic_ns()) * 1e-9))
+                # wake at every physics step while idle, so a frame finds at most one step to catch up on
+                timeout = min(RECV_POLL_S, max(0.0, (start + (done + 1) * sub_ns - time.monotonic_ns()) * 1e-9))
             msg = self.bus.recv(timeout)
             now = time.monotonic_ns()
             if start is not None:
