@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from shared.errors import HopperError
-from shared.runtime import Service, setup_logging
+from shared.runtime import Service, finish_process, setup_logging
 from shared.service_cli import add_log_level_arg, add_robot_args, apply_realtime, robot_from_args
 from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, add_security_args, security_from_args
 
@@ -45,10 +45,11 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return run(args)
+        rc = run(args)
     except HopperError as exc:
         print(f"hopper router: error: {exc}", file=sys.stderr)
-        return 2
+        rc = 2
+    return finish_process(rc) if argv is None else rc  # the process's entry: it ends in bounded time
 
 
 if __name__ == "__main__":

@@ -9,12 +9,16 @@ strictly: a bad payload is dropped, counted and logged, never raised into the se
 from __future__ import annotations
 
 import collections
+import contextlib
+import gc
 import logging
+import os
 import queue
 import signal
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterator
 from types import FrameType, TracebackType
 from typing import Any, Generic, TypeVar
@@ -29,7 +33,48 @@ from shared.zenoh_config import ZenohSettings, open_session
 
 M = TypeVar("M", bound=m.Message)
 TRACEBACK_INTERVAL_S = 1.0  # a handler's exception tracebacks are logged at most this often
+# zenoh's teardown of one session (undeclares, session close) may take this long in Service.close(); zenoh's own
+# bound on a session close is 10 s, beyond hopper's 5 s SIGTERM grace (hopper_cli.procs.terminate)
+CLOSE_TIMEOUT_S = 2.0
+EXIT_JOIN_S = 1.0  # at a service process's end, its other non-daemon threads (zenoh callback threads) get this long
 log = logging.getLogger("hopper")
+_unfinished_closes: list[str] = []  # services of this process whose zenoh teardown did not finish in close()
+
+
+def thread_stack(th: threading.Thread) -> str:
+    """Where ``th`` is now: its Python stack, innermost last (empty if it is gone)."""
+    frame = sys._current_frames().get(th.ident or -1)
+    return "".join(traceback.format_stack(frame)).rstrip() if frame is not None else ""
+
+
+def finish_process(rc: int, wait_s: float = EXIT_JOIN_S) -> int:
+    """End a service process in bounded time; returns ``rc`` (the normal interpreter exit follows) or exits.
+
+    Python's exit joins every non-daemon thread, and zenoh runs each subscriber's callback on one; a callback that
+    never returns (a BLOCK put on a stalled bus, a lock) would keep the process alive after it said "down", until
+    hopper killed it.  Here those threads get ``wait_s``; any still running is logged with its stack and the process
+    exits at once with ``rc`` (its logs flushed), as it does when zenoh did not finish a close.  The heap is frozen
+    first, so the interpreter's final collection does not scan it (0.2 s of CPU in the planner)."""
+    gc.freeze()
+    deadline = time.monotonic() + wait_s
+    stuck = []
+    for th in threading.enumerate():
+        if th is threading.current_thread() or th.daemon:
+            continue
+        th.join(max(0.0, deadline - time.monotonic()))
+        if th.is_alive():
+            stuck.append(th)
+    if not stuck and not _unfinished_closes:
+        return rc
+    for th in stuck:
+        log.warning("exiting with thread %s still running, at:\n%s", th.name, thread_stack(th))
+    if _unfinished_closes:
+        log.warning("exiting without zenoh's teardown of %s", ", ".join(_unfinished_closes))
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+    os._exit(rc)
 
 
 def setup_logging(service: str, level: str = "INFO") -> logging.Logger:
@@ -193,23 +238,43 @@ class Service:
     def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
         self.close()
 
-    def close(self) -> None:
-        """Undeclare everything and close the session (idempotent)."""
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
+        """Undeclare everything and close the session (idempotent); True if zenoh finished within ``timeout_s``.
+
+        The teardown runs on a thread of its own: zenoh may block in it (a session close waits for its transport,
+        up to zenoh's 10 s), and a service must stop within hopper's SIGTERM grace.  When it does not finish in time
+        its stack is logged and the service goes on ("down"); :func:`finish_process` then ends the process."""
         if self._session is None:
-            return
-        for d in reversed(self._declared):
-            try:
-                d.undeclare()
-            except Exception as exc:  # already gone with the session
-                self.log.debug("undeclare failed: %s", exc)
-        self._declared.clear()
-        try:
-            self._token.undeclare()
-        except Exception as exc:
-            self.log.debug("token undeclare failed: %s", exc)
-        self._session.close()
+            return True
+        session, declared, token = self._session, list(reversed(self._declared)), self._token
         self._session = None
+        self._declared.clear()
+
+        def teardown() -> None:
+            for d in declared:
+                try:
+                    d.undeclare()
+                except Exception as exc:  # already gone with the session
+                    self.log.debug("undeclare failed: %s", exc)
+            try:
+                token.undeclare()
+            except Exception as exc:
+                self.log.debug("token undeclare failed: %s", exc)
+            try:
+                session.close()
+            except Exception as exc:  # zenoh's own close timeout
+                self.log.warning("zenoh session close failed: %s", exc)
+
+        th = threading.Thread(target=teardown, name=f"{self.name}-close", daemon=True)
+        th.start()
+        th.join(timeout_s)
+        finished = not th.is_alive()
+        if not finished:
+            _unfinished_closes.append(self.name)
+            self.log.warning("zenoh did not close the session within %.1f s; going on without it, at:\n%s",
+                             timeout_s, thread_stack(th))
         self.log.info("down")
+        return finished
 
     def install_signal_handlers(self) -> None:
         """SIGINT and SIGTERM set :attr:`stop_event` (main thread only)."""

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from shared import realtime
 from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
 from shared.errors import ConfigError, HopperError
+from shared.runtime import finish_process
 from shared.typed_config import override_many
 from shared.zenoh_config import ZenohSettings, add_zenoh_args, settings_from_args
 
@@ -140,16 +141,20 @@ def load_common(args: argparse.Namespace) -> CommonArgs:
 
 def run_main(prog: str, build: Callable[[argparse.ArgumentParser], None], run: Callable[[argparse.Namespace], int],
              argv: list[str] | None = None, description: str | None = None) -> int:
-    """Parse, run, and turn user errors into one line on stderr with exit code 2."""
+    """Parse, run, and turn user errors into one line on stderr with exit code 2.
+
+    As the process's entry (``argv`` None: the console script) the process then ends in bounded time
+    (:func:`shared.runtime.finish_process`); called with ``argv`` (a test) it just returns the exit code."""
     parser = CliParser(prog=prog, description=description)
     build(parser)
     args = parser.parse_args(argv)
     try:
         if getattr(args, "robot", None) is not None and hasattr(args, "overrides"):
             apply_realtime(service_name(prog), robot_from_args(args), getattr(args, "time_mode", None) == "lockstep")
-        return int(run(args) or 0)
+        rc = int(run(args) or 0)
     except HopperError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        rc = 2
     except KeyboardInterrupt:
-        return 130
+        rc = 130
+    return finish_process(rc) if argv is None else rc
