@@ -7,6 +7,7 @@ records joint states, sim truth, bridge events and commands.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import signal
@@ -245,15 +246,50 @@ def test_watchdog_lockstep(stack: Stack, probe: Probe, wait_until: Callable[...,
                what="servo watchdog timeout (mode 11)")
 
 
-def test_watchdog_realtime(stack: Stack, probe: Probe, wait_until: Callable[..., Any]) -> None:
+@contextlib.contextmanager
+def _explained(probe: Probe) -> Iterator[None]:
+    """A failed wait inside says what the bridge did: its events and its state (a FAULTED bridge names the fault)."""
+    try:
+        yield
+    except pytest.fail.Exception as exc:
+        st = probe.status("motor_bridge")
+        state = {k: v for k, v in st.items() if k.startswith("state_") or k in ("controller_alive", "faults")}
+        pytest.fail(f"{exc}; bridge events {[(e.kind, e.reason) for e in probe.events]}; bridge status {state}")
+
+
+@pytest.fixture
+def rt_probe(router_process: str) -> Iterator[Probe]:
+    p = Probe(ZenohSettings(connect=(router_process,)))
+    try:
+        yield p
+    finally:
+        p.close()
+
+
+@pytest.fixture
+def rt_stack(spawn: Any, router_process: str, rt_probe: Probe, wait_until: Callable[..., Any]) -> Stack:
+    """The stack on a ``hopper-router`` process scheduled as in ``hopper run`` (the robot's [realtime.router]:
+    SCHED_FIFO above the loop where the OS allows it).  The in-process router of :func:`stack` runs at the test
+    process's normal priority: a stall of it over the servos' 40 ms watchdog held the CAN frames back, the servos
+    timed out and the bridge latched FAULTED before the controller was killed (a flake of the test, not the
+    bridge)."""
+    return Stack(spawn, router_process, rt_probe, wait_until)
+
+
+def test_watchdog_realtime(rt_stack: Stack, rt_probe: Probe, wait_until: Callable[..., Any]) -> None:
     """Real time: SIGKILL the controller -> both servos damped within 20 ms wall time of its last command;
     SIGKILL the bridge -> the servos time out on their own watchdog."""
+    stack, probe = rt_stack, rt_probe
     _, bridge, hold = stack.start("realtime", "--set", f"control.rate_hz={ROBOT.sim.rate_hz}",
                                   hold=start_pose_hold(hip_ff=1.0))
     stack.wait_active(40)
-    hold.signal(signal.SIGKILL)
-    wait_until(lambda: (st := probe.status("motor_bridge")) and st.get("state_safe") and not st["controller_alive"]
-               and probe.event("safe_state"), WAIT_S, what="bridge in the safe state with the controller gone")
+    # the bridge commands the servos (ACTIVE), not only the controller its commands: late (stale) commands on a
+    # loaded box kept it IDLE, and a controller killed then left it IDLE and latched, never in its safe state
+    with _explained(probe):
+        wait_until(lambda: probe.status("motor_bridge").get("state_active"), WAIT_S, what="the bridge active")
+        hold.signal(signal.SIGKILL)
+        wait_until(lambda: (st := probe.status("motor_bridge")) and st.get("state_safe") and not st["controller_alive"]
+                   and probe.event("safe_state"), WAIT_S, what="bridge in the safe state with the controller gone")
     # On a loaded box a late command may already have put the bridge in the safe state just before the
     # kill (then it stayed there); either way the last safe-state entry follows the last command by <= 20 ms.
     ev = [e for e in probe.events if e.kind == "safe_state"][-1]
