@@ -28,7 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--service", nargs="+", choices=SERVICES, default=list(SERVICES), help="services to kill")
     p.add_argument("--clock", nargs="+", choices=list(CLOCKS), default=list(CLOCKS), help="clock modes")
     p.add_argument("--at", default="EXERTION:2", metavar="STATE[:N]",
-                   help="kill at the N-th entry into this controller state (default %(default)s: the push of jump 2)")
+                   help="kill at the N-th entry into this controller state (default %(default)s: the push of jump 2), "
+                        "or ARMED[:MS]: MS ms after the bridge's arm")
     p.add_argument("--course", default="course0", help="course (default %(default)s)")
     p.add_argument("--out", type=Path, default=None, help="keep each run's folder here (default: a temp folder)")
     p.add_argument("--json", type=Path, default=None, help="also write the outcomes as JSON")
@@ -41,11 +42,11 @@ def main(argv: list[str] | None = None) -> int:
         return _runaways(args, root)
     outcomes: list[Outcome] = []
     for clock in args.clock:
-        for service in args.service:
+        for i, service in enumerate(args.service):
             t0 = time.monotonic()
             print(f"[{clock}] kill -9 {service} at {args.at} ...", file=sys.stderr, flush=True)
             try:
-                o = kill_run(service, clock, root / f"{clock}-{service}", at=args.at, course=args.course)
+                o = kill_run(service, clock, root / f"{clock}-{i}-{service}", at=args.at, course=args.course)
             except HopperError as exc:
                 o = Outcome(clock, service, args.at, safe=f"not measured: {exc}")
             outcomes.append(o)

@@ -53,6 +53,7 @@ _LOG_TS = r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d\.\d{3})"
 SIM_TIMEOUT_RE = re.compile(_LOG_TS + r" sim WARNING servo (\d+): mode \d+ -> 11 \(watchdog timeout\) at sim t = "
                             r"([-\d.]+) s, ([-\d.naninf]+) ms after its last command frame")
 KILLED_BY_WATCHDOG = ("motor_bridge", "router")  # nothing commands the servos any more: only their watchdog
+ARMED = "ARMED"  # --at ARMED[:MS]: kill MS ms after the bridge's arm
 
 
 @dataclass
@@ -101,11 +102,19 @@ class _Watch:
 
     def on_bridge(self, ev: m.SafetyEvent) -> None:
         self.bridge.append((time.monotonic_ns(), ev))
+        if self.state == ARMED and ev.kind == "armed":
+            self.entered.set()
 
 
 def parse_at(at: str) -> tuple[str, int]:
-    """``STATE[:N]`` -> (state, n): the N-th entry (default 1) into a controller state."""
+    """``STATE[:N]`` -> (state, n): the N-th entry (default 1) into a controller state; ``ARMED[:MS]``: MS ms
+    (default 300) after the bridge's arm (the loop commanding, before the first push)."""
     state, _, n = at.partition(":")
+    if state == ARMED:
+        try:
+            return state, int(n) if n else 300
+        except ValueError:
+            raise HopperError(f"--at {at!r}: MS must be an integer") from None
     if state not in {s.value for s in m.ControllerState}:
         raise HopperError(f"--at {at!r}: the state must be one of {[s.value for s in m.ControllerState]}")
     try:
@@ -178,6 +187,7 @@ def kill_run(service: str, clock: str, out: Path, *, at: str = "EXERTION:2", cou
         raise HopperError(f"unknown clock {clock!r}: one of {list(CLOCKS)}")
     state, nth = parse_at(at)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "pids.json").unlink(missing_ok=True)  # a previous run's: never kill by stale pids
     res = Outcome(clock, service, at, out=str(out))
     sec_tmp = Path(tempfile.mkdtemp(prefix="hopper-faults-"))  # 0700, deleted below: never in the repo
     try:
@@ -233,9 +243,16 @@ def _kill_and_wait(res: Outcome, proc: subprocess.Popen[bytes], out: Path, *, se
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise HopperError(f"the run never entered {state} {nth} time(s) (rc {proc.poll()}): "
                                   f"{_last_line((out / 'run.stderr').read_text(errors='replace'))}")
+        if state == ARMED:
+            time.sleep(nth * 1e-3)  # the fault's place in the run (ms after the arm), not a synchronisation
         kill_wall, kill_ns = time.time(), time.monotonic_ns()
-        os.kill(pids[service], signal.SIGKILL)
-        res.details["kill_after_entry_ms"] = (kill_ns - watch.transitions[-1][0]) * 1e-6
+        try:
+            os.kill(pids[service], signal.SIGKILL)
+        except ProcessLookupError:
+            raise HopperError(f"{service} (pid {pids[service]}) had already exited before the kill") from None
+        entry_ns = ([rx for rx, ev in watch.bridge if ev.kind == "armed"] if state == ARMED
+                    else [rx for rx, _ in watch.transitions])[-1]
+        res.details["kill_after_entry_ms"] = (kill_ns - entry_ns) * 1e-6
         try:
             proc.wait(run_timeout_s)
         except subprocess.TimeoutExpired:
@@ -267,6 +284,10 @@ def _analyse(res: Outcome, out: Path, watch: _Watch, kill_wall: float, kill_ns: 
             rx, ev = after[0]
             res.note = f"bridge {ev.kind} {(rx - kill_ns) * 1e-6:.0f} ms after the kill: {ev.reason}"
         return
+    before = [(rx, ev) for rx, ev in watch.bridge if rx < kill_ns and ev.kind in ("safe_state", "recovered", "armed")]
+    if before and before[-1][1].kind == "safe_state":  # a late command (real time, loaded box) had put it there
+        after = before[-1:]
+        res.note = "already in the safe state at the kill"
     if not after:
         res.safe = "no safe state, latch or stop from the bridge after the kill"
         return

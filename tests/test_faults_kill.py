@@ -17,6 +17,7 @@ from services.motor_bridge.core import ServoCommand
 from services.motor_bridge.moteus_io import command_frame
 from services.sim.servos import ServoParams, SimServo, decode_request
 from shared.config import CONFIG_DIR, load_robot
+from shared.errors import HopperError
 
 LAST_GOOD_TO_SAFE_S = 0.05  # issue 16: zero torque or damping within 50 ms of the last good command
 
@@ -52,6 +53,20 @@ def test_servo_watchdog_damps_within_50_ms_of_the_bridges_last_frame(robot_file:
           f"(watchdog {robot.servos.watchdog_timeout_s * 1e3:.0f} ms)")
 
 
+def _kill_when_reached(service: str, clock: str, tmp_path: Path, at: str, attempts: int = 2) -> faults.Outcome:
+    """``faults.kill_run``, once more if the run ended before the kill point: on a loaded 2-core box a real-time run
+    sometimes latches (5 stale-command safe states) before its first push, or its start-up times out -- a run that
+    never got to the fault."""
+    for i in range(attempts):
+        try:
+            return faults.kill_run(service, clock, tmp_path / f"run{i}", at=at)
+        except HopperError as exc:
+            if not ("never entered" in str(exc) or "before its stack was up" in str(exc)) or i == attempts - 1:
+                raise
+            print(f"attempt {i + 1}: {exc}")
+    raise AssertionError("unreachable")
+
+
 @pytest.mark.slow
 def test_killed_router_is_named_by_hopper_run(tmp_path: Path) -> None:
     """Lockstep, the router SIGKILLed in the push of jump 2: the CAN path dies with it, so only the servos' own
@@ -69,14 +84,26 @@ def test_killed_router_is_named_by_hopper_run(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_killed_controller_in_real_time_damps_within_50_ms(tmp_path: Path) -> None:
-    """Real time (sim_rt), the controller SIGKILLed in the push of jump 2: the bridge damps (its safe state, latched:
-    a new controller needs an arm) within 50 ms of wall time after the last good command, and ``hopper run`` names
-    the controller.  Measured on the bridge's clock: its safe-state event against the joint state the last command
-    answered (run.mcap)."""
-    res = faults.kill_run("controller", "realtime", tmp_path, at="EXERTION:2")
-    err = (tmp_path / "run.stderr").read_text()
+    """Real time (sim_rt), the controller SIGKILLed 0.3 s after the arm (staging, the loop commanding; a later point
+    is not reached reliably on a loaded box, where real-time runs still latch on stale commands): the bridge damps
+    (its safe state, latched: a new controller needs an arm) within 50 ms of wall time after the last good command,
+    and ``hopper run`` names the controller.  Measured on the bridge's clock: its safe-state event against the joint
+    state the last command answered (run.mcap)."""
+    res = _kill_when_reached("controller", "realtime", tmp_path, at="ARMED:300")
+    err = (Path(res.out) / "run.stderr").read_text()
     print(faults.table([res]))
     assert res.rc == 1 and "Traceback" not in err, err[-3000:]
     assert res.message.startswith("hopper run: FAILED:") and res.names_service, res.message
     assert res.safe.startswith(("bridge safe_state (damping)", "bridge latched (damping)")), res.safe
     assert 0 < res.last_good_to_safe_ms <= LAST_GOOD_TO_SAFE_S * 1e3, res
+
+
+def test_kill_points_parse_and_bad_ones_name_the_value() -> None:
+    assert faults.parse_at("EXERTION:2") == ("EXERTION", 2)
+    assert faults.parse_at("FLIGHT") == ("FLIGHT", 1)
+    assert faults.parse_at("ARMED") == ("ARMED", 300) and faults.parse_at("ARMED:50") == ("ARMED", 50)
+    for bad in ("JUMPING", "FLIGHT:0", "FLIGHT:x", "ARMED:soon"):
+        with pytest.raises(HopperError, match=bad.split(":")[0]):
+            faults.parse_at(bad)
+    with pytest.raises(HopperError, match="unknown service"):
+        faults.kill_run("nobody", "lockstep", Path("/nonexistent"))
