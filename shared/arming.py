@@ -49,8 +49,9 @@ def arm_bridge(svc: Service, watch: ArmWatch, reason: str, *, timeout_s: float =
     want = "latched" if disarm else "armed"
     deadline = time.monotonic() + timeout_s
     watch.clear()
+    first_ns = time.monotonic_ns()  # every repeat carries it: the bridge honours this request once (ArmRequest)
     while time.monotonic() < deadline:
-        pub.put(m.ArmRequest(stamp_ns=time.monotonic_ns(), seq=pub.next_seq(), operator=operator,
+        pub.put(m.ArmRequest(stamp_ns=first_ns, seq=pub.next_seq(), operator=operator,
                              controller_session=controller_session, reason=reason, disarm=disarm))
         ev = watch.wait(min(RESEND_S, max(0.0, deadline - time.monotonic())))
         if ev is not None and ev.kind == want:

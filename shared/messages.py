@@ -116,7 +116,10 @@ class ArmRequest(Message):
     """The operator arms the motor bridge (``disarm`` False) or latches its safe state (``disarm`` True).
 
     ``controller_session``: the controller session the arm is for ("" = the one whose commands the bridge has now,
-    or the next one to command).  ``operator``: who asks (a tool name), ``reason``: why, for the log.
+    or the next one to command).  ``operator``: who asks (a tool name), ``reason``: why, for the log.  A request
+    re-sent until the bridge answers keeps the ``stamp_ns`` of its first sending: (operator, stamp_ns) names the
+    request, and the bridge honours each at most once (a late repeat never re-arms it after a latch; stamp 0 =
+    unstamped, in-process tools).
     """
 
     operator: str

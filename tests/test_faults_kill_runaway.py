@@ -98,3 +98,21 @@ def test_realtime_runaway_is_caught_within_half_a_second_then_safe_and_latched(t
     assert "latched its safe state: divergence guard" in res.message, res.message
     assert 0.0 < res.armed_to_trip_s <= GUARD_BOUND_S, res
     assert res.safe_after and res.stayed_latched, res
+
+
+def test_a_late_repeat_of_an_honoured_arm_never_re_arms_after_a_latch() -> None:
+    """The operator re-sends its arm until the bridge answers (shared/arming.py); on a loaded box a repeat arrived a
+    second late, after the guard had latched, and re-armed the runaway (a real-time run of this file's slow test).
+    Each request keeps its first stamp: the bridge honours it once; a new request arms again."""
+    robot = load_robot(CONFIG_DIR / "robots" / "sim_rt.toml")
+    core = BridgeCore(robot.servos, NoEncoderSource(), round(1e9 / robot.control.rate_hz), robot.safety)
+
+    def arm(stamp_ns: int, seq: int) -> str:
+        return core.on_arm(m.ArmRequest(stamp_ns=stamp_ns, seq=seq, operator="hopper run", controller_session="",
+                                        reason="go")).kind
+
+    assert arm(1000, 0) == "armed" and arm(1000, 1) == "armed" and core.armed  # a quick repeat: still armed
+    core.latch("divergence guard: test")
+    assert arm(1000, 2) == "arm_refused" and not core.armed  # the late repeat
+    assert core.counters.arm_refusals == 1
+    assert arm(5000, 0) == "armed" and core.armed  # the operator's new arm

@@ -342,6 +342,7 @@ class BridgeCore:
         self._session: str | None = None  # the controller session the arm holds for (None: the next to command)
         self._safe_entry_ns: collections.deque[int] = collections.deque()
         self._pending: list[Event] = []  # events raised between ticks (arm, latch), sent with the next step
+        self._arms_honoured: collections.deque[tuple[str, int]] = collections.deque(maxlen=64)  # (operator, stamp)
         self.encoders = encoders
         self.period_ns = period_ns
         self.maps = {name: JointUnits.from_config(getattr(servos, name)) for name in SERVO_NAMES}
@@ -380,6 +381,14 @@ class BridgeCore:
         if self.state is BridgeState.FAULTED:
             self.counters.arm_refusals += 1
             return Event("arm_refused", "servo fault latched: restart the bridge")
+        key = (req.operator, req.stamp_ns)  # stamp 0: unstamped (in-process tools), never taken for a repeat
+        if req.stamp_ns and key in self._arms_honoured:  # a repeat of a request honoured (re-sent until answered)
+            if self.armed:
+                return Event("armed", f"armed by {req.operator} (a repeat of the request honoured): {req.reason}")
+            self.counters.arm_refusals += 1
+            return Event("arm_refused", f"a late repeat of {req.operator}'s arm request honoured before the latch "
+                                        f"({self.latch_reason}): a new arm is needed")
+        self._arms_honoured.append(key)
         session = req.controller_session or (self._command.session if self._command is not None else None)
         self.armed, self._session = True, session
         self.latch_reason = ""
