@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import logging
 import sys
 import time
@@ -23,7 +24,7 @@ from typing import Any
 import zenoh
 
 from services.motor_bridge import moteus_io
-from services.motor_bridge import transport as moteus_transport
+from services.motor_bridge import servo_transport as st
 from services.motor_bridge.cli import build_parser, check_args
 from services.motor_bridge.core import SERVO_NAMES, STOP, BridgeCore, EncoderSource, Event, make_encoder_source
 from services.motor_bridge.lockstep import Lockstep, Waker
@@ -51,11 +52,14 @@ class BridgeService:
 
     def __init__(self, robot: RobotConfig, zenoh: ZenohSettings, encoders: EncoderSource, *,
                  time_mode: str = "lockstep", controller: str = "controller", sim: str = "sim",
-                 startup_timeout_s: float = 10.0, transport_args: argparse.Namespace | None = None) -> None:
+                 startup_timeout_s: float = 10.0, transport_args: argparse.Namespace | None = None,
+                 link_factory: Callable[[Windows], st.ServoTransport] | None = None) -> None:
         self.lockstep = check_time_mode(time_mode)
         self.robot, self.servos, self.zenoh, self.encoders = robot, robot.servos, zenoh, encoders
         self.startup_timeout_s = startup_timeout_s
         self.transport_args = transport_args  # moteus transport flags (services/motor_bridge/transport.py)
+        self.open_link = link_factory or functools.partial(  # the servos (opened in run) given the timings
+            moteus_io.open_link, self.servos, encoders, zenoh, transport_args)
         self.period_ns = round(1e9 / (robot.sim.rate_hz if self.lockstep else robot.control.rate_hz))
         self.core = BridgeCore(self.servos, encoders, self.period_ns, robot.safety,
                                RigKinematics.from_config(robot.geometry))
@@ -67,7 +71,7 @@ class BridgeService:
         self.ls = Lockstep(self.core, self.servos, self.waker, WaitToken(self.svc), self.timings,
                            controller=controller, sim=sim)
         self._loop: asyncio.AbstractEventLoop | None = None
-        self.link: moteus_io.ServoLink | None = None
+        self.link: st.ServoTransport | None = None
         self._bound = self.ls.while_sim_alive if self.lockstep else (  # how long a cycle may take
             lambda aw: asyncio.wait_for(aw, self.servos.call_timeout_s))
 
@@ -108,7 +112,7 @@ class BridgeService:
             self.core.on_controller_alive(alive)
 
     # ------------------------------------------------------------------------------ servos
-    async def _cycle(self, commands: moteus_io.Commands) -> moteus_io.Replies | None:
+    async def _cycle(self, commands: st.Commands) -> st.Replies | None:
         """One transport cycle for both servos; None if either did not answer in time."""
         assert self.link is not None
         return await self.link.cycle(commands, self._bound)
@@ -144,12 +148,11 @@ class BridgeService:
         return False
 
     async def _tick(self, now_ns: int) -> m.JointState | None:
-        commands, events = self.core.step(now_ns)
-        replies = await self._cycle(commands)
-        state, more = self.core.on_replies(replies, now_ns)
+        assert self.link is not None
+        state, events = await st.tick(self.core, self.link, self._bound, now_ns)
         if state is not None:
             self._state_pub.put(state)
-        for ev in events + more:
+        for ev in events:
             self._publish(ev, now_ns)
         return state
 
@@ -179,8 +182,7 @@ class BridgeService:
         if self.lockstep:
             self.svc.subscribe(topics.SIM_TICK, lambda msg: self._post(self.ls.on_sim_tick, msg))
             self.svc.watch_tokens(topics.PLAN_WAIT, lambda name, on: self._post(self.ls.plan_waits.update, name, on))
-        self.link = link = moteus_io.ServoLink(self.servos, self.encoders, moteus_transport.make_transport(
-            self.servos, self.zenoh, self.transport_args), self.timings)
+        self.link = link = self.open_link(self.timings)
         self.svc.add_drop_source(link.dropped_bad)
         try:
             if not await self._startup():

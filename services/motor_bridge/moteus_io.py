@@ -1,25 +1,26 @@
 """The bridge's moteus side: :class:`ServoLink` (both servos behind one moteus transport: one cycle sends each its
-command and returns both replies), the frames it sends, the replies it reads, and the dropped-frame counts of the
-CAN buses under the transport (the transport itself is chosen in :mod:`.transport`)."""
+command and returns both replies; a :class:`~.servo_transport.ServoTransport`), the frames it sends, the replies
+it reads, and the dropped-frame counts of the CAN buses under the transport (chosen in :mod:`.transport`)."""
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Awaitable, Callable, Iterable
+from collections.abc import Iterable
 from typing import Any
 
 import can
 import moteus
 
 from services.motor_bridge.core import SERVO_NAMES, EncoderSource, ServoCommand, ServoReply
+from services.motor_bridge.servo_transport import Bound, Commands, Replies
+from services.motor_bridge.transport import make_transport
 from shared.config import Servos
 from shared.moteus_frames import fast_parse_message
 from shared.stats import Windows
+from shared.zenoh_config import ZenohSettings
 
 log = logging.getLogger("hopper.motor_bridge")
-Commands = dict[str, ServoCommand]  # per servo name
-Replies = dict[str, ServoReply]
 
 
 def make_controllers(servos: Servos, encoders: EncoderSource, transport: moteus.Transport
@@ -83,7 +84,7 @@ class ServoLink:
         self.controllers = make_controllers(servos, encoders, transport)
         self.cycles = 0
 
-    async def cycle(self, commands: Commands, bound: Callable[[Awaitable[Any]], Awaitable[Any]]) -> Replies | None:
+    async def cycle(self, commands: Commands, bound: Bound) -> Replies | None:
         """One transport cycle for both servos, awaited through ``bound`` (which raises TimeoutError when the
         answer is too late); None if either servo did not answer."""
         t0 = time.perf_counter_ns()
@@ -109,3 +110,9 @@ class ServoLink:
 
     def close(self) -> None:
         self.transport.close()
+
+
+def open_link(servos: Servos, encoders: EncoderSource, zenoh: ZenohSettings, transport_args: Any,
+              timings: Windows) -> ServoLink:
+    """Both servos over the moteus transport that ``servos.interface`` / the transport flags name."""
+    return ServoLink(servos, encoders, make_transport(servos, zenoh, transport_args), timings)
