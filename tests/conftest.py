@@ -33,8 +33,24 @@ from shared.zenoh_config import ZenohSettings, free_loopback_port, open_session
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = REPO_ROOT.parent / "shared"
 BIN_DIR = Path(sys.executable).parent
+# Test modules that measure real time (real-time runs and loops, wall-clock latency bounds, CPU hogs, the SIGTERM
+# grace): marked ``serial``, so scripts/test.sh runs them alone after the parallel part (``pytest -n 2``), where a
+# test beside them would steal the CPU they time.  Any test may also be marked ``@pytest.mark.serial`` itself.
+SERIAL_MODULES = ("test_bridge", "test_controller_service", "test_faults_kill", "test_realtime_load",
+                  "test_rehearsal", "test_shutdown", "test_sim_process")
 
 
+# the longest tests besides the ``slow`` ones (30-80 s each on a quiet 2-core box): they start first
+LONG_TESTS = ("test_replan_from_every_perturbed_landing_certified", "test_replan_is_published_quick_then_certified")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        module = item.path.stem
+        if module in SERIAL_MODULES or module.startswith("test_faults_kill"):
+            item.add_marker(pytest.mark.serial)
+    # the long tests first, so that on two workers none of them starts last and runs on alone (stable otherwise)
+    items.sort(key=lambda item: not (item.get_closest_marker("slow") or item.originalname in LONG_TESTS))
 
 
 def poll_until(cond: Callable[[], Any], timeout: float = 10.0, interval: float = 0.01, what: str = "condition") -> Any:
