@@ -182,7 +182,8 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
         if msg is None:
             continue
         topic = t.topic_for_key(rec.key)
-        if topic is not None and topic.kind in ("state", "command") and topic.name != "can_frames":
+        # CAN keys carry two streams (the bridge's requests and the servos' replies): no one sequence to check
+        if topic is not None and topic.kind in ("state", "command") and topic.name not in ("can_frames", "can_cycle"):
             prev = last_seq.get(rec.key)
             if prev is not None and msg.seq != prev + 1:
                 s.sequence_gaps[rec.key] = s.sequence_gaps.get(rec.key, 0) + 1
