@@ -37,7 +37,7 @@ BIN_DIR = Path(sys.executable).parent
 # grace): marked ``serial``, so scripts/test.sh runs them alone after the parallel part (``pytest -n 2``), where a
 # test beside them would steal the CPU they time.  Any test may also be marked ``@pytest.mark.serial`` itself.
 SERIAL_MODULES = ("test_bridge", "test_controller_service", "test_faults_kill", "test_realtime_load",
-                  "test_realtime_run", "test_rehearsal", "test_shutdown", "test_sim_process")
+                  "test_rehearsal", "test_shutdown", "test_sim_process")
 
 
 # the longest tests besides the ``slow`` ones (30-80 s each on a quiet 2-core box): they start first
