@@ -288,8 +288,13 @@ def test_watchdog_realtime(rt_stack: Stack, rt_probe: Probe, wait_until: Callabl
     with _explained(probe):
         wait_until(lambda: probe.status("motor_bridge").get("state_active"), WAIT_S, what="the bridge active")
         hold.signal(signal.SIGKILL)
+
+        def safe_last() -> bool:  # the bridge's latest safe-state entry or recovery is an entry (events arrive late)
+            marks = [e for e in probe.events if e.kind in ("safe_state", "recovered")]
+            return bool(marks) and marks[-1].kind == "safe_state"
+
         wait_until(lambda: (st := probe.status("motor_bridge")) and st.get("state_safe") and not st["controller_alive"]
-                   and probe.event("safe_state"), WAIT_S, what="bridge in the safe state with the controller gone")
+                   and safe_last(), WAIT_S, what="bridge in the safe state with the controller gone")
     # On a loaded box a late command may already have put the bridge in the safe state just before the
     # kill (then it stayed there); either way the last safe-state entry follows the last command by <= 20 ms.
     ev = [e for e in probe.events if e.kind == "safe_state"][-1]
