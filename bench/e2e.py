@@ -127,9 +127,6 @@ def plain_zenoh_rtt(n: int = 2000) -> tuple[float, float]:
     """(p50, p99) ms of a plain zenoh ping-pong through a hopper-router on a free 127.0.0.1 port."""
     import socket
 
-    import zenoh
-
-    from shared.zenoh_config import ZenohSettings, open_session
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -153,28 +150,10 @@ def plain_zenoh_rtt(n: int = 2000) -> tuple[float, float]:
                                 stdout=subprocess.PIPE, text=True)
         assert echo.stdout is not None
         echo.stdout.readline()  # "ready"
-        with open_session(ZenohSettings(connect=(endpoint,)), "bench") as ses:
-            sub = ses.declare_subscriber("bench/raw/pong", zenoh.handlers.FifoChannel(16))
-            pub = ses.declare_publisher("bench/raw/ping", congestion_control=zenoh.CongestionControl.BLOCK,
-                                        priority=zenoh.Priority.REAL_TIME, express=True)
-            payload = bytes(64)
-            deadline = time.monotonic() + 20.0
-            while True:  # until the echo path is routed (bounded)
-                pub.put(payload)
-                if sub.try_recv() is not None:
-                    break
-                if time.monotonic() > deadline:
-                    raise RuntimeError("no echo from the bench's echo child")
-                time.sleep(0.01)  # poll interval of the handshake, bounded by the deadline
-            while sub.try_recv() is not None:
-                pass
-            samples = []
-            for _ in range(n):
-                t0 = time.perf_counter_ns()
-                pub.put(payload)
-                sub.recv()
-                samples.append((time.perf_counter_ns() - t0) * 1e-6)
-        return _pct(samples)
+        from bridge import raw_zenoh_rtt  # bench/bridge.py's ping-pong loop (this script's directory is on sys.path)
+
+        p50_us, p99_us = raw_zenoh_rtt(endpoint, n)
+        return p50_us * 1e-3, p99_us * 1e-3
     finally:
         if echo is not None:
             if echo.stdin is not None:
