@@ -194,8 +194,23 @@ class StateGains:
 
 
 @dataclass(frozen=True)
+class ClimbGains:
+    """TOUCHDOWN's joint PD gains (hip, knee) after a climb: a landing at least ``min_rise_m`` above its take-off."""
+
+    kp: tuple[float, float]
+    kd: tuple[float, float]
+    min_rise_m: float = field(default=0.05, metadata={"min": 0.0, "unit": "m"})
+
+    def validate(self) -> None:
+        StateGains(self.kp, self.kd).validate()
+
+
+@dataclass(frozen=True)
 class States:
-    """Per-state gains and targets (ROBOT_FACTS §6). ``theta_deg`` unset means the plan's staging angle."""
+    """Per-state gains and targets (ROBOT_FACTS §6). ``theta_deg`` unset means the plan's staging angle.
+
+    ``touchdown_climb`` (optional) replaces TOUCHDOWN's gains after a climb onto a box: a climb lands near its apex,
+    slowly, and a knee soft enough to absorb a drop carries too little weight there for the foot to grip."""
 
     staging: StateGains
     exertion: StateGains
@@ -203,6 +218,7 @@ class States:
     touchdown: StateGains
     reposition: StateGains
     final_staging_theta_deg: float
+    touchdown_climb: ClimbGains | None = None
 
 
 def _check_enabled(enabled: bool, name: str, value: float) -> None:
@@ -440,6 +456,13 @@ class PlannerModel:
     # else they use the full range: a minimum-time plan puts its long jumps at v_max, and a landing a few mm short
     # then leaves the next jump no speed to make up for it (a replan adds a jump).  0 = always the full range
     v_reserve_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
+    # the same for the launch angle (deg below theta_max_deg): a minimum-time plan puts the landing before a tall box
+    # where the jump over it needs theta_max, and a landing 1.5 cm past it leaves no jump over the box at all (the
+    # seed course in real time: "obstacle 5 cannot be passed" from x = 5.715 m).  0 = always the full range
+    # room kept free ahead of every landing where the surface ends at a box edge, on top of edge margin and pad: the
+    # foot slides forward after a touchdown (the boom carries the flight's speed), never back.  0 = symmetric margins
+    landing_slide_m: float = field(default=0.0, metadata={"min": 0.0, "max": 0.5, "unit": "m"})
+    theta_reserve_deg: float = field(default=0.0, metadata={"min": 0.0, "max": 45.0, "unit": "deg"})
 
     def validate(self) -> None:
         for lo, hi in (("t_min_s", "t_max_s"), ("v_min_mps", "v_max_mps"), ("theta_min_deg", "theta_max_deg")):

@@ -22,6 +22,7 @@ from services.controller.core import HOLD_LABEL, ControllerCore, Inputs, State, 
 from shared import messages as m
 from shared.config import (
     AlignTimeout,
+    ClimbGains,
     DescentTouchdown,
     FlightPlacement,
     ReplanDrift,
@@ -358,6 +359,31 @@ def test_targets_and_gains_set_on_entry() -> None:
                                            - s.reposition.kd[0] * inp.hip_vel_radps, abs=1e-12)
     assert cmd.tau_knee_nm == pytest.approx(s.reposition.kp[1] * (q2d - inp.knee_pos_rad)
                                             - s.reposition.kd[1] * inp.knee_vel_radps, abs=1e-12)
+
+
+def test_touchdown_after_a_climb_takes_the_climb_gains_and_after_a_flat_jump_its_own() -> None:
+    climb = ClimbGains(kp=(4.0, 9.0), kd=(0.6, 0.3), min_rise_m=0.05)
+    robot = robot_with(states={"touchdown_climb": climb})
+    s = robot.states
+    # make_plan: jump 1 is flat (0 -> 0), jump 2 climbs CLIMB_Z
+    core = core_in(State.TOUCHDOWN, robot)
+    cmd, _ = core.step(IMPACT)
+    assert core.k == 1 and _gains(cmd) == (s.touchdown.kp, s.touchdown.kd)
+    core = core_in(State.TOUCHDOWN, robot, jumps_done=1)
+    cmd, _ = core.step(IMPACT)
+    assert core.k == 2 and _gains(cmd) == (climb.kp, climb.kd)
+    # the target stays TOUCHDOWN's, and REPOSITION goes back to its own gains
+    plain, _ = core_in(State.TOUCHDOWN, ROBOT, jumps_done=1).step(IMPACT)
+    assert _q_des(cmd) == _q_des(plain) and _gains(plain) == (s.touchdown.kp, s.touchdown.kd)
+    cmd, _ = core.step(LANDED)
+    assert core.state is State.REPOSITION and _gains(cmd) == (s.reposition.kp, s.reposition.kd)
+    # a rise below min_rise_m is not a climb
+    low = core_in(State.TOUCHDOWN, robot, plan=make_plan(climb_z=0.04), jumps_done=1)
+    cmd, _ = low.step(IMPACT)
+    assert _gains(cmd) == (s.touchdown.kp, s.touchdown.kd)
+    with pytest.raises(ConfigError) as err:
+        ClimbGains(kp=(4.0, -1.0), kd=(0.6, 0.3)).validate()
+    assert "kp" in err.value.field
 
 
 def test_last_touchdown_targets_the_final_staging_angle() -> None:

@@ -337,6 +337,54 @@ def test_a_speed_reserve_never_adds_a_jump_to_a_free_count_plan() -> None:
     assert reserved.status == "optimal"
 
 
+def test_an_angle_reserve_keeps_the_landing_before_a_tall_box_off_the_angle_limit() -> None:
+    """The seed course in real time: a hop planned to land at 5.700 m, where the jump over the 0.35 m box needs all
+    80 deg, landed 1.5 cm further and left no jump at all.  With the reserve the landing keeps the angle margin."""
+    course = load_course(resolve_course_path("seed_parkour"))
+    tuned = load_robot(resolve_robot_path("sim_tuned"))
+    start, n = (5.444, 0.0), 4  # a foot that slid back from its landing before the box (the run's replan)
+
+    def with_(reserve: float) -> Any:
+        return replace(tuned, planner=replace(tuned.planner, theta_reserve_deg=reserve))
+
+    full, kept = (plan(course, with_(r), start=start, options=PlanOptions(n_jumps=n)) for r in (0.0, 2.5))
+    assert full.status == kept.status == "optimal"
+    assert max(j.theta_deg for j in full.jumps) == pytest.approx(80.0, abs=1e-6)  # the bare plan needs the limit
+    assert max(j.theta_deg for j in kept.jumps) <= 77.5 + 1e-6
+    assert kept.jumps[0].x_land_m < full.jumps[0].x_land_m - 0.03  # the hop stops short of the box
+    # from its landing 2 cm long, the jump over the box still exists (in the full range)
+    late = (kept.jumps[0].x_land_m + 0.02, 0.0)
+    assert plan(course, with_(2.5), start=late, options=PlanOptions(n_jumps=n - 1)).status != "infeasible"
+    # a reserve that leaves nothing within it gives way to the full range (of speed too: sim_tuned keeps 0.03 m/s)
+    bare = replace(tuned, planner=replace(tuned.planner, v_reserve_mps=0.0))
+    assert plan(course, with_(20.0), start=start, options=PlanOptions(n_jumps=n)).objective_s == pytest.approx(
+        plan(course, bare, start=start, options=PlanOptions(n_jumps=n)).objective_s, rel=1e-6)
+
+
+def test_the_landing_slide_keeps_room_ahead_of_every_landing_not_behind_it() -> None:
+    course = load_course(resolve_course_path("seed_parkour"))
+    tuned = load_robot(resolve_robot_path("sim_tuned"))
+    slid = replace(tuned, planner=replace(tuned.planner, landing_pad_m=0.005, landing_slide_m=0.02))
+    p = plan(course, slid)
+    assert p.status == "optimal" and len(p.jumps) == 12
+    obstacles = sorted(course.obstacles, key=lambda o: o.x_m)
+    for j in p.jumps:
+        ahead = min((e - j.x_land_m for o in obstacles for e in (o.front_m, o.back_m) if e >= j.x_land_m),
+                    default=math.inf)
+        behind = min((j.x_land_m - e for o in obstacles for e in (o.front_m, o.back_m) if e <= j.x_land_m),
+                     default=math.inf)
+        assert ahead >= course.edge_margin_m + 0.005 + 0.02 - 1e-6, (j, ahead)
+        assert behind >= course.edge_margin_m + 0.005 - 1e-6, (j, behind)
+    # the 10 cm box's landing moves back within its top: [front + 3.5 cm, back - 5.5 cm]
+    box = obstacles[0]
+    on_box = [j for j in p.jumps if j.surface_height_m == box.height_m and box.front_m < j.x_land_m < box.back_m]
+    assert on_box and all(j.x_land_m <= box.back_m - 0.055 + 1e-6 for j in on_box)
+    cm = build_course_model(course, slide_m=0.02)
+    top = next(sg for sg in cm.segments if sg.height_m == box.height_m)
+    assert top.hi_m == pytest.approx(box.back_m - course.edge_margin_m - 0.02)
+    assert top.lo_m == pytest.approx(box.front_m + course.edge_margin_m)
+
+
 def test_the_status_does_not_depend_on_the_clock(robot, monkeypatch):
     """Issue 18: the bound's budget counts work, not time. A clock that runs 1000 s per reading (a machine
     slowed a millionfold) gives exactly the plan, bound, status and work of the real clock."""

@@ -323,6 +323,11 @@ class ControllerCore:
     def _command(self, inp: Inputs, leg: LegSample) -> Command:
         st = self.state
         g = self._gains[st]
+        climb = self.robot.states.touchdown_climb
+        if st is State.TOUCHDOWN and climb is not None and 0 < self.k <= len(self._plans.jumps):
+            j = self._plans.jumps[self.k - 1]
+            if j.z_land_m - j.z_takeoff_m >= climb.min_rise_m:
+                g = StateGains(climb.kp, climb.kd, g.r_m, g.theta_deg)
         if st is State.EXERTION:  # tau = J(q)^T F with J of this tick's measured angles
             return self._finish(st.value, (inp.hip_pos_rad, inp.knee_pos_rad), leg.jt_force(*self._force), inp,
                                 kp=g.kp, kd=g.kd)

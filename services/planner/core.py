@@ -164,17 +164,21 @@ class Planner:
         self.course = course
         self.options = options or PlanOptions()
         pm = robot.planner
-        # with a speed reserve this planner plans within v_max - reserve and keeps a full-range one to fall back on
+        # with a speed or angle reserve this planner plans within v_max - reserve and theta_max - reserve, and keeps
+        # a full-range one to fall back on
         self._full: Planner | None = None
-        if pm.v_reserve_mps > 0.0:
-            self._full = Planner(course, replace(robot, planner=replace(pm, v_reserve_mps=0.0)), options)
-            pm = replace(pm, v_max_mps=max(pm.v_min_mps, pm.v_max_mps - pm.v_reserve_mps), v_reserve_mps=0.0)
+        if pm.v_reserve_mps > 0.0 or pm.theta_reserve_deg > 0.0:
+            full_pm = replace(pm, v_reserve_mps=0.0, theta_reserve_deg=0.0)
+            self._full = Planner(course, replace(robot, planner=full_pm), options)
+            pm = replace(full_pm, v_max_mps=max(pm.v_min_mps, pm.v_max_mps - pm.v_reserve_mps),
+                         theta_max_deg=max(pm.theta_min_deg, pm.theta_max_deg - pm.theta_reserve_deg))
             robot = replace(robot, planner=pm)
         self.robot = robot
         # what the landings must respect: every lap unrolled, the robot's landing pad added to the edge margin
         self._course = padded_course(course.unrolled(), pm.landing_pad_m)
         self.jm = JumpModel.from_config(pm)
-        self.model = build_course_model(self._course)
+        self._slide_m = pm.landing_slide_m
+        self.model = build_course_model(self._course, slide_m=self._slide_m)
         self.grid = _GridDP(self.model, self.jm, self.options.grid_m)
         self._loose: _GridDP | None = None
         self._cell_togo: CellToGo | None = None
@@ -196,7 +200,7 @@ class Planner:
         t0 = time.perf_counter()
         opts = options or self.options
         fixed = opts.n_jumps if opts.n_jumps is not None else (self.course.n_jumps if start is None else None)
-        tiers = [(tier, build_course_model(tier._course, start)) for tier in self._tiers()]
+        tiers = [(tier, build_course_model(tier._course, start, tier._slide_m)) for tier in self._tiers()]
         full, full_cm = tiers[-1]
         if fixed is None and len(tiers) > 1:  # N chosen by the full range: a reserve never adds a jump
             totals = full.grid.totals((full_cm.start_x_m, full_cm.start_z_m), opts.n_max)
@@ -224,7 +228,7 @@ class Planner:
         remaining = self.course.n_jumps - jumps_done if self.course.n_jumps is not None else 0
         if opts.n_jumps is None and remaining >= 1:
             for tier in self._tiers():
-                result = tier._solve(build_course_model(tier._course, landing), remaining, opts, t0)
+                result = tier._solve(build_course_model(tier._course, landing, tier._slide_m), remaining, opts, t0)
                 if isinstance(result, Plan):
                     return result
         return self.plan(landing, opts)

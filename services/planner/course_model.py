@@ -97,8 +97,12 @@ def start_top(course: Course, x_m: float, z_m: float) -> Obstacle | None:
     return None
 
 
-def build_course_model(course: Course, start: tuple[float, float] | None = None) -> CourseModel:
+def build_course_model(course: Course, start: tuple[float, float] | None = None, slide_m: float = 0.0) -> CourseModel:
     """Derive segments and edges; ``start`` is a measured landing ``(x, z)`` (m), default the course start.
+
+    ``slide_m`` (``planner.landing_slide_m``) is kept free ahead of every landing, on top of the edge margin, where
+    the surface ends at a box edge (the back edge of a box top, the front face of the next box): the foot slides
+    forward after a touchdown, never back.
 
     :raises ConfigError: if the course fails the planner's extra validation or the start lies beyond the goal.
     """
@@ -118,8 +122,8 @@ def build_course_model(course: Course, start: tuple[float, float] | None = None)
     surfaces: list[tuple[float, float, float, int]] = []
     floor_lo = -math.inf
     for i, o in obst:
-        surfaces.append((floor_lo, o.front_m - mh, 0.0, -1))
-        surfaces.append((o.front_m + mh, o.back_m - mh, o.height_m, i))
+        surfaces.append((floor_lo, o.front_m - mh - slide_m, 0.0, -1))
+        surfaces.append((o.front_m + mh, o.back_m - mh - slide_m, o.height_m, i))
         floor_lo = o.back_m + mh
     surfaces.append((floor_lo, course.goal_x_m, 0.0, -1))
     segments: list[Segment] = []

@@ -50,11 +50,13 @@ class Trace:
     knee_rad: np.ndarray
 
 
-def torque_writes(servo_torque_nm: float, max_torque_nm: float, timeout_s: float) -> dict[int, float]:
-    """Registers of a moteus pure-torque command (servo side), as ``parse_registers`` would return them."""
-    return {int(Register.MODE): int(Mode.POSITION), int(Register.COMMAND_POSITION): math.nan,
-            int(Register.COMMAND_VELOCITY): 0.0, int(Register.COMMAND_FEEDFORWARD_TORQUE): servo_torque_nm,
-            int(Register.COMMAND_KP_SCALE): 0.0, int(Register.COMMAND_KD_SCALE): 0.0,
+def torque_writes(servo_torque_nm: float, max_torque_nm: float, timeout_s: float, *, position_rev: float = math.nan,
+                  velocity_rps: float = 0.0, kp_scale: float = 0.0, kd_scale: float = 0.0) -> dict[int, float]:
+    """Registers of a moteus position-mode command (servo side), as ``parse_registers`` would return them: pure
+    torque by default, the servo's own PD with targets and ``kp_scale`` / ``kd_scale`` (``servos.pd_in = "servo"``)."""
+    return {int(Register.MODE): int(Mode.POSITION), int(Register.COMMAND_POSITION): position_rev,
+            int(Register.COMMAND_VELOCITY): velocity_rps, int(Register.COMMAND_FEEDFORWARD_TORQUE): servo_torque_nm,
+            int(Register.COMMAND_KP_SCALE): kp_scale, int(Register.COMMAND_KD_SCALE): kd_scale,
             int(Register.COMMAND_POSITION_MAX_TORQUE): max_torque_nm, int(Register.COMMAND_TIMEOUT): timeout_s}
 
 

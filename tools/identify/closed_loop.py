@@ -42,6 +42,7 @@ from shared.config import (
     resolve_robot_path,
 )
 from shared.errors import HopperError
+from shared.kinematics import RigKinematics
 from shared.messages import ControllerEventName as Ev
 from shared.messages import ControllerState as State
 from shared.service_cli import apply_overrides
@@ -74,6 +75,7 @@ class LoopResult:
     replans: int = 0
     torque_clips: int = 0
     replan_failures: list[str] = field(default_factory=list)
+    latch: str = ""  # why the bridge latched its safe state (its divergence guard), "" if it never did
     transitions: list[tuple[float, str, int, dict[str, float]]] = field(default_factory=list)
 
     @property
@@ -94,7 +96,9 @@ def _to_sim(sim: SimCore, robot: RobotConfig, commands: dict[str, ServoCommand])
         cmd = commands[name]
         if not cmd.stop:
             sim.write_registers(servo.id, torque_writes(cmd.torque_nm, cmd.max_torque_nm,
-                                                        robot.servos.watchdog_timeout_s))
+                                                        robot.servos.watchdog_timeout_s, position_rev=cmd.position_rev,
+                                                        velocity_rps=cmd.velocity_rps, kp_scale=cmd.kp_scale,
+                                                        kd_scale=cmd.kd_scale))
         values = register_values(sim.servos[servo.id], sim.readout(servo.id))
         replies[name] = ServoReply.from_values(values)
     return replies
@@ -109,7 +113,8 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
     """
     t0 = time.perf_counter()
     sim = SimCore(robot, course)
-    bridge = BridgeCore(robot.servos, make_encoder_source("aux", robot.servos), sim.period_ns)
+    bridge = BridgeCore(robot.servos, make_encoder_source("aux", robot.servos), sim.period_ns, robot.safety,
+                        RigKinematics.from_config(robot.geometry))  # the guard as in the bridge service
     bridge.on_controller_alive(True)
     bridge.on_arm(m.ArmRequest(stamp_ns=0, seq=0, operator="bench", controller_session="",
                                 reason="in-process loop"))  # the bridge moves only when armed (issue 16)
@@ -128,6 +133,9 @@ def run_loop(robot: RobotConfig, course: Course, max_sim_s: float = 60.0, plan: 
         commands, _ev = bridge.step(sim.time_ns)
         js, _ev2 = bridge.on_replies(_to_sim(sim, robot, commands), sim.time_ns)
         sim.step()
+        if bridge.counters.latches and not res.latch:  # as hopper run, the run fails there
+            res.latch = f"{sim.time_s:.3f} s: {bridge.latch_reason}"
+            break
         if js is None:
             continue
         fs = est.step(js)
@@ -332,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
           f"wall {res.wall_s:.1f} s")
     for why in res.replan_failures:
         print(f"replan failed: {why[:200]}")
+    if res.latch:
+        print(f"the bridge latched its safe state at {res.latch}")
     return 0
 
 
