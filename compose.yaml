@@ -9,7 +9,7 @@
 #   hopper security init && export HOPPER_SECURITY_DIR=~/.config/hopper/security   (or --dir DIR)
 # Each container gets only its own password (a compose secret at /run/secrets/<role>.password) and the
 # CA; the router also gets its dictionary and TLS key.  Each logs in as its role ($HOPPER_ZENOH_USER).
-# Start the simulated stack:  docker compose up   (as `hopper run`: robot sim_tuned; sim, bridge and controller in
+# Start the simulated stack:  docker compose up   (as `hopper run`: robot sim_rt; sim, bridge and controller in
 # lockstep on the sim's clock; arm the bridge with `hopper arm --connect tls/localhost:7447` from the host)
 # On hardware (no sim; the bridge and controller on the wall clock, the CAN adapter passed into motor_bridge):
 #   docker compose up --scale sim=0 router recorder planner estimator
@@ -55,31 +55,31 @@ services:
 
   planner:
     <<: *hopper
-    command: ["hopper-planner", "--connect", "tls/router:7447", "--robot", "sim_tuned", "--course", "seed_parkour"]
+    command: ["hopper-planner", "--connect", "tls/router:7447", "--robot", "sim_rt", "--course", "seed_parkour"]
     environment: {<<: *bus, HOPPER_ZENOH_USER: planner}
     secrets: [{source: planner_password, target: planner.password}, {source: ca, target: ca.pem}]
 
   estimator:
     <<: *hopper
-    command: ["hopper-estimator", "--connect", "tls/router:7447", "--robot", "sim_tuned", "--time-mode", "lockstep"]
+    command: ["hopper-estimator", "--connect", "tls/router:7447", "--robot", "sim_rt", "--time-mode", "lockstep"]
     environment: {<<: *bus, HOPPER_ZENOH_USER: estimator}
     secrets: [{source: estimator_password, target: estimator.password}, {source: ca, target: ca.pem}]
 
   controller:
     <<: *hopper
-    command: ["hopper-controller", "--connect", "tls/router:7447", "--robot", "sim_tuned", "--time-mode", "lockstep"]
+    command: ["hopper-controller", "--connect", "tls/router:7447", "--robot", "sim_rt", "--time-mode", "lockstep"]
     environment: {<<: *bus, HOPPER_ZENOH_USER: controller}
     secrets: [{source: controller_password, target: controller.password}, {source: ca, target: ca.pem}]
 
   sim:
     <<: *hopper
-    command: ["hopper-sim", "--connect", "tls/router:7447", "--robot", "sim_tuned", "--course", "seed_parkour"]
+    command: ["hopper-sim", "--connect", "tls/router:7447", "--robot", "sim_rt", "--course", "seed_parkour"]
     environment: {<<: *bus, HOPPER_ZENOH_USER: sim}
     secrets: [{source: sim_password, target: sim.password}, {source: ca, target: ca.pem}]
 
   motor_bridge:
     <<: *hopper
-    command: ["hopper-motor-bridge", "--connect", "tls/router:7447", "--robot", "sim_tuned", "--time-mode", "lockstep"]
+    command: ["hopper-motor-bridge", "--connect", "tls/router:7447", "--robot", "sim_rt", "--time-mode", "lockstep"]
     environment: {<<: *bus, HOPPER_ZENOH_USER: motor_bridge}
     secrets: [{source: motor_bridge_password, target: motor_bridge.password}, {source: ca, target: ca.pem}]
 

@@ -14,10 +14,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from shared.config import RobotConfig
+from shared.config import SIM_ROBOT_NAME, RobotConfig
 from shared.errors import ConfigError
 
-SIM_ROBOT = "sim_tuned"
+SIM_ROBOT = SIM_ROBOT_NAME
 HARDWARE_ROBOT = "thesis_leg_v2"
 SIM_LINK = "hopper_zenoh"  # the simulator's python-can interface (shared/can_zenoh.py)
 SIM_LINKS = (SIM_LINK, "hopper_zenoh_cycle")  # and its one-message-per-cycle variant (shared/can_cycle.py)
@@ -25,7 +25,8 @@ PTY_LINK_NAME = "fdcanusb"  # the rehearsal's device symlink, in the run's outpu
 
 
 def default_robot(hardware: bool) -> str:
-    """The robot file when ``--robot`` is not given: the thesis rig on hardware, the sim-tuned leg in the sim."""
+    """The robot file when ``--robot`` is not given: the thesis rig on hardware, the sim's robot (both clocks) in
+    the sim."""
     return HARDWARE_ROBOT if hardware else SIM_ROBOT
 
 

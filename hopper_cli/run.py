@@ -49,8 +49,8 @@ SERVICES_SIM = ("sim", "planner", "estimator", "controller")
 def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--course", default="seed_parkour", help="course name or TOML path (default %(default)s)")
     p.add_argument("--robot", default=None,
-                   help="robot config name or TOML path (default: sim_tuned, the thesis leg tuned for the sim; with "
-                        "--hardware thesis_leg_v2, the rig as the thesis ran it)")
+                   help="robot config name or TOML path (default: sim_rt, the thesis leg tuned for the sim, one file "
+                        "for lockstep and --realtime; with --hardware thesis_leg_v2, the rig as the thesis ran it)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="override a robot config field for every service, e.g. control.feedback=replan")
     p.add_argument("--realtime", action="store_true", help="run the sim at wall-clock rate (default: lockstep)")

@@ -22,6 +22,9 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
 DEFAULT_ROBOT = CONFIG_DIR / "robots" / "thesis_leg_v2.toml"
 DEFAULT_COURSE = CONFIG_DIR / "courses" / "seed_parkour.toml"
+# the robot file the sim flies without --robot (hopper run in both clocks, hopper plan, hopper up): one robot for
+# lockstep and real time (issue 14)
+SIM_ROBOT_NAME = "sim_rt"
 
 
 def _pos(unit: str) -> dict[str, object]:

@@ -129,7 +129,7 @@ def test_lockstep_runs_repeat_exactly(tmp_path: Path) -> None:
     sessions = [{c.session for c in cmds} for cmds in commands]
     assert all(len(s) == 1 and "" not in s for s in sessions) and sessions[0] != sessions[1], sessions
     streams = [[m.encode(dataclasses.replace(c, session="")) for c in cmds] for cmds in commands]
-    assert len(streams[0]) > 2000 and streams[0] == streams[1]
+    assert len(streams[0]) > 1000 and streams[0] == streams[1]  # ~1700 commands at 250 Hz
 
 
 def test_killed_controller_ends_the_run(tmp_path: Path, wait_until: Callable[..., Any]) -> None:

@@ -136,9 +136,9 @@ def test_full_disk_recorder_says_so_once_stays_up_and_the_file_repairs(
 
 @pytest.mark.slow
 def test_hopper_run_on_a_full_disk_ends_failed_with_a_summary_elsewhere(tmp_path: Path) -> None:
-    """A whole course0 run into a 1 MB folder (its log is ~1.9 MB): the stack runs to the end, the run ends with
-    one FAILED line naming the recorder, and the summary (and the repaired log) go to a temporary folder."""
-    with tmpfs(tmp_path / "full", "1m") as disk:
+    """A whole course0 run into a 384 KB folder (its log is ~0.8 MB at 250 Hz): the stack runs to the end, the run
+    ends with one FAILED line naming the recorder, and the summary (and the repaired log) go to a temporary folder."""
+    with tmpfs(tmp_path / "full", "384k") as disk:
         out = disk / "run"
         r = subprocess.run([str(BIN / "hopper"), "run", "--course", "course0", "--out", str(out), "--no-plots",
                             "--quiet", "--timeout-s", "240"], capture_output=True, text=True, timeout=400, check=False)

@@ -191,11 +191,11 @@ def test_one_jump_is_an_infeasible_report_with_a_plot(tmp_path, capsys):
 
 def test_plan_and_run_default_to_the_same_robot_and_say_which(capsys):
     from hopper_cli import hardware
-    assert hardware.default_robot(False) == "sim_tuned"  # what `hopper run` flies without --robot (in the sim)
+    assert hardware.default_robot(False) == "sim_rt"  # what `hopper run` flies without --robot (in the sim)
     assert run_cli(["course0", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["robot"] == "sim_tuned"
+    assert json.loads(capsys.readouterr().out)["robot"] == "sim_rt"
     assert run_cli(["course0"]) == 0
-    assert "(robot sim_tuned)" in capsys.readouterr().out.splitlines()[0]
+    assert "(robot sim_rt)" in capsys.readouterr().out.splitlines()[0]
 
 
 def test_the_sim_places_a_two_lap_courses_boxes_once_on_the_circle():

@@ -77,7 +77,7 @@ def test_hardware_refuses_the_sim_link_and_sim_settings() -> None:
         hardware.transport_overrides("=x")
     with pytest.raises(ConfigError, match="--transport"):
         hardware.plan(Path("/tmp"), rehearsal=True, transport="socketcan:can0")
-    assert hardware.default_robot(True) == "thesis_leg_v2" and hardware.default_robot(False) == "sim_tuned"
+    assert hardware.default_robot(True) == "thesis_leg_v2" and hardware.default_robot(False) == "sim_rt"
 
 
 def test_hopper_run_hardware_without_a_transport_exits_2_with_one_line(tmp_path: Path) -> None:

@@ -13,7 +13,15 @@ import sys
 from collections.abc import Sequence
 
 from services.planner.core import Plan, PlanOptions, plan
-from shared.config import Course, RobotConfig, load_course, load_robot, resolve_course_path, resolve_robot_path
+from shared.config import (
+    SIM_ROBOT_NAME,
+    Course,
+    RobotConfig,
+    load_course,
+    load_robot,
+    resolve_course_path,
+    resolve_robot_path,
+)
 from shared.errors import ConfigError, HopperError
 
 
@@ -29,7 +37,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser(p: argparse.ArgumentParser) -> None:
     """The ``hopper plan`` arguments (used by the ``hopper`` dispatcher and :func:`run_cli`)."""
     p.add_argument("course", help="course TOML file or name under config/courses")
-    p.add_argument("--robot", default="sim_tuned",
+    p.add_argument("--robot", default=SIM_ROBOT_NAME,
                    help="robot TOML file or name under config/robots (default %(default)s, as `hopper run`)")
     p.add_argument("--jumps", type=int, default=None, help="plan exactly N jumps (default: the course's)")
     p.add_argument("--start", type=float, nargs=2, default=None, metavar=("X_M", "Z_M"),

@@ -1,7 +1,7 @@
 """In-process closed loop (dev tool, no zenoh): sim core + bridge core + estimator core + controller core
 + planner core, ticked exactly like ``hopper run`` in lockstep.  Prints the landing errors per jump.
 
-    .venv/bin/python -m tools.identify.closed_loop --course course0 [--robot sim_tuned] [--set control.feedback=replan]
+    .venv/bin/python -m tools.identify.closed_loop --course course0 [--robot sim_rt] [--set control.feedback=replan]
 
 Lockstep order per tick (as the multi-process stack): the bridge builds the servo commands from the
 last command and the last measured state, the sim applies them and answers with the state at t_k, the
@@ -33,6 +33,7 @@ from services.sim.replay import torque_writes
 from services.sim.servos import register_values
 from shared import messages as m
 from shared.config import (
+    SIM_ROBOT_NAME,
     Course,
     LaunchTableConfig,
     RobotConfig,
@@ -301,7 +302,7 @@ FIT_SKIP_TICKS = 5  # the first FLIGHT ticks still carry the push's velocity est
 
 def build_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--course", default="seed_parkour")
-    p.add_argument("--robot", default="sim_tuned")
+    p.add_argument("--robot", default=SIM_ROBOT_NAME)
     p.add_argument("--set", action="append", default=[], dest="overrides", metavar="FIELD=VALUE")
     p.add_argument("--max-sim-s", type=float, default=60.0)
     p.add_argument("--transitions", action="store_true", help="print every transition")
