@@ -14,6 +14,7 @@ import contextlib
 import json
 import math
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -202,8 +203,14 @@ def _security(args: argparse.Namespace) -> tuple[bus_security.Security | None, s
     return bus_security.init(Path(tmp) / "bus"), "ephemeral credentials"
 
 
+def _terminated(signum: int, frame: object) -> None:
+    """SIGTERM (a kill, a supervisor, a CI timeout) ends the run like Ctrl-C: e-stop, then every service stopped."""
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
     setup_logging("run", "WARNING")
+    signal.signal(signal.SIGTERM, _terminated)  # the default action would leave every started service running
     args.hardware = args.hardware or args.rehearsal
     if args.transport and not args.hardware:
         raise ConfigError("--transport", "needs --hardware (the sim has its own CAN link)", args.transport, "cli")
@@ -282,9 +289,9 @@ def run(args: argparse.Namespace) -> int:
                     elif time.monotonic() - t0 > args.timeout_s:
                         mon.fail(f"timed out after {args.timeout_s:.0f} s in state {mon.state}, "
                                  f"jump {mon.jump}/{mon.n_jumps}")
-            except KeyboardInterrupt:  # Ctrl-C: the e-stop first, then the normal shutdown (bridge stops servos)
-                send_stop(svc, "Ctrl-C in hopper run", timeout_s=0.5)
-                mon.fail("interrupted (Ctrl-C): StopRequest sent, services stopped")
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the e-stop, then the normal shutdown (the bridge stops servos)
+                send_stop(svc, "Ctrl-C or SIGTERM in hopper run", timeout_s=0.5)
+                mon.fail("interrupted (Ctrl-C or SIGTERM): StopRequest sent, services stopped")
             _explain_death(mon, pg, out)
             _flush_lines(mon, printed, say)
             mon.finished.set()

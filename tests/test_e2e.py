@@ -11,6 +11,7 @@ Each test runs the real console scripts on a free 127.0.0.1 port (``hopper run``
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -147,6 +148,34 @@ def test_killed_controller_ends_the_run(tmp_path: Path, wait_until: Callable[...
     assert "controller" in summary["failure"]
     keys = _keys(tmp_path / "run.mcap")  # readable to the end
     assert keys.get(t.JOINT_STATE.key(), 0) > 0 and keys.get(t.JOINT_COMMAND.key(), 0) > 0
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    with contextlib.suppress(OSError):  # a zombie not yet reaped by its parent counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[-1].startswith("Z")
+    return True
+
+
+def test_sigterm_to_hopper_run_stops_every_service_it_started(tmp_path: Path, wait_until: Callable[..., Any]) -> None:
+    """A SIGTERM (a supervisor, a CI timeout, ``kill``) ends the run as Ctrl-C does: the e-stop, one FAILED line, a
+    summary, and not one of its services left running (before, they ran on without it)."""
+    proc = _start("course1", tmp_path)
+    pids = wait_until(lambda: (tmp_path / "pids.json").exists() and json.loads((tmp_path / "pids.json").read_text()),
+                      timeout=90.0, what="the stack to come up (pids.json)")
+    proc.send_signal(signal.SIGTERM)
+    rc, _, err = _finish(proc, timeout_s=60.0)
+    assert rc == 1, err
+    assert "interrupted (Ctrl-C or SIGTERM)" in err.strip().splitlines()[-1] and "Traceback" not in err, err
+    assert set(pids) >= {"router", "recorder", "sim", "planner", "estimator", "controller", "motor_bridge"}
+    left = wait_until(lambda: all(_gone(p) for p in pids.values()) or None, timeout=10.0,
+                      what=f"every service of the run gone: {pids}")
+    assert left
+    assert "interrupted" in _summary(tmp_path)["failure"]
+    assert _keys(tmp_path / "run.mcap").get(t.JOINT_STATE.key(), 0) > 0  # the log is complete and readable
 
 
 def test_service_failing_at_startup_ends_the_run(tmp_path: Path) -> None:
