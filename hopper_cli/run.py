@@ -289,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
                     elif time.monotonic() - t0 > args.timeout_s:
                         mon.fail(f"timed out after {args.timeout_s:.0f} s in state {mon.state}, "
                                  f"jump {mon.jump}/{mon.n_jumps}")
-            except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the e-stop, then the normal shutdown (the bridge stops servos)
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the e-stop, then the normal shutdown (bridge stops servos)
                 send_stop(svc, "Ctrl-C or SIGTERM in hopper run", timeout_s=0.5)
                 mon.fail("interrupted (Ctrl-C or SIGTERM): StopRequest sent, services stopped")
             _explain_death(mon, pg, out)
