@@ -1,0 +1,91 @@
+"""Real time, end to end (issue 14): ``hopper run --realtime`` (the default robot, the same file as lockstep) flies
+course 0 (3 jumps) with every service in its own process on the wall clock -- the sim stepping physics with it, the
+bridge ticking at ``control.rate_hz`` (250 Hz), the control path at SCHED_FIFO -- and reaches the goal with every
+landing on its planned surface, RMS <= 2 cm and max <= 4 cm, 0 safe-state events and 0 missed ticks; then the same
+while two CPU-hog processes at normal priority spin on both cores (started, bounded and stopped by the test).
+
+The machine must be able to keep a 4 ms deadline itself: a SCHED_FIFO 99 probe (tests/host_probe.py) runs beside each
+run.  When the host stalled that probe for a whole tick or more (this VM's hypervisor does, at times: steal 5-7 % with
+60-80 stalls of 3-6 ms per 10 s, against 0.1 % and none in a quiet window), the clean-run assertions cannot hold for
+any software, and the test says so with the probe's figures (xfail) after checking that the run still ended in a
+defined way (a summary, no traceback, and on failure the bridge's safe state).  Otherwise every assertion holds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.hogs import cpu_hogs
+from tests.host_probe import HostProbe, host_stalls
+
+HOPPER = str(Path(sys.executable).parent / "hopper")
+RMS_MAX_M = 0.02
+ERROR_MAX_M = 0.04
+TICK_MS = 4.0  # the default robot's 250 Hz loop
+RUN_TIMEOUT_S = 120.0  # hopper run's own limit; course 0 flies in ~14 s of wall time on a quiet 2-core box
+
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _run(out: Path) -> tuple[int, str, dict[str, Any]]:
+    argv = [HOPPER, "run", "--realtime", "--course", "course0", "--out", str(out), "--no-plots", "--quiet",
+            "--port", str(_free_port()), "--timeout-s", str(RUN_TIMEOUT_S)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                            text=True, start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=RUN_TIMEOUT_S + 60.0)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"hopper run --realtime did not end within {RUN_TIMEOUT_S + 60.0:.0f} s")
+    summary: dict[str, Any] = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    return proc.returncode, err, summary
+
+
+def _check(rc: int, err: str, summary: dict[str, Any], probe: HostProbe) -> None:
+    jumps = summary.get("jumps", [])
+    report = (f"rc {rc}; {err.strip()[-1500:]}; " + "; ".join(f"jump {j['jump']}: error {j['error_m']}" for j in jumps)
+              + f"; {summary.get('safe_state_events')} safe-state events, {summary.get('missed_ticks')} missed "
+              f"ticks; loops {summary.get('loops')}; {probe.describe()}")
+    assert summary, f"no summary.json: {report}"
+    assert "Traceback" not in err, report
+    if probe.stalls:  # the machine stopped for a tick or more: nothing inside it can hold the deadline
+        assert rc == 0 or "FAILED" in err.strip().splitlines()[-1], report  # it still ends in a defined way
+        pytest.xfail(f"{probe.describe()}: a clean real-time run is not possible on this host now; {report[:600]}")
+    assert rc == 0 and summary["reached_goal"], report
+    assert len(jumps) == 3 and all(j["on_planned_surface"] for j in jumps), report
+    errors = [j["error_m"] for j in jumps]
+    assert math.sqrt(sum(e * e for e in errors) / len(errors)) <= RMS_MAX_M, report
+    assert max(abs(e) for e in errors) <= ERROR_MAX_M, report
+    assert summary["safe_state_events"] == 0 and summary["missed_ticks"] == 0, report
+
+
+def test_realtime_course0_is_clean(tmp_path: Path) -> None:
+    with host_stalls(TICK_MS, max_s=RUN_TIMEOUT_S + 60.0) as probe:
+        result = _run(tmp_path)
+    _check(*result, probe)
+
+
+def test_realtime_course0_is_clean_beside_two_cpu_hogs(tmp_path: Path) -> None:
+    with host_stalls(TICK_MS, max_s=RUN_TIMEOUT_S + 60.0) as probe, cpu_hogs(2, max_s=RUN_TIMEOUT_S + 30.0) as hogs:
+        result = _run(tmp_path)
+        spun = [h.cpu_time_s() for h in hogs]
+    assert all(s > 1.0 for s in spun), f"the hogs did not spin: {spun} s of CPU"
+    _check(*result, probe)
