@@ -1,15 +1,25 @@
-"""Host stalls beside a real-time test: was the machine itself able to run a 4 ms loop on time?
+"""Stalls beside a real-time test: could the machine run a 4 ms loop on time, and did the real-time class?
 
     with host_stalls(min_ms=4.0, max_s=200.0) as probe:
-        ...                                   # the real-time run under test
-    probe.stalls                              # [(start monotonic s, length ms), ...] of every stall >= min_ms
-    probe.steal_pct                           # the hypervisor's steal time over the probe, % of all CPU time
+        ...                     # the real-time run under test
+    probe.stalls                # [(start monotonic s, length ms), ...]: the host stopped (>= min_ms)
+    probe.rt_stalls             # the real-time class stopped while the host ran (the kernel's fair server)
+    probe.steal_pct             # the hypervisor's steal time over the probe, % of all CPU time
 
-A process at SCHED_FIFO 99 (the highest priority; no process of the stack runs above it) sleeps 0.5 ms in a loop and
-records every wake-up that came ``min_ms`` or more after the previous one.  Such a gap means the host did not run
-it: a virtual CPU descheduled by the hypervisor (steal), or the kernel.  Nothing a process inside the machine does
-can keep a loop's deadline through that, so a real-time test can tell "the stack missed a tick" from "the machine
-stopped".  Bounded: the probe ends by itself after ``max_s``.
+Two probe processes sleep 0.5 ms in a loop and record every wake-up that came ``min_ms`` or more after the previous:
+
+- a SCHED_DEADLINE task (0.2 ms of runtime every 1 ms): nothing in the machine runs before it, so its gaps are the
+  host's -- a virtual CPU descheduled by the hypervisor (steal), or the kernel.  Nothing a process inside the machine
+  does can keep a loop's deadline through those;
+- a SCHED_FIFO 99 task, above every thread of the stack: its gaps that the deadline task did not see are times the
+  kernel stopped the whole real-time class.  Linux (6.12 on) guards normal tasks with a "fair server", a deadline
+  entity that takes up to 50 ms a second from the real-time classes on a CPU whose normal tasks they starve.
+  Measured here (2026-12-20, two SCHED_FIFO 50 spinners beside two normal hogs): the FIFO 99 probe stalled 50-54 ms
+  once a second, the deadline probe not at all.  Those stalls are the stack's own doing (real-time threads that keep
+  a CPU busy), not the host's.
+
+Where the kernel refuses SCHED_DEADLINE both probes run FIFO 99 (then nothing tells the two apart: every stall
+counts as the host's, ``policy`` says so).  Bounded: each probe ends by itself after ``max_s``.
 """
 
 from __future__ import annotations
@@ -23,13 +33,24 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 _PROBE = r"""
-import json, os, signal, sys, time
-min_ns, max_s = int(float(sys.argv[1]) * 1e6), float(sys.argv[2])
-fifo = True
-try:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(99))
-except OSError:
-    fifo = False
+import ctypes, json, os, platform, signal, struct, sys, time
+min_ns, max_s, want = int(float(sys.argv[1]) * 1e6), float(sys.argv[2]), sys.argv[3]
+policy = "normal"
+if want == "deadline":
+    try:  # SCHED_DEADLINE: sched_setattr(2), struct sched_attr v0 (48 bytes)
+        nr = {"x86_64": 314, "aarch64": 274}[platform.machine()]
+        libc = ctypes.CDLL(None, use_errno=True)
+        attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQ", 48, 6, 0, 0, 0, 200_000, 1_000_000, 1_000_000))
+        if libc.syscall(nr, 0, attr, 0) == 0:
+            policy = "deadline"
+    except (KeyError, OSError, AttributeError):
+        pass
+if policy == "normal":
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(99))
+        policy = "fifo"
+    except OSError:
+        pass
 def steal():
     with open("/proc/stat") as f:
         v = [int(x) for x in f.readline().split()[1:9]]
@@ -48,42 +69,68 @@ while not stop and prev * 1e-9 < end:
         gaps.append((prev * 1e-9, (now - prev) * 1e-6))
     prev = now
 s1, t1 = steal()
-sys.stdout.write(json.dumps({"fifo": fifo, "stalls": gaps, "steal_pct": 100.0 * (s1 - s0) / max(t1 - t0, 1)}) + "\n")
+out = {"policy": policy, "stalls": gaps, "steal_pct": 100.0 * (s1 - s0) / max(t1 - t0, 1)}
+sys.stdout.write(json.dumps(out) + "\n")
 """
+
+Stall = tuple[float, float]
 
 
 @dataclass
 class HostProbe:
-    fifo: bool = False
-    stalls: list[tuple[float, float]] = field(default_factory=list)
+    policy: str = ""  # the host probe's: "deadline", "fifo" (SCHED_DEADLINE refused) or "normal" (both refused)
+    stalls: list[Stall] = field(default_factory=list)
+    rt_stalls: list[Stall] = field(default_factory=list)
     steal_pct: float = 0.0
 
     def describe(self) -> str:
-        worst = max((ms for _, ms in self.stalls), default=0.0)
-        return (f"the host stalled a SCHED_FIFO 99 probe {len(self.stalls)} times (longest {worst:.1f} ms; steal "
-                f"{self.steal_pct:.1f} % of CPU time)")
+        def worst(xs: list[Stall]) -> float:
+            return max((ms for _, ms in xs), default=0.0)
+        return (f"the host stalled a {self.policy} probe {len(self.stalls)} times (longest {worst(self.stalls):.1f} "
+                f"ms; steal {self.steal_pct:.1f} % of CPU time); the kernel stopped the real-time class "
+                f"{len(self.rt_stalls)} times besides (longest {worst(self.rt_stalls):.1f} ms: its fair server, "
+                f"after real-time threads kept a CPU busy)")
+
+
+def _overlaps(a: Stall, others: list[Stall]) -> bool:
+    a0, a1 = a[0], a[0] + a[1] * 1e-3
+    return any(b0 < a1 and a0 < b0 + bms * 1e-3 for b0, bms in others)
+
+
+def _start(min_ms: float, max_s: float, policy: str) -> subprocess.Popen[str]:
+    proc = subprocess.Popen([sys.executable, "-c", _PROBE, str(min_ms), str(max_s), policy], stdout=subprocess.PIPE,
+                            stdin=subprocess.DEVNULL, text=True)
+    assert proc.stdout is not None
+    if proc.stdout.readline().strip() != "ready":
+        proc.kill()
+        raise RuntimeError("a host probe did not start")
+    return proc
+
+
+def _finish(proc: subprocess.Popen[str]) -> dict[str, object]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        out, _ = proc.communicate(timeout=10.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    return json.loads(lines[-1]) if lines else {}
 
 
 @contextlib.contextmanager
 def host_stalls(min_ms: float, max_s: float) -> Iterator[HostProbe]:
     probe = HostProbe()
-    proc = subprocess.Popen([sys.executable, "-c", _PROBE, str(min_ms), str(max_s)], stdout=subprocess.PIPE,
-                            stdin=subprocess.DEVNULL, text=True)
+    procs = [_start(min_ms, max_s, "deadline")]
     try:
-        assert proc.stdout is not None
-        if proc.stdout.readline().strip() != "ready":
-            raise RuntimeError("the host probe did not start")
+        procs.append(_start(min_ms, max_s, "fifo"))
         yield probe
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            out, _ = proc.communicate(timeout=10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
-        lines = [ln for ln in out.splitlines() if ln.startswith("{")]
-        if lines:
-            data = json.loads(lines[-1])
-            probe.fifo, probe.steal_pct = bool(data["fifo"]), float(data["steal_pct"])
-            probe.stalls = [(float(a), float(b)) for a, b in data["stalls"]]
+        host, rt = (_finish(p) for p in procs) if len(procs) == 2 else (_finish(procs[0]), {})
+        probe.policy = str(host.get("policy", ""))
+        probe.steal_pct = float(host.get("steal_pct", 0.0))  # type: ignore[arg-type]
+        probe.stalls = [(float(a), float(b)) for a, b in host.get("stalls", [])]  # type: ignore[union-attr]
+        if probe.policy == "deadline":
+            fifo = [(float(a), float(b)) for a, b in rt.get("stalls", [])]  # type: ignore[union-attr]
+            probe.rt_stalls = [s for s in fifo if not _overlaps(s, probe.stalls)]

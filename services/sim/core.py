@@ -212,7 +212,10 @@ class SimCore:
 
     def foot_contact(self) -> bool:
         """The foot touches the floor or an obstacle."""
-        return bool((self.data.contact.geom == self._foot_geom).any())
+        d = self.data
+        if d.ncon == 0:  # in flight: skip building the contact arrays (a fifth of the sim's per-tick work)
+            return False
+        return bool((d.contact.geom[:d.ncon] == self._foot_geom).any())
 
     # ---------------------------------------------------------------------------------- frames
     def handle_frame(self, arbitration_id: int, data: bytes) -> Reply | None:

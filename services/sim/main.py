@@ -161,21 +161,23 @@ class SimShell:
 
     def run_realtime(self, stop: threading.Event) -> None:
         """Step physics with the wall clock, in this one thread (no GIL hand-off between a stepping and a receiving
-        thread): it steps at every physics step's time while idle and, before each frame is answered, up to now
-        (``SimCore.step_substeps``, one physics step of resolution), so the reply is the state of now and the command
-        acts from now, as on the rig, and the frame's answer waits for at most one step; at each tick boundary it
-        publishes the tick and the truth.  The clock starts at the first frame (as in lockstep, the rig
-        stands still until the bridge talks to it).  More than two periods behind (a stall) re-anchors the clock:
-        counted in ``overruns``, never made up in a burst."""
+        thread): before each frame is answered it steps up to now (``SimCore.step_substeps``, one physics step of
+        resolution), so the reply is the state of now and the command acts from now, as on the rig; while idle it
+        wakes only at tick boundaries, steps the tick's rest and publishes the tick and the truth.  (Waking at every
+        0.5 ms physics step instead cost ~2000 wake-ups a second: the sim was the stack's largest real-time CPU user,
+        and a real-time stack that keeps a CPU busy starves normal tasks until the kernel's fair server takes 50 ms
+        from every real-time thread on it, tests/host_probe.py.)  The clock starts at the first frame (as in lockstep,
+        the rig stands still until the bridge talks to it).  More than two periods behind (a stall) re-anchors the
+        clock: counted in ``overruns``, never made up in a burst."""
         core = self.core
         sub_ns = core.substep_ns
         start: int | None = None  # monotonic ns of the physics step count's zero
         done = 0  # physics steps since start
         while not stop.is_set():
             timeout = RECV_POLL_S
-            if start is not None:
-                # wake at every physics step while idle, so a frame finds at most one step to catch up on
-                timeout = min(RECV_POLL_S, max(0.0, (start + (done + 1) * sub_ns - time.monotonic_ns()) * 1e-9))
+            if start is not None:  # while idle, wake at the next tick boundary (a frame steps up to now first)
+                boundary = done + core.substeps - core.substep_in_tick
+                timeout = min(RECV_POLL_S, max(0.0, (start + boundary * sub_ns - time.monotonic_ns()) * 1e-9))
             msg = self.bus.recv(timeout)
             now = time.monotonic_ns()
             if start is not None:
