@@ -34,6 +34,7 @@ from shared.config import RobotConfig
 from shared.errors import HopperError
 from shared.kinematics import RigKinematics
 from shared.lockstep import WaitToken, check_time_mode
+from shared.plan_query import fetch_plan
 from shared.realtime import RateKeeper
 from shared.runtime import Service, setup_logging
 from shared.service_cli import load_common, run_main
@@ -178,6 +179,9 @@ class BridgeService:
         self.svc.subscribe(topics.JOINT_COMMAND, lambda msg: self._post(self.core.on_command, msg))
         self.svc.subscribe(topics.ARM, lambda msg: self._post(self._on_arm, msg))
         self.svc.subscribe(topics.PLAN, lambda msg: self._post(self.core.on_plan, msg))
+        # a bridge started after the planner published (hopper run --realtime starts it after the first plan) asks
+        # for the current plan once, so the guard's plan check holds from the first jump on
+        await asyncio.to_thread(fetch_plan, self.svc, lambda msg: self._post(self.core.on_plan, msg))
         self.svc.watch_alive(lambda name, alive: self._post(self._on_alive, name, alive))
         if self.lockstep:
             self.svc.subscribe(topics.SIM_TICK, lambda msg: self._post(self.ls.on_sim_tick, msg))
