@@ -3,7 +3,7 @@
     with host_stalls(min_ms=4.0, max_s=200.0) as probe:
         ...                     # the real-time run under test
     probe.stalls                # [(start monotonic s, length ms), ...]: the host stopped (>= min_ms)
-    probe.rt_stalls             # the real-time class stopped while the host ran (the kernel's fair server)
+    probe.rt_stalls             # a FIFO 99 task stopped while the deadline one ran (fair server; the other CPU)
     probe.steal_pct             # the hypervisor's steal time over the probe, % of all CPU time
 
 Two probe processes sleep 0.5 ms in a loop and record every wake-up that came ``min_ms`` or more after the previous:
@@ -18,8 +18,11 @@ Two probe processes sleep 0.5 ms in a loop and record every wake-up that came ``
   once a second, the deadline probe not at all.  Those stalls are the stack's own doing (real-time threads that keep
   a CPU busy), not the host's.
 
-Where the kernel refuses SCHED_DEADLINE both probes run FIFO 99 (then nothing tells the two apart: every stall
-counts as the host's, ``policy`` says so).  Bounded: each probe ends by itself after ``max_s``.
+The two probes may sit on different CPUs, and steal is per virtual CPU: a FIFO stall the deadline probe did not see
+can still be the host's on the other CPU; the fair server's stalls are told apart by their length (>= 40 ms; the
+host's measured here were 4-23 ms).  Where the kernel refuses SCHED_DEADLINE both probes run FIFO 99 (then
+nothing tells the two apart: every stall counts as the host's, ``policy`` says so).  Bounded: each probe ends by
+itself after ``max_s``.
 """
 
 from __future__ import annotations
@@ -74,6 +77,7 @@ sys.stdout.write(json.dumps(out) + "\n")
 """
 
 Stall = tuple[float, float]
+FAIR_SERVER_MIN_MS = 40.0
 
 
 @dataclass
@@ -83,13 +87,19 @@ class HostProbe:
     rt_stalls: list[Stall] = field(default_factory=list)
     steal_pct: float = 0.0
 
+    @property
+    def fair_server_stalls(self) -> list[Stall]:
+        """The real-time class's stalls as long as the fair server's 50 ms slice (>= 40 ms; the host's were 4-23 ms)."""
+        return [st for st in self.rt_stalls if st[1] >= FAIR_SERVER_MIN_MS]
+
     def describe(self) -> str:
         def worst(xs: list[Stall]) -> float:
             return max((ms for _, ms in xs), default=0.0)
         return (f"the host stalled a {self.policy} probe {len(self.stalls)} times (longest {worst(self.stalls):.1f} "
-                f"ms; steal {self.steal_pct:.1f} % of CPU time); the kernel stopped the real-time class "
-                f"{len(self.rt_stalls)} times besides (longest {worst(self.rt_stalls):.1f} ms: its fair server, "
-                f"after real-time threads kept a CPU busy)")
+                f"ms; steal {self.steal_pct:.1f} % of CPU time); a FIFO 99 probe stalled {len(self.rt_stalls)} times "
+                f"besides (longest {worst(self.rt_stalls):.1f} ms; {len(self.fair_server_stalls)} of >= 40 ms: the "
+                f"kernel's fair server, after real-time threads kept a CPU busy; shorter ones may be the host on the "
+                f"other CPU)")
 
 
 def _overlaps(a: Stall, others: list[Stall]) -> bool:

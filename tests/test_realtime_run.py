@@ -71,8 +71,8 @@ def _check(rc: int, err: str, summary: dict[str, Any], probe: HostProbe) -> None
     clean = rc == 0 and summary.get("safe_state_events") == 0 and summary.get("missed_ticks") == 0
     if not clean and (probe.stalls or probe.rt_stalls):
         assert rc == 0 or "FAILED" in err.strip().splitlines()[-1], report  # it still ends in a defined way
-        why = ("the host stopped for a tick or more" if probe.stalls else
-               "the kernel's fair server stopped the real-time class (the stack kept a CPU busy: issue 14, open)")
+        why = ("the kernel's fair server stopped the real-time class (the stack kept a CPU busy: issue 14, open)"
+               if probe.fair_server_stalls else "the host stopped for a tick or more")
         pytest.xfail(f"{why}: {probe.describe()}; {report[:600]}")
     assert rc == 0 and summary["reached_goal"], report
     assert len(jumps) == 3 and all(j["on_planned_surface"] for j in jumps), report
