@@ -95,10 +95,8 @@ class Monitor:
     watched: set[str] = field(default_factory=set)  # the services this run started: only their deaths fail it
     bridge_ready: threading.Event = field(default_factory=threading.Event)
     plan_adopted: threading.Event = field(default_factory=threading.Event)
-    first_plan: threading.Event = field(default_factory=threading.Event)
 
     def on_plan(self, plan: m.Plan) -> None:
-        self.first_plan.set()
         with self._lock:
             self._book.on_plan(plan)
             if plan.status == "infeasible":
@@ -272,8 +270,6 @@ def run(args: argparse.Namespace) -> int:
             for name in services:
                 start(name)
             _require_alive(svc, pg, set(services), 60.0)
-            if args.realtime:  # the loop starts once there is a plan: the planner's first plan has both cores
-                _wait_first_plan(mon, pg, timeout_s=max(60.0, args.timeout_s - (time.monotonic() - t0)))
             start("motor_bridge")
             _require_alive(svc, pg, {"motor_bridge"}, 30.0)
             mon.watched = {p.name for p in pg.procs}  # watch only what we started
@@ -324,22 +320,6 @@ def run(args: argparse.Namespace) -> int:
     if failed:
         return 1
     return 0 if summary.reached_goal else 1
-
-
-def _wait_first_plan(mon: Monitor, pg: ProcessGroup, timeout_s: float) -> None:
-    """Real time: wait for the planner's first plan before the loop starts.  A running real-time loop (the bridge
-    at 250 Hz, the sim, the estimator and the controller answering every state) takes most of both cores at
-    SCHED_FIFO, and the planner below it took 45 s instead of 8 s for the seed course's first plan."""
-    deadline = time.monotonic() + timeout_s
-    while not mon.first_plan.wait(0.2):
-        if mon.finished.is_set():
-            return  # failed meanwhile (e.g. no plan): the run loop reports why
-        dead = pg.dead()
-        if dead:
-            raise HopperError(f"service {dead[0].name} exited with code {dead[0].popen.returncode} before the "
-                              f"first plan (see its log in {pg.log_dir})")
-        if time.monotonic() > deadline:
-            raise HopperError(f"no plan from the planner within {timeout_s:.0f} s")
 
 
 def _arm(svc: Service, mon: Monitor, pg: ProcessGroup, say: Callable[[str], None], timeout_s: float = 60.0) -> None:

@@ -179,8 +179,8 @@ class BridgeService:
         self.svc.subscribe(topics.JOINT_COMMAND, lambda msg: self._post(self.core.on_command, msg))
         self.svc.subscribe(topics.ARM, lambda msg: self._post(self._on_arm, msg))
         self.svc.subscribe(topics.PLAN, lambda msg: self._post(self.core.on_plan, msg))
-        # a bridge started after the planner published (hopper run --realtime starts it after the first plan) asks
-        # for the current plan once, so the guard's plan check holds from the first jump on
+        # a bridge (re)started after the planner published asks for the current plan once, so the guard's plan
+        # check holds from the first jump on
         await asyncio.to_thread(fetch_plan, self.svc, lambda msg: self._post(self.core.on_plan, msg))
         self.svc.watch_alive(lambda name, alive: self._post(self._on_alive, name, alive))
         if self.lockstep:
