@@ -44,6 +44,23 @@ def test_touchdown_reports_the_rule_that_fired_torque_first() -> None:
     assert TouchdownRules(ROBOT.triggers).check(low, 0.0, 0.0, 0.0, 1.0) is None  # the thesis: torque only
 
 
+def test_the_descent_rule_counts_a_fall_only_after_the_hips_apex() -> None:
+    """Right after a slow lift-off the leg's swing moves the foot down faster than the hip rises: that fall, and its
+    end, are no landing (real time, course 1: a 'landing' 13 ms into the flight, 25 cm short)."""
+    tr = dataclasses.replace(ROBOT.triggers, descent_touchdown=DescentTouchdown(True, 0.2))
+    rules = TouchdownRules(tr)
+    flying = _leg(0.19)
+    rules.start()
+    assert rules.check(flying, 0.0, 0.0, -0.5, 1.0, hip_z_m=0.300) is None  # the foot falls, the hip rises
+    assert rules.check(flying, 0.0, 0.0, 0.0, 1.0, hip_z_m=0.305) is None  # ... stops falling: still rising
+    assert rules.check(flying, 0.0, 0.0, 0.0, 1.0, hip_z_m=0.340) is None  # the apex
+    assert rules.check(flying, 0.0, 0.0, -0.8, 1.0, hip_z_m=0.330) is None  # past it, falling
+    assert rules.check(flying, 0.0, 0.0, 0.0, 1.0, hip_z_m=0.250) is Rule.DESCENT  # and stopped: landed
+    rules.start()  # the next flight starts its apex again
+    assert rules.check(flying, 0.0, 0.0, -0.5, 1.0, hip_z_m=0.250) is None
+    assert rules.check(flying, 0.0, 0.0, 0.0, 1.0, hip_z_m=0.252) is None
+
+
 @pytest.mark.parametrize(("field", "value"), [("triggers.settled_touchdown", "{enabled = true, r_m = 0.0}"),
                                               ("control.target_slew", "{enabled = true}"),
                                               ("control.replan_drift", "{enabled = true, distance_m = 0.0}")])

@@ -284,7 +284,8 @@ class ControllerCore:
                 return self._go(State.FLIGHT, leg, inp)
         elif st is State.FLIGHT:
             thr = jumps[self.k - 1].contact_threshold_nm
-            rule = self._touchdown.check(leg, inp.hip_tau_nm, inp.knee_tau_nm, inp.foot_vz_mps, thr)
+            rule = self._touchdown.check(leg, inp.hip_tau_nm, inp.knee_tau_nm, inp.foot_vz_mps, thr,
+                                         hip_z_m=inp.hip_z_m)
             if rule is not None:
                 self._set_target(State.TOUCHDOWN)
                 place, self._placement = self._placement, None
