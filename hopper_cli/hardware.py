@@ -17,7 +17,6 @@ from pathlib import Path
 from shared.config import SIM_ROBOT_NAME, RobotConfig
 from shared.errors import ConfigError
 
-SIM_ROBOT = SIM_ROBOT_NAME
 HARDWARE_ROBOT = "thesis_leg_v2"
 SIM_LINK = "hopper_zenoh"  # the simulator's python-can interface (shared/can_zenoh.py)
 SIM_LINKS = (SIM_LINK, "hopper_zenoh_cycle")  # and its one-message-per-cycle variant (shared/can_cycle.py)
@@ -27,7 +26,7 @@ PTY_LINK_NAME = "fdcanusb"  # the rehearsal's device symlink, in the run's outpu
 def default_robot(hardware: bool) -> str:
     """The robot file when ``--robot`` is not given: the thesis rig on hardware, the sim's robot (both clocks) in
     the sim."""
-    return HARDWARE_ROBOT if hardware else SIM_ROBOT
+    return HARDWARE_ROBOT if hardware else SIM_ROBOT_NAME
 
 
 def transport_overrides(spec: str) -> list[str]:

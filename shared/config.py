@@ -22,8 +22,8 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
 DEFAULT_ROBOT = CONFIG_DIR / "robots" / "thesis_leg_v2.toml"
 DEFAULT_COURSE = CONFIG_DIR / "courses" / "seed_parkour.toml"
-# the robot file the sim flies without --robot (hopper run in both clocks, hopper plan, hopper up): one robot for
-# lockstep and real time (issue 14)
+# the robot file the sim flies without --robot (hopper run in both clocks, hopper plan, the closed-loop tool): one
+# robot for lockstep and real time (issue 14)
 SIM_ROBOT_NAME = "sim_rt"
 
 
@@ -459,12 +459,12 @@ class PlannerModel:
     # else they use the full range: a minimum-time plan puts its long jumps at v_max, and a landing a few mm short
     # then leaves the next jump no speed to make up for it (a replan adds a jump).  0 = always the full range
     v_reserve_mps: float = field(default=0.0, metadata={"min": 0.0, "unit": "m/s"})
-    # the same for the launch angle (deg below theta_max_deg): a minimum-time plan puts the landing before a tall box
-    # where the jump over it needs theta_max, and a landing 1.5 cm past it leaves no jump over the box at all (the
-    # seed course in real time: "obstacle 5 cannot be passed" from x = 5.715 m).  0 = always the full range
     # room kept free ahead of every landing where the surface ends at a box edge, on top of edge margin and pad: the
     # foot slides forward after a touchdown (the boom carries the flight's speed), never back.  0 = symmetric margins
     landing_slide_m: float = field(default=0.0, metadata={"min": 0.0, "max": 0.5, "unit": "m"})
+    # the speed reserve's twin for the launch angle (deg below theta_max_deg): a minimum-time plan puts the landing
+    # before a tall box where the jump over it needs theta_max, and a landing 1.5 cm past it leaves no jump over the
+    # box at all (the seed course in real time: "obstacle 5 cannot be passed" from x = 5.715 m).  0 = the full range
     theta_reserve_deg: float = field(default=0.0, metadata={"min": 0.0, "max": 45.0, "unit": "deg"})
 
     def validate(self) -> None:

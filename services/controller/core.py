@@ -24,7 +24,7 @@ from services.controller.gates import AlignTimer, hold_reason, standing
 from services.controller.launch import Launcher, LaunchTable
 from services.controller.leg import LegSample, checked_targets, finite, leg_sample
 from services.controller.placement import FootPlacement
-from services.controller.plans import Offer, PlanBook, ReplanAsk
+from services.controller.plans import Jump, Offer, PlanBook, ReplanAsk
 from services.controller.touchdown import TouchdownRules
 from shared.config import RobotConfig, StateGains
 from shared.kinematics import LegGeometry, leg_ik
@@ -87,6 +87,10 @@ class ControllerCore:
         self._leg = LegGeometry.from_config(robot.geometry)
         self._tr = robot.triggers
         self._gains: dict[State, StateGains] = {s: getattr(robot.states, s.name.lower()) for s in State}
+        # TOUCHDOWN's gains after a climb (states.touchdown_climb), chosen once per landing at its entry
+        td, climb = robot.states.touchdown, robot.states.touchdown_climb
+        self._climb_gains = None if climb is None else StateGains(climb.kp, climb.kd, td.r_m, td.theta_deg)
+        self._touchdown_gains = td
         self._radius, flight_theta_deg = checked_targets(robot, self._leg)
         self._limit = robot.servos.torque_limit_nm
         self._launcher = Launcher(robot, self._radius[State.FLIGHT])
@@ -288,6 +292,7 @@ class ControllerCore:
                                          hip_z_m=inp.hip_z_m)
             if rule is not None:
                 self._set_target(State.TOUCHDOWN)
+                self._touchdown_gains = self._landing_gains(jumps[self.k - 1])
                 place, self._placement = self._placement, None
                 extra = {} if place is None else {"placement_deg": place.offset_deg}
                 return self._go(State.TOUCHDOWN, leg, inp, detail=rule.value, threshold_nm=thr, **extra)
@@ -304,6 +309,14 @@ class ControllerCore:
             self._launcher.staged(jump, self.k, inp.yaw_pos_rad, leg.r_m, leg.theta_rad)
             return self._go(State.STAGING, leg, inp)
         return None
+
+    def _landing_gains(self, jump: Jump) -> StateGains:
+        """TOUCHDOWN's gains for the landing of ``jump``: the climb gains after a climb, else the state's."""
+        climb = self.robot.states.touchdown_climb
+        if self._climb_gains is not None and climb is not None and \
+                jump.z_land_m - jump.z_takeoff_m >= climb.min_rise_m:
+            return self._climb_gains
+        return self._gains[State.TOUCHDOWN]
 
     def _drifted(self, inp: Inputs) -> bool:
         """Ready to launch, but the foot slid off the take-off point (``control.replan_drift``): replan from here."""
@@ -323,12 +336,7 @@ class ControllerCore:
     # ------------------------------------------------------------------------------ output
     def _command(self, inp: Inputs, leg: LegSample) -> Command:
         st = self.state
-        g = self._gains[st]
-        climb = self.robot.states.touchdown_climb
-        if st is State.TOUCHDOWN and climb is not None and 0 < self.k <= len(self._plans.jumps):
-            j = self._plans.jumps[self.k - 1]
-            if j.z_land_m - j.z_takeoff_m >= climb.min_rise_m:
-                g = StateGains(climb.kp, climb.kd, g.r_m, g.theta_deg)
+        g = self._touchdown_gains if st is State.TOUCHDOWN else self._gains[st]
         if st is State.EXERTION:  # tau = J(q)^T F with J of this tick's measured angles
             return self._finish(st.value, (inp.hip_pos_rad, inp.knee_pos_rad), leg.jt_force(*self._force), inp,
                                 kp=g.kp, kd=g.kd)

@@ -177,12 +177,15 @@ class Planner:
         # what the landings must respect: every lap unrolled, the robot's landing pad added to the edge margin
         self._course = padded_course(course.unrolled(), pm.landing_pad_m)
         self.jm = JumpModel.from_config(pm)
-        self._slide_m = pm.landing_slide_m
-        self.model = build_course_model(self._course, slide_m=self._slide_m)
+        self.model = self._course_model()
         self.grid = _GridDP(self.model, self.jm, self.options.grid_m)
         self._loose: _GridDP | None = None
         self._cell_togo: CellToGo | None = None
         self._arc_cache = BoundCache()  # arc bounds of cell pairs: a function of the course and jump model only
+
+    def _course_model(self, start: tuple[float, float] | None = None) -> CourseModel:
+        """The landing segments and edges from ``start`` (default the course start), with the robot's slide."""
+        return build_course_model(self._course, start, self.robot.planner.landing_slide_m)
 
     def _tiers(self) -> tuple[Planner, ...]:
         """The planners to try in order: within the speed reserve, then the full range (if there is a reserve)."""
@@ -200,7 +203,7 @@ class Planner:
         t0 = time.perf_counter()
         opts = options or self.options
         fixed = opts.n_jumps if opts.n_jumps is not None else (self.course.n_jumps if start is None else None)
-        tiers = [(tier, build_course_model(tier._course, start, tier._slide_m)) for tier in self._tiers()]
+        tiers = [(tier, tier._course_model(start)) for tier in self._tiers()]
         full, full_cm = tiers[-1]
         if fixed is None and len(tiers) > 1:  # N chosen by the full range: a reserve never adds a jump
             totals = full.grid.totals((full_cm.start_x_m, full_cm.start_z_m), opts.n_max)
@@ -228,7 +231,7 @@ class Planner:
         remaining = self.course.n_jumps - jumps_done if self.course.n_jumps is not None else 0
         if opts.n_jumps is None and remaining >= 1:
             for tier in self._tiers():
-                result = tier._solve(build_course_model(tier._course, landing, tier._slide_m), remaining, opts, t0)
+                result = tier._solve(tier._course_model(landing), remaining, opts, t0)
                 if isinstance(result, Plan):
                     return result
         return self.plan(landing, opts)

@@ -50,7 +50,7 @@ class Trace:
     knee_rad: np.ndarray
 
 
-def torque_writes(servo_torque_nm: float, max_torque_nm: float, timeout_s: float, *, position_rev: float = math.nan,
+def command_writes(servo_torque_nm: float, max_torque_nm: float, timeout_s: float, *, position_rev: float = math.nan,
                   velocity_rps: float = 0.0, kp_scale: float = 0.0, kd_scale: float = 0.0) -> dict[int, float]:
     """Registers of a moteus position-mode command (servo side), as ``parse_registers`` would return them: pure
     torque by default, the servo's own PD with targets and ``kp_scale`` / ``kd_scale`` (``servos.pd_in = "servo"``)."""
@@ -96,7 +96,7 @@ def _commands(core: SimCore, record: MotorRecord, row: int) -> None:
     limit = robot.servos.torque_limit_nm
     for servo, tau in ((robot.servos.hip, record.hip_tau_des[row]), (robot.servos.knee, record.knee_tau_des[row])):
         units = core.joints[servo.id].units
-        core.write_registers(servo.id, torque_writes(units.sign * float(tau) / units.gear_ratio,
+        core.write_registers(servo.id, command_writes(units.sign * float(tau) / units.gear_ratio,
                                                      limit / units.gear_ratio, robot.servos.watchdog_timeout_s))
 
 

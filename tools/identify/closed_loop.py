@@ -29,7 +29,7 @@ from services.planner.core import replan as solve_replan
 from services.planner.jobs import to_message
 from services.planner.jump import JumpModel, flight
 from services.sim.core import SimCore
-from services.sim.replay import torque_writes
+from services.sim.replay import command_writes
 from services.sim.servos import register_values
 from shared import messages as m
 from shared.config import (
@@ -96,10 +96,10 @@ def _to_sim(sim: SimCore, robot: RobotConfig, commands: dict[str, ServoCommand])
         servo = getattr(robot.servos, name)
         cmd = commands[name]
         if not cmd.stop:
-            sim.write_registers(servo.id, torque_writes(cmd.torque_nm, cmd.max_torque_nm,
-                                                        robot.servos.watchdog_timeout_s, position_rev=cmd.position_rev,
-                                                        velocity_rps=cmd.velocity_rps, kp_scale=cmd.kp_scale,
-                                                        kd_scale=cmd.kd_scale))
+            sim.write_registers(servo.id, command_writes(cmd.torque_nm, cmd.max_torque_nm,
+                                                         robot.servos.watchdog_timeout_s, position_rev=cmd.position_rev,
+                                                         velocity_rps=cmd.velocity_rps, kp_scale=cmd.kp_scale,
+                                                         kd_scale=cmd.kd_scale))
         values = register_values(sim.servos[servo.id], sim.readout(servo.id))
         replies[name] = ServoReply.from_values(values)
     return replies
