@@ -122,7 +122,8 @@ def test_up_starts_waits_and_stops_on_sigint(tmp_path: Path, spawn: Any, free_po
         open_session(ZenohSettings(connect=(ep,), security=None))
     with Service("probe", ZenohSettings(connect=(ep,), security=Security(sec))) as probe, \
             Service("sim", ZenohSettings(connect=(ep,), security=Security(sec))) as sim:  # only the sim ticks
-        assert {"router", "recorder"} <= alive_services(probe.session)
+        wait_until(lambda: {"router", "recorder"} <= alive_services(probe.session), timeout=20.0,
+                   what="the router's and the recorder's liveliness tokens")
         pub = sim.publisher(t.SIM_TICK)
         wait_until(pub.has_subscribers, timeout=20.0, what="the recorder's subscription")
         pub.put(m.SimTick(1, 0, 1, 2_000_000))

@@ -247,7 +247,8 @@ def test_lockstep_holds_each_answer_until_its_plan_arrives(router: ZenohSettings
     whatever the planner's wall time; meanwhile the plan-wait token is shown, and no stale re-tick goes out."""
     robot = robot_with(feedback="replan", replan_timeout_s=5.0, input_staleness_s=0.01)
     with running(router, wait_until, robot, with_plan=False, time_mode="lockstep") as (ctl, t):
-        assert "controller" in plan_wait_tokens(t.svc)  # shown from the start: no plan yet
+        # shown from the start (no plan yet); its declaration reaches the router a moment after the controller's
+        wait_until(lambda: "controller" in plan_wait_tokens(t.svc), what="the plan-wait token shown before any plan")
         seq = t.send(STAGED)
         wait_until(lambda: ctl.plans.waits == 1, what="the controller waiting for its first plan")
         assert t.commands.empty()  # holds its answer (a realtime controller would send a no_plan hold)
@@ -260,7 +261,8 @@ def test_lockstep_holds_each_answer_until_its_plan_arrives(router: ZenohSettings
             cmd = t.step(r_theta, tau, x=0.48)
         assert cmd.state == "STAGING" and cmd.jump == 1
         req = t.replans.get(timeout=TIMEOUT)
-        assert "controller" in plan_wait_tokens(t.svc)  # shown with the request, before the next estimate
+        # shown with the request, and held until its answer (none sent yet), before the next estimate
+        wait_until(lambda: "controller" in plan_wait_tokens(t.svc), what="the plan-wait token shown with the request")
         seq = t.send(LAUNCH)
         wait_until(lambda: ctl.plans.waits == 2, what="the controller waiting for the replan")
         t.plan.put(plan(first_jump=1, n=1, plan_id=2, v=2.4, request_id=req.request_id + 7))  # answers another ask
