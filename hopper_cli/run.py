@@ -30,7 +30,7 @@ from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
 from hopper_cli.stop import send_stop
 from shared import messages as m
-from shared import run_info
+from shared import realtime, run_info
 from shared import security as bus_security
 from shared import topics as t
 from shared.arming import ArmWatch, arm_bridge
@@ -166,6 +166,11 @@ class Monitor:
         self.lines.append(line)
 
 
+def _latency_hold(robot: RobotConfig, who: str) -> realtime.CpuLatencyHold:
+    """The PM QoS request of ``realtime.cpu_latency_us`` (none if ``realtime.enabled`` is false)."""
+    return realtime.hold_cpu_latency(robot.realtime.cpu_latency_us if robot.realtime.enabled else -1, who)
+
+
 def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, overrides: list[str],
                   realtime: bool, out: Path, rt_in_lockstep: bool = False) -> list[str]:
     robot_args = ["--robot", str(robot_path)]
@@ -251,7 +256,9 @@ def run(args: argparse.Namespace) -> int:
     services = ("planner", "estimator", "controller") if args.hardware and not args.rehearsal else SERVICES_SIM
     say(describe_realtime(robot, ("router", "recorder", *services, "motor_bridge"), lockstep=not args.realtime))
     t0 = time.monotonic()
-    with ProcessGroup(log_dir=out / "logs", security=sec) as pg:
+    # the robot file's CPU wake-up latency, held for the whole run in both clocks (lockstep services keep the OS
+    # scheduling, so the launcher asks for them)
+    with _latency_hold(robot, "hopper run"), ProcessGroup(log_dir=out / "logs", security=sec) as pg:
         def start(name: str) -> None:
             pg.start(name, [*_service_args(name, ep, robot_path=robot_path, course_path=course_path,
                                            overrides=args.overrides, realtime=args.realtime, out=out,

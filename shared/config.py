@@ -513,6 +513,9 @@ class Realtime:
 
     enabled: bool = True       # false: every process keeps the OS defaults
     in_lockstep: bool = False  # apply in lockstep too (there time waits for every process anyway)
+    # the CPU wake-up latency (µs) every service and launcher asks the kernel for (PM QoS, /dev/cpu_dma_latency),
+    # in both clocks: 0 = idle CPUs poll instead of halting; -1 = ask nothing (shared/realtime.hold_cpu_latency)
+    cpu_latency_us: int = field(default=-1, metadata={"min": -1, "max": 10_000_000})
     router: ProcessSettings = field(default_factory=ProcessSettings)
     sim: ProcessSettings = field(default_factory=ProcessSettings)
     motor_bridge: ProcessSettings = field(default_factory=ProcessSettings)

@@ -52,8 +52,8 @@ from typing import Literal, Protocol
 from shared.errors import ConfigError
 from shared.stats import Histogram
 
-__all__ = ["DeadlineStats", "ProcessSettings", "RateKeeper", "SetupReport", "configure_process", "finish_startup",
-           "probe_fifo", "process_info"]
+__all__ = ["CpuLatencyHold", "DeadlineStats", "ProcessSettings", "RateKeeper", "SetupReport", "configure_process",
+           "finish_startup", "hold_cpu_latency", "hold_for_process", "probe_fifo", "process_info"]
 
 # --------------------------------------------------------------------------------------- settings
 @dataclass(frozen=True)
@@ -212,6 +212,73 @@ def skip_process_setup(service: str, why: str) -> SetupReport:
     return report
 
 
+# --------------------------------------------------------------------------------------- wake-up latency
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # the kernel's PM QoS request for every CPU's wake-up latency (µs, s32)
+
+
+class CpuLatencyHold:
+    """One open PM QoS request (``/dev/cpu_dma_latency``): while the file is open the kernel keeps every CPU in idle
+    states that wake within ``latency_us`` (0: the polling idle loop, no halt); closing it ends the request.  This is
+    what ``cyclictest`` does by default.  On this 2-vCPU VM a halted vCPU took 0.1-1 ms and more to wake for a
+    message: a zenoh round trip through the router was p50 828 / p99 5677 us, and 185 / 471 us with the request held
+    (bench/transport.py, same minute); the lockstep course 1 took 22 s of wall time, and 12.6 s held."""
+
+    def __init__(self, latency_us: int, fd: int | None, refused: str) -> None:
+        self.latency_us, self._fd, self.refused = latency_us, fd, refused
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> CpuLatencyHold:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def hold_cpu_latency(latency_us: int, who: str, path: str = CPU_LATENCY_DEVICE,
+                     warn: Callable[[str], None] | None = None) -> CpuLatencyHold:
+    """Ask that no CPU sleeps deeper than ``latency_us`` (µs) to wake, until the hold is closed or this process ends;
+    ``latency_us`` < 0 asks nothing.  A refusal (not root, no such device) is ONE warning line, never an error."""
+    if latency_us < 0:
+        return CpuLatencyHold(latency_us, None, "")
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        hold = CpuLatencyHold(latency_us, None, f"{path}: {_why(exc)}")
+    else:
+        try:
+            os.write(fd, latency_us.to_bytes(4, sys.byteorder, signed=True))  # the kernel reads a native s32
+        except OSError as exc:
+            os.close(fd)
+            hold = CpuLatencyHold(latency_us, None, f"{path}: {_why(exc)}")
+        else:
+            return CpuLatencyHold(latency_us, fd, "")
+    (warn or _stderr)(f"{who}: warning: CPU wake-up latency request ({latency_us} us) refused ({hold.refused}); "
+                      "idle CPUs may take a millisecond or more to wake for a message (needs root)")
+    return hold
+
+
+def hold_for_process(latency_us: int, who: str, path: str = CPU_LATENCY_DEVICE,
+                     warn: Callable[[str], None] | None = None) -> CpuLatencyHold:
+    """:func:`hold_cpu_latency` for the rest of this process's life (shown in :func:`process_info`)."""
+    hold = hold_cpu_latency(latency_us, who, path, warn)
+    old = _latency.get("hold")
+    _latency["hold"] = hold
+    if old is not None:
+        old.close()
+    return hold
+
+
+_latency: dict[str, CpuLatencyHold] = {}
+
+
 def probe_fifo(priority: int = 1) -> str:
     """Whether this process may use SCHED_FIFO at ``priority``: "" if so, else the OS's reason (tried on a
     throw-away thread, so nothing here changes)."""
@@ -249,10 +316,13 @@ def finish_startup() -> None:
 
 def process_info() -> dict[str, float]:
     """This process's scheduling for its ServiceStatus info: ``rt_fifo`` (1 = SCHED_FIFO in force),
-    ``rt_priority``, ``rt_refused`` (refusals at start-up), ``gc_disabled``, ``gc_pending`` (objects allocated and
-    not freed since the last collection: a leak shows as growth), ``gc_frozen`` (objects frozen after start-up)."""
+    ``rt_priority``, ``rt_refused`` (refusals at start-up), ``cpu_latency_us`` (the CPU wake-up latency this process
+    holds, -1 none), ``gc_disabled``, ``gc_pending`` (objects allocated and not freed since the last collection: a
+    leak shows as growth), ``gc_frozen`` (objects frozen after start-up)."""
     report = _state.get("report")
+    hold = _latency.get("hold")
     out = {"gc_disabled": float(not gc.isenabled()), "gc_pending": float(gc.get_count()[0]),
+           "cpu_latency_us": float(hold.latency_us if hold is not None and hold.held else -1),
            "gc_frozen": float(_freeze_count[0])}  # gc.get_freeze_count() walks the heap: 5 ms
     if report is not None:
         out.update(rt_fifo=float(report.fifo), rt_priority=float(report.settings.priority if report.fifo else 0),

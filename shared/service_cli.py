@@ -10,8 +10,9 @@ Every ``hopper-<service>`` accepts::
 
 Before the service runs, :func:`run_main` applies the robot file's ``[realtime.<service>]`` scheduling (SCHED_FIFO
 priority or nice, CPU affinity, gc policy: :mod:`shared.realtime`) to the process; lockstep runs skip it unless
-``realtime.in_lockstep``.  A process that takes no robot otherwise (router, recorder) gets the flags from
-:func:`add_robot_args`.
+``realtime.in_lockstep``; in both clocks it holds the CPU wake-up latency of ``realtime.cpu_latency_us``
+(:func:`shared.realtime.hold_cpu_latency`).  A process that takes no robot otherwise (router, recorder) gets the
+flags from :func:`add_robot_args`.
 """
 
 from __future__ import annotations
@@ -96,6 +97,8 @@ def apply_realtime(service: str, robot: RobotConfig, lockstep: bool = False,
     settings = rt.for_service(service)
     if settings is None:
         return None
+    if rt.enabled:  # in both clocks: a lockstep tick is a chain of wake-ups too
+        realtime.hold_for_process(rt.cpu_latency_us, service)
     if not rt.enabled:
         return realtime.skip_process_setup(service, "realtime.enabled = false")
     if lockstep and not rt.in_lockstep:
@@ -108,8 +111,9 @@ def describe_realtime(robot: RobotConfig, services: list[str] | tuple[str, ...],
     rt = robot.realtime
     if not rt.enabled:
         return "scheduling: OS defaults (realtime.enabled = false)"
+    latency = f"; CPU wake-up latency <= {rt.cpu_latency_us} us" if rt.cpu_latency_us >= 0 else ""
     if lockstep and not rt.in_lockstep:
-        return "scheduling: OS defaults in lockstep (realtime.in_lockstep = false)"
+        return f"scheduling: OS defaults in lockstep (realtime.in_lockstep = false){latency}"
     parts, fifo = [], []
     for name in services:
         ps = rt.for_service(name)
@@ -119,7 +123,7 @@ def describe_realtime(robot: RobotConfig, services: list[str] | tuple[str, ...],
         parts.append(f"{name} {what}{' cpus ' + ','.join(map(str, ps.cpus)) if ps.cpus else ''}")
         if ps.policy == "fifo":
             fifo.append(ps.priority)
-    line = "scheduling: " + ", ".join(parts)
+    line = "scheduling: " + ", ".join(parts) + latency
     why = realtime.probe_fifo(max(fifo)) if fifo else ""
     if why:
         line += (f"; warning: SCHED_FIFO refused here ({why}): the control path runs at normal priority "

@@ -6,6 +6,7 @@ import argparse
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -47,6 +48,8 @@ def test_robot_files_put_the_control_path_above_planner_and_recorder(name: str) 
     ("realtime.sim.cpus", "[-1]", "realtime.sim.cpus"),
     ("realtime.sim.gc", '"off"', "realtime.sim.gc"),
     ("realtime.enabled", '"yes"', "realtime.enabled"),
+    ("realtime.cpu_latency_us", "-2", "realtime.cpu_latency_us"),
+    ("realtime.cpu_latency_us", "0.5", "realtime.cpu_latency_us"),
 ])
 def test_bad_realtime_values_name_the_field(field: str, value: str, named: str) -> None:
     robot = load_robot(resolve_robot_path("sim_tuned"))
@@ -133,6 +136,8 @@ def test_a_router_process_runs_every_thread_at_its_fifo_priority(tmp_path: Path)
                 (st.info for st in query_status(probe.session, timeout=5.0) if st.service == "router"), {})
         assert info.get("rt_fifo") == 1.0 and info.get("rt_priority") == 54.0 and info.get("gc_disabled") == 1.0
         assert info.get("gc_frozen", 0.0) > 1000.0  # the start-up heap, frozen once the session was up
+        if os.access(realtime.CPU_LATENCY_DEVICE, os.W_OK):  # realtime.cpu_latency_us = 0 held while it runs
+            assert info.get("cpu_latency_us") == 0.0
     log = (tmp_path / "router.log").read_text()
     assert "real-time setup refused" not in log and "SCHED_FIFO" not in log
 
@@ -177,3 +182,38 @@ def test_overrides_that_must_agree_change_together() -> None:
     with pytest.raises(ConfigError, match=r"realtime\.planner\.priority"):  # the end state is still checked
         apply_overrides(robot, ['realtime.planner.policy="fifo"', "realtime.planner.nice=0"])
     assert apply_overrides(robot, ["control.rate_hz=400", "control.rate_hz=300"]).control.rate_hz == 300.0
+
+
+def test_the_cpu_latency_request_is_written_held_and_released(tmp_path: Path) -> None:
+    """The PM QoS request: the latency as the kernel's native s32, the file kept open while held (the kernel ends
+    the request when it is closed); -1 asks nothing; a refusal is one warning line naming the device and errno."""
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    warnings: list[str] = []
+    with realtime.hold_cpu_latency(0, "test", path=str(dev), warn=warnings.append) as hold:
+        assert hold.held and hold.latency_us == 0 and not hold.refused
+        assert dev.read_bytes() == (0).to_bytes(4, sys.byteorder, signed=True)
+        fds = [os.readlink(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd")
+               if os.path.exists(f"/proc/self/fd/{fd}")]
+        assert str(dev) in fds  # still open: the request holds
+    assert not hold.held
+    assert str(dev) not in [os.readlink(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd")
+                            if os.path.exists(f"/proc/self/fd/{fd}")]
+    with realtime.hold_cpu_latency(250, "test", path=str(dev), warn=warnings.append) as hold:
+        assert dev.read_bytes() == (250).to_bytes(4, sys.byteorder, signed=True)
+    none = realtime.hold_cpu_latency(-1, "test", path=str(tmp_path / "absent"), warn=warnings.append)
+    assert not none.held and warnings == []
+    refused = realtime.hold_cpu_latency(0, "controller", path=str(tmp_path / "no" / "device"), warn=warnings.append)
+    assert not refused.held and "ENOENT" in refused.refused
+    assert len(warnings) == 1 and warnings[0].startswith("controller: warning: CPU wake-up latency request (0 us) "
+                                                         "refused") and str(tmp_path / "no" / "device") in warnings[0]
+
+
+def test_launchers_hold_the_cpu_latency_in_both_clocks_unless_realtime_is_off() -> None:
+    robot = load_robot(resolve_robot_path("sim_rt"))
+    assert robot.realtime.cpu_latency_us == 0  # every robot file inherits thesis_leg_v2's
+    assert "CPU wake-up latency <= 0 us" in describe_realtime(robot, ["router"], lockstep=True)
+    assert "CPU wake-up latency <= 0 us" in describe_realtime(robot, ["router"], lockstep=False)
+    off = apply_overrides(robot, ["realtime.enabled=false"])
+    hold = run_cli._latency_hold(off, "test")
+    assert not hold.held and not hold.refused  # nothing asked
