@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import collections
 import contextlib
 import json
 import math
@@ -44,6 +45,7 @@ from shared.runtime import Service, query_status, setup_logging, wait_alive
 from shared.service_cli import apply_overrides, describe_realtime
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
+FOOT_HISTORY = 2048  # estimates kept for judging touchdowns (~8 s at 250 Hz)
 SERVICES_SIM = ("sim", "planner", "estimator", "controller")
 
 
@@ -95,6 +97,10 @@ class Monitor:
     watched: set[str] = field(default_factory=set)  # the services this run started: only their deaths fail it
     bridge_ready: threading.Event = field(default_factory=threading.Event)
     plan_adopted: threading.Event = field(default_factory=threading.Event)
+    # the recent estimates (foot states arrive on their own subscription, in no fixed order with the events): a
+    # touchdown is judged on the estimate of its tick, the latest one stamped at or before its event
+    _feet: collections.deque[m.FootState] = field(default_factory=lambda: collections.deque(maxlen=FOOT_HISTORY))
+    _pending: list[tuple[int, int]] = field(default_factory=list)  # (jump, event stamp): touchdowns awaiting it
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
@@ -118,7 +124,8 @@ class Monitor:
         with self._lock:
             self.state, self.jump = ev.to_state, ev.jump
             if landing is not None:  # the plan it was launched on may have come after the launch: looked up now
-                self._touchdown(landing.k + 1)
+                self._pending.append((landing.k + 1, ev.stamp_ns))
+                self._judge_landings()
             # done once the last landing has settled (REPOSITION); the final alignment to the last staging
             # angle moves no further along the course (and never ends after a backflip)
             if self.n_jumps and ev.jump >= self.n_jumps and ev.to_state in (State.REPOSITION, State.STAGING):
@@ -129,9 +136,28 @@ class Monitor:
         pj = self._book.planned(k)
         return (math.nan, math.nan) if pj is None else (pj.x_land_m, pj.z_land_m)
 
-    def _touchdown(self, jump: int) -> None:
-        """Report the landing of ``jump`` (1-based); a landing off the planned surface ends the run."""
-        x, z = (self.foot.foot_x_m, self.foot.foot_z_m) if self.foot is not None else (math.nan, math.nan)
+    def _judge_landings(self) -> None:
+        """Judge each pending touchdown whose tick's estimate is in (an estimate stamped at or after its event
+        arrived), in order (caller holds the lock)."""
+        while self._pending and self._feet and self._feet[-1].stamp_ns >= self._pending[0][1]:
+            jump, stamp_ns = self._pending.pop(0)
+            self._touchdown(jump, self._foot_at(stamp_ns))
+
+    def _foot_at(self, stamp_ns: int) -> m.FootState | None:
+        """The latest estimate stamped at or before ``stamp_ns`` (the oldest kept if none is; None if none came)."""
+        return next((f for f in reversed(self._feet) if f.stamp_ns <= stamp_ns), self._feet[0] if self._feet else None)
+
+    def flush_landings(self) -> None:
+        """At the end: judge the touchdowns still waiting, on the estimates that came."""
+        with self._lock:
+            while self._pending:
+                jump, stamp_ns = self._pending.pop(0)
+                self._touchdown(jump, self._foot_at(stamp_ns))
+
+    def _touchdown(self, jump: int, foot: m.FootState | None) -> None:
+        """Report the landing of ``jump`` (1-based) at estimate ``foot``; a landing off the planned surface ends the
+        run."""
+        x, z = (foot.foot_x_m, foot.foot_z_m) if foot is not None else (math.nan, math.nan)
         xp, zp = self.planned(jump - 1)
         self.say(f"jump {jump}/{self.n_jumps}: touchdown at x = {x:.3f} m, z = {z:+.3f} m "
                  f"(planned {xp:.3f} m, error {100 * (x - xp):+.1f} cm)")
@@ -141,6 +167,10 @@ class Monitor:
 
     def on_foot(self, foot: m.FootState) -> None:
         self.foot = foot
+        with self._lock:
+            self._feet.append(foot)
+            if self._pending:
+                self._judge_landings()
 
     def on_bridge(self, ev: m.SafetyEvent) -> None:
         if ev.kind == "ready":
@@ -300,6 +330,7 @@ def run(args: argparse.Namespace) -> int:
                 send_stop(svc, "Ctrl-C or SIGTERM in hopper run", timeout_s=0.5)
                 mon.fail("interrupted (Ctrl-C or SIGTERM): StopRequest sent, services stopped")
             _explain_death(mon, pg, out)
+            mon.flush_landings()
             _flush_lines(mon, printed, say)
             mon.finished.set()
             # every service's status (deadline accounting) while all still run, before any is stopped

@@ -116,3 +116,44 @@ def test_the_summary_judges_a_launch_logged_before_its_plan_against_the_plan_the
     s = summarize(records, goal_x_m=0.95)
     assert [(j.jump, j.x_planned, j.x_measured) for j in s.jumps] == [(1, 0.5, 0.49), (2, 0.95, 0.96)]
     assert s.reached_goal
+
+
+def _landed_foot(stamp_ns: int, x: float, z: float) -> m.FootState:
+    return dataclasses.replace(_foot_state(stamp_ns, x), foot_z_m=z)
+
+
+def test_the_live_monitor_judges_a_touchdown_on_the_estimate_of_its_tick_whatever_arrives_first() -> None:
+    """The touchdown event and the estimates come on two subscriptions: under load the event arrived while the
+    monitor's latest estimate was still one from the flight (z = +0.122 m), and a good landing was failed.  The
+    monitor now waits for the estimate stamped at the event's tick and judges that one."""
+    mon = Monitor(n_jumps=3)
+    _adopt(mon, _plan(1, 0, [0.3, 0.7, 1.4]), 0)
+    mon.on_event(_ev("transition", "EXERTION", 0))
+    mon.on_event(_ev("transition", "FLIGHT", 1))
+    mon.on_foot(_landed_foot(10_000, 0.2, 0.122))  # in the air
+    mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 1), stamp_ns=20_000))
+    assert not mon.failure and not any("touchdown" in ln for ln in mon.lines)  # waits for its tick's estimate
+    mon.on_foot(_landed_foot(20_000, 0.301, 0.001))  # the touchdown tick's estimate
+    mon.on_foot(_landed_foot(24_000, 0.305, 0.0))
+    assert not mon.failure, mon.failure
+    (line,) = [ln for ln in mon.lines if "touchdown" in ln]
+    assert "x = 0.301 m" in line and "error +0.1 cm" in line
+    # an estimate from before the event already newer than it: judged at once on the one of its tick
+    mon.on_event(_ev("transition", "EXERTION", 1))
+    mon.on_event(_ev("transition", "FLIGHT", 2))
+    mon.on_foot(_landed_foot(40_000, 0.69, 0.3))
+    mon.on_foot(_landed_foot(44_000, 0.71, 0.0))
+    mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 2), stamp_ns=40_000))
+    assert mon.failure.startswith("jump 2 missed its landing: foot at z = +0.300 m")
+
+
+def test_a_touchdown_still_waiting_at_the_end_is_judged_on_the_estimates_that_came() -> None:
+    mon = Monitor(n_jumps=1)
+    _adopt(mon, _plan(1, 0, [0.3]), 0)
+    mon.on_event(_ev("transition", "EXERTION", 0))
+    mon.on_event(_ev("transition", "FLIGHT", 1))
+    mon.on_foot(_landed_foot(10_000, 0.29, 0.0))
+    mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 1), stamp_ns=20_000))
+    assert not any("touchdown" in ln for ln in mon.lines)
+    mon.flush_landings()
+    assert any("jump 1/1: touchdown at x = 0.290 m" in ln for ln in mon.lines) and not mon.failure
