@@ -98,7 +98,7 @@ class Monitor:
     bridge_ready: threading.Event = field(default_factory=threading.Event)
     plan_adopted: threading.Event = field(default_factory=threading.Event)
     # the recent estimates (foot states arrive on their own subscription, in no fixed order with the events): a
-    # touchdown is judged on the estimate of its tick, the latest one stamped at or before its event
+    # touchdown is judged on the estimate of its tick (stamped as its event), or the first one after it
     _feet: collections.deque[m.FootState] = field(default_factory=lambda: collections.deque(maxlen=FOOT_HISTORY))
     _pending: list[tuple[int, int]] = field(default_factory=list)  # (jump, event stamp): touchdowns awaiting it
 
@@ -144,8 +144,13 @@ class Monitor:
             self._touchdown(jump, self._foot_at(stamp_ns))
 
     def _foot_at(self, stamp_ns: int) -> m.FootState | None:
-        """The latest estimate stamped at or before ``stamp_ns`` (the oldest kept if none is; None if none came)."""
-        return next((f for f in reversed(self._feet) if f.stamp_ns <= stamp_ns), self._feet[0] if self._feet else None)
+        """The estimate of the tick stamped ``stamp_ns`` (the controller stamps its events with the estimate it
+        answers); if this subscription lost that one (a state topic drops under load), the first one after it (the
+        foot is down by then, an estimate before it may be in the air); the latest before it if none came after."""
+        after = [f for f in self._feet if f.stamp_ns >= stamp_ns]
+        if after:
+            return after[0]
+        return self._feet[-1] if self._feet else None
 
     def flush_landings(self) -> None:
         """At the end: judge the touchdowns still waiting, on the estimates that came."""

@@ -138,13 +138,22 @@ def test_the_live_monitor_judges_a_touchdown_on_the_estimate_of_its_tick_whateve
     assert not mon.failure, mon.failure
     (line,) = [ln for ln in mon.lines if "touchdown" in ln]
     assert "x = 0.301 m" in line and "error +0.1 cm" in line
-    # an estimate from before the event already newer than it: judged at once on the one of its tick
+    # the estimates came first, but the one of the touchdown tick was lost (a state topic drops under load): the
+    # first one after it (the foot is down), never the in-flight one before it
     mon.on_event(_ev("transition", "EXERTION", 1))
     mon.on_event(_ev("transition", "FLIGHT", 2))
-    mon.on_foot(_landed_foot(40_000, 0.69, 0.3))
-    mon.on_foot(_landed_foot(44_000, 0.71, 0.0))
+    mon.on_foot(_landed_foot(36_000, 0.65, 0.157))
+    mon.on_foot(_landed_foot(44_000, 0.702, 0.0))
     mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 2), stamp_ns=40_000))
-    assert mon.failure.startswith("jump 2 missed its landing: foot at z = +0.300 m")
+    assert not mon.failure, mon.failure
+    assert "jump 2/3: touchdown at x = 0.702 m" in mon.lines[-1]
+    # the estimate of the tick itself, when it is there
+    mon.on_event(_ev("transition", "EXERTION", 2))
+    mon.on_event(_ev("transition", "FLIGHT", 3))
+    mon.on_foot(_landed_foot(60_000, 1.39, 0.3))
+    mon.on_foot(_landed_foot(64_000, 1.41, 0.0))
+    mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 3), stamp_ns=60_000))
+    assert mon.failure.startswith("jump 3 missed its landing: foot at z = +0.300 m")
 
 
 def test_a_touchdown_still_waiting_at_the_end_is_judged_on_the_estimates_that_came() -> None:
