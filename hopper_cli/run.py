@@ -46,6 +46,7 @@ from shared.service_cli import apply_overrides, describe_realtime
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 FOOT_HISTORY = 2048  # estimates kept for judging touchdowns (~8 s at 250 Hz)
+LANDING_WAIT_S = 5.0  # at the end, how long the last landing waits for its tick's estimate (wall s)
 SERVICES_SIM = ("sim", "planner", "estimator", "controller")
 
 
@@ -101,6 +102,7 @@ class Monitor:
     # touchdown is judged on the estimate of its tick (stamped as its event), or the first one after it
     _feet: collections.deque[m.FootState] = field(default_factory=lambda: collections.deque(maxlen=FOOT_HISTORY))
     _pending: list[tuple[int, int]] = field(default_factory=list)  # (jump, event stamp): touchdowns awaiting it
+    _foot_came: threading.Event = field(default_factory=threading.Event)
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
@@ -152,8 +154,17 @@ class Monitor:
             return after[0]
         return self._feet[-1] if self._feet else None
 
-    def flush_landings(self) -> None:
-        """At the end: judge the touchdowns still waiting, on the estimates that came."""
+    def flush_landings(self, timeout_s: float = LANDING_WAIT_S) -> None:
+        """At the end: judge the touchdowns still waiting once the estimates of their ticks came (the run ends on the
+        last landing's events, and this process's estimate subscription may lag behind them), or after ``timeout_s``
+        on the estimates that came."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if not self._pending:
+                    return
+                self._foot_came.clear()
+            self._foot_came.wait(min(0.05, max(0.0, deadline - time.monotonic())))
         with self._lock:
             while self._pending:
                 jump, stamp_ns = self._pending.pop(0)
@@ -176,6 +187,7 @@ class Monitor:
             self._feet.append(foot)
             if self._pending:
                 self._judge_landings()
+        self._foot_came.set()
 
     def on_bridge(self, ev: m.SafetyEvent) -> None:
         if ev.kind == "ready":

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 
 from hopper_cli.run import Monitor
 from hopper_cli.run_summary import summarize
@@ -164,5 +165,22 @@ def test_a_touchdown_still_waiting_at_the_end_is_judged_on_the_estimates_that_ca
     mon.on_foot(_landed_foot(10_000, 0.29, 0.0))
     mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 1), stamp_ns=20_000))
     assert not any("touchdown" in ln for ln in mon.lines)
-    mon.flush_landings()
+    mon.flush_landings(timeout_s=0.05)  # none comes: judged on the latest there is
     assert any("jump 1/1: touchdown at x = 0.290 m" in ln for ln in mon.lines) and not mon.failure
+
+
+def test_the_last_landing_waits_at_the_end_for_its_estimate_that_lags_behind_the_events() -> None:
+    """The run ends on the last landing's events; this process's estimate subscription lagged 0.4 s behind them under
+    load (FIFO lockstep, a normal-priority monitor), and the latest estimate it had was in the air."""
+    mon = Monitor(n_jumps=1)
+    _adopt(mon, _plan(1, 0, [0.3]), 0)
+    mon.on_event(_ev("transition", "EXERTION", 0))
+    mon.on_event(_ev("transition", "FLIGHT", 1))
+    mon.on_foot(_landed_foot(10_000, 0.15, 0.13))  # in the air
+    mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 1), stamp_ns=20_000))
+    late = threading.Thread(target=lambda: [mon.on_foot(_landed_foot(s, 0.3, 0.0)) for s in (16_000, 20_000, 24_000)])
+    late.start()  # the lagging estimates arrive while the run ends
+    mon.flush_landings(timeout_s=30.0)
+    late.join()
+    assert not mon.failure, mon.failure
+    assert any("jump 1/1: touchdown at x = 0.300 m" in ln for ln in mon.lines)

@@ -92,10 +92,15 @@ def test_foreign_session_floods_a_secure_run_which_flies_as_if_alone(tmp_path: P
     assert max(tk.tick for tk in read_messages(logs["attacked"], t.SIM_TICK.key())) < HUGE_TICK
     plans = {name: read_messages(log, t.PLAN.key()) for name, log in logs.items()}
     assert FORGED_PLAN_ID not in [p.plan_id for p in plans["attacked"]]
-    # the same plans: plan ids count from each planner start's epoch (unique across restarts), so compare them
-    # from the run's first id, and the jumps themselves
-    same = {name: [(p.plan_id - ps[0].plan_id, p.first_jump, p.jumps) for p in ps] for name, ps in plans.items()}
-    assert same["attacked"] == same["alone"]
+    # the same plans flown: the ones the controller adopted, by their jumps (plan ids count from each planner start's
+    # epoch).  A background certificate that comes in flight is ignored by the controller, and whether it comes
+    # before the next replan request depends on the planner's wall time, so the plan stream itself may differ
+    adopted = {name: {round(ev.values["plan_id"]) for ev in read_messages(log, t.CONTROLLER_EVENTS.key())
+                      if ev.event == "plan_adopted"} for name, log in logs.items()}
+    flown = {name: [(p.first_jump, p.jumps) for p in ps if p.plan_id in adopted[name]] for name, ps in plans.items()}
+    # a certificate adopted in one run and ignored in the other repeats its quick plan's jumps: counted once
+    same = {name: [f for i, f in enumerate(fs) if i == 0 or f != fs[i - 1]] for name, fs in flown.items()}
+    assert same["attacked"] == same["alone"] and len(same["alone"]) >= 2
     arms = [a.operator for a in read_messages(logs["attacked"], t.ARM.key())] if t.ARM.key() in keys["attacked"] \
         else []
     assert INTRUDER not in arms
