@@ -28,7 +28,7 @@ CONTROL_PATH = ("router", "sim", "motor_bridge", "estimator", "controller")
 @pytest.mark.parametrize("name", ["thesis_leg_v2", "sim_tuned", "sim_rt"])
 def test_robot_files_put_the_control_path_above_planner_and_recorder(name: str) -> None:
     rt = load_robot(resolve_robot_path(name)).realtime
-    assert rt.enabled and rt.in_lockstep == (name == "sim_rt")  # the default robot: one setup for both clocks
+    assert rt.enabled and not rt.in_lockstep
     for svc in CONTROL_PATH:
         ps = rt.for_service(svc)
         assert ps is not None and ps.policy == "fifo" and ps.priority >= 50 and ps.gc == "frozen", svc
