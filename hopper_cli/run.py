@@ -328,7 +328,9 @@ def run(args: argparse.Namespace) -> int:
             _require_alive(svc, pg, {"motor_bridge"}, 30.0)
             mon.watched = {p.name for p in pg.procs}  # watch only what we started
             svc.watch_alive(mon.on_alive)
-            _arm(svc, mon, pg, say)
+            # the first plan may take long beside a busy box (the seed course's took over 60 s beside two CPU
+            # hogs): the arm waits for it within the run's own --timeout-s
+            _arm(svc, mon, pg, say, timeout_s=max(1.0, args.timeout_s - (time.monotonic() - t0)))
             with contextlib.suppress(OSError):  # a full disk: the run goes on (its summary finds room elsewhere)
                 (out / "pids.json").write_text(json.dumps({p.name: p.popen.pid for p in pg.procs}))
             say("all services up; running")
@@ -390,7 +392,7 @@ def _arm(svc: Service, mon: Monitor, pg: ProcessGroup, say: Callable[[str], None
                 raise HopperError(f"service {dead[0].name} exited with code {dead[0].popen.returncode} before the "
                                   f"arm (see its log in {pg.log_dir})")
             if time.monotonic() > deadline:
-                raise HopperError(f"not armed: no sign of {what} within {timeout_s:.0f} s")
+                raise HopperError(f"not armed: no sign of {what} within {timeout_s:.0f} s (the rest of --timeout-s)")
     watch = ArmWatch()
     svc.subscribe(t.BRIDGE_EVENTS, watch.on_event)
     answer = arm_bridge(svc, watch, f"hopper run: bridge ready, plan {mon._book.adopted_id} adopted",

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+import time
 
 from hopper_cli.run import Monitor
 from hopper_cli.run_summary import summarize
@@ -184,3 +185,27 @@ def test_the_last_landing_waits_at_the_end_for_its_estimate_that_lags_behind_the
     late.join()
     assert not mon.failure, mon.failure
     assert any("jump 1/1: touchdown at x = 0.300 m" in ln for ln in mon.lines)
+
+
+def test_the_arm_waits_for_the_first_plan_as_long_as_it_is_given_and_says_what_it_waited_for() -> None:
+    """``hopper run`` gives the arm the rest of its --timeout-s (a first plan took over 60 s beside two CPU hogs);
+    without a plan adopted within it, one clear error naming what did not come."""
+    from hopper_cli import run as run_cli
+    from shared.errors import HopperError
+
+    class NoDeaths:
+        log_dir = "logs"
+
+        def dead(self) -> list[object]:
+            return []
+
+    mon = Monitor(n_jumps=3)
+    mon.bridge_ready.set()
+    t0 = time.monotonic()
+    try:
+        run_cli._arm(None, mon, NoDeaths(), lambda s: None, timeout_s=0.5)  # type: ignore[arg-type]
+    except HopperError as exc:
+        assert "not armed: no sign of the controller's plan adopted within 0 s (the rest of --timeout-s)" in str(exc)
+    else:
+        raise AssertionError("armed without a plan")
+    assert time.monotonic() - t0 >= 0.5  # waited the time it was given
