@@ -34,7 +34,7 @@ from shared import messages as m
 from shared import security
 from shared import topics as t
 from shared.stats import percentiles
-from shared.zenoh_config import ZenohSettings, config_dict, free_loopback_port
+from shared.zenoh_config import ZenohSettings, config_dict, free_loopback_port, open_config
 
 MODES = ("plain", "usrpwd", "tls", "mtls")
 
@@ -87,7 +87,7 @@ def configs(mode: str, sec: security.Security) -> dict[str, dict[str, Any]]:
 
 
 def _open(cfg: dict[str, Any]) -> zenoh.Session:
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
+    return open_config(cfg)
 
 
 def _pub(s: zenoh.Session, topic: t.Topic) -> zenoh.Publisher:

@@ -31,7 +31,7 @@ from hopper_cli.procs import ProcessGroup, wait_router
 from hopper_cli.run_summary import SURFACE_TOL_M, RunSummary, final_line, summarize
 from hopper_cli.stop import send_stop
 from shared import messages as m
-from shared import realtime, run_info
+from shared import run_info
 from shared import security as bus_security
 from shared import topics as t
 from shared.arming import ArmWatch, arm_bridge
@@ -42,7 +42,7 @@ from shared.mcap_io import read_log, repair
 from shared.messages import ControllerEventName as Ev
 from shared.messages import ControllerState as State
 from shared.runtime import Service, query_status, setup_logging, wait_alive
-from shared.service_cli import apply_overrides, describe_realtime
+from shared.service_cli import apply_overrides, describe_realtime, latency_hold
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 FOOT_HISTORY = 2048  # estimates kept for judging touchdowns (~8 s at 250 Hz)
@@ -213,11 +213,6 @@ class Monitor:
         self.lines.append(line)
 
 
-def _latency_hold(robot: RobotConfig, who: str) -> realtime.CpuLatencyHold:
-    """The PM QoS request of ``realtime.cpu_latency_us`` (none if ``realtime.enabled`` is false)."""
-    return realtime.hold_cpu_latency(robot.realtime.cpu_latency_us if robot.realtime.enabled else -1, who)
-
-
 def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, overrides: list[str],
                   realtime: bool, out: Path, rt_in_lockstep: bool = False) -> list[str]:
     robot_args = ["--robot", str(robot_path)]
@@ -303,9 +298,7 @@ def run(args: argparse.Namespace) -> int:
     services = ("planner", "estimator", "controller") if args.hardware and not args.rehearsal else SERVICES_SIM
     say(describe_realtime(robot, ("router", "recorder", *services, "motor_bridge"), lockstep=not args.realtime))
     t0 = time.monotonic()
-    # the robot file's CPU wake-up latency, held for the whole run in both clocks (lockstep services keep the OS
-    # scheduling, so the launcher asks for them)
-    with _latency_hold(robot, "hopper run"), ProcessGroup(log_dir=out / "logs", security=sec) as pg:
+    with latency_hold(robot, "hopper run"), ProcessGroup(log_dir=out / "logs", security=sec) as pg:
         def start(name: str) -> None:
             pg.start(name, [*_service_args(name, ep, robot_path=robot_path, course_path=course_path,
                                            overrides=args.overrides, realtime=args.realtime, out=out,

@@ -23,12 +23,11 @@ from types import FrameType
 import zenoh
 
 from hopper_cli.procs import SCRIPTS, ProcessGroup
-from shared import realtime
 from shared import security as bus_security
 from shared.config import load_robot, resolve_robot_path
 from shared.errors import ConfigError, HopperError
 from shared.runtime import alive_services
-from shared.service_cli import apply_overrides, describe_realtime
+from shared.service_cli import apply_overrides, describe_realtime, latency_hold
 from shared.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, open_session
 
 DEFAULT_SERVICES = ("router", "recorder", "planner", "estimator", "controller", "sim", "motor_bridge")
@@ -169,8 +168,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"hopper up: made bus credentials in {sec.dir} (hopper security init)", flush=True)
     stop = threading.Event()
     _install_stop(stop)
-    latency = realtime.hold_cpu_latency(robot.realtime.cpu_latency_us if robot.realtime.enabled else -1, "hopper up")
-    with latency, ProcessGroup(log_dir=Path(args.log_dir) if args.log_dir else None, security=sec) as group:
+    log_dir = Path(args.log_dir) if args.log_dir else None
+    with latency_hold(robot, "hopper up"), ProcessGroup(log_dir=log_dir, security=sec) as group:
         startup = _Startup(args, group, stop, time.monotonic() + args.timeout, sec)
         if "router" in services:
             group.start("router", service_argv("router", args, extra))

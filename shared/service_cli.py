@@ -97,13 +97,19 @@ def apply_realtime(service: str, robot: RobotConfig, lockstep: bool = False,
     settings = rt.for_service(service)
     if settings is None:
         return None
-    if rt.enabled:  # in both clocks: a lockstep tick is a chain of wake-ups too
-        realtime.hold_for_process(rt.cpu_latency_us, service)
     if not rt.enabled:
         return realtime.skip_process_setup(service, "realtime.enabled = false")
+    realtime.hold_for_process(rt.cpu_latency_us, service)  # in both clocks: a lockstep tick is a chain of wake-ups too
     if lockstep and not rt.in_lockstep:
         return realtime.skip_process_setup(service, "lockstep (realtime.in_lockstep = false)")
     return realtime.configure_process(service, settings, sched=sched)
+
+
+def latency_hold(robot: RobotConfig, who: str) -> realtime.CpuLatencyHold:
+    """A launcher's hold of ``realtime.cpu_latency_us`` for as long as it runs its services (nothing asked if
+    ``realtime.enabled`` is false): in lockstep the services keep the OS defaults, so the launcher asks for them."""
+    rt = robot.realtime
+    return realtime.hold_cpu_latency(rt.cpu_latency_us if rt.enabled else -1, who)
 
 
 def describe_realtime(robot: RobotConfig, services: list[str] | tuple[str, ...], lockstep: bool = False) -> str:

@@ -169,7 +169,7 @@ def with_user(settings: ZenohSettings, name: str | None) -> ZenohSettings:
 
 
 def open_session(settings: ZenohSettings, name: str | None = None) -> zenoh.Session:
-    """Open a zenoh session; the only call site of ``zenoh.open`` in the project.
+    """Open a zenoh session; with :func:`open_config` the only call sites of ``zenoh.open`` in the project.
 
     :param name: the service or tool opening it: its role on a secure bus if ``settings.user`` is None.
     :raises HopperError: zenoh refused (no router at a client's endpoint, a listen port in use, wrong
@@ -184,6 +184,21 @@ def open_session(settings: ZenohSettings, name: str | None = None) -> zenoh.Sess
         hint = (f" (as {settings.user}: is this the router's deployment?)" if settings.security is not None else
                 " (no router there, or it wants credentials: --security-dir DIR)")
         raise HopperError(f"cannot open a zenoh {settings.mode} session on {eps}: {why}{hint}") from None
+
+
+def open_config(cfg: dict[str, Any]) -> zenoh.Session:
+    """Open a session from a zenoh config dict that a tool changed after :func:`config_dict` built it (a benchmark's
+    mTLS variant); multicast and gossip scouting are forced off whatever it says.
+
+    :raises zenoh.ZError: zenoh refused the config or the connection (a caller waiting for a router retries).
+    """
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(scouting_off(cfg))))
+
+
+def scouting_off(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``cfg`` with multicast and gossip scouting off (its other scouting settings kept)."""
+    return {**cfg, "scouting": {**cfg.get("scouting", {}), "multicast": {"enabled": False},
+                                "gossip": {"enabled": False}}}
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: Mode = "client") -> None:

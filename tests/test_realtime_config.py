@@ -19,7 +19,7 @@ from shared import realtime
 from shared.config import load_robot, resolve_robot_path
 from shared.errors import ConfigError
 from shared.runtime import Service, query_status
-from shared.service_cli import apply_overrides, apply_realtime, describe_realtime, service_name
+from shared.service_cli import apply_overrides, apply_realtime, describe_realtime, latency_hold, service_name
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
 CONTROL_PATH = ("router", "sim", "motor_bridge", "estimator", "controller")
@@ -215,5 +215,5 @@ def test_launchers_hold_the_cpu_latency_in_both_clocks_unless_realtime_is_off() 
     assert "CPU wake-up latency <= 0 us" in describe_realtime(robot, ["router"], lockstep=True)
     assert "CPU wake-up latency <= 0 us" in describe_realtime(robot, ["router"], lockstep=False)
     off = apply_overrides(robot, ["realtime.enabled=false"])
-    hold = run_cli._latency_hold(off, "test")
+    hold = latency_hold(off, "test")
     assert not hold.held and not hold.refused  # nothing asked

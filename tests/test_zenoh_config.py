@@ -17,6 +17,7 @@ from shared.zenoh_config import (
     config_dict,
     is_loopback,
     make_config,
+    scouting_off,
     settings_from_args,
 )
 
@@ -124,3 +125,15 @@ def test_cli_endpoint_override(monkeypatch: pytest.MonkeyPatch) -> None:
                                           ("tcp/router:7447", False), ("unixsock-stream//tmp/z.sock", True)])
 def test_is_loopback(ep: str, loop: bool) -> None:
     assert is_loopback(ep) is loop
+
+
+def test_a_tool_changed_config_is_opened_with_scouting_off() -> None:
+    """``open_config`` (a benchmark's mTLS variant of a built config): whatever the dict says, no multicast and no
+    gossip; the rest of it, scouting delay included, kept."""
+    built = config_dict(ZenohSettings(mode="router", connect=(), listen=("tcp/127.0.0.1:7447",)))
+    changed = {**built, "scouting": {"delay": 0, "multicast": {"enabled": True, "address": "224.0.0.224:7446"},
+                                     "gossip": {"enabled": True}}}
+    out = scouting_off(changed)
+    assert out["scouting"] == {"delay": 0, "multicast": {"enabled": False}, "gossip": {"enabled": False}}
+    assert {k: v for k, v in out.items() if k != "scouting"} == {k: v for k, v in built.items() if k != "scouting"}
+    assert changed["scouting"]["multicast"]["enabled"] is True  # the caller's dict is not changed

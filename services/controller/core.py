@@ -89,7 +89,8 @@ class ControllerCore:
         self._gains: dict[State, StateGains] = {s: getattr(robot.states, s.name.lower()) for s in State}
         # TOUCHDOWN's gains after a climb (states.touchdown_climb), chosen once per landing at its entry
         td, climb = robot.states.touchdown, robot.states.touchdown_climb
-        self._climb_gains = None if climb is None else StateGains(climb.kp, climb.kd, td.r_m, td.theta_deg)
+        self._climb: tuple[StateGains, float] | None = (  # (gains, the rise from take-off that makes a climb, m)
+            None if climb is None else (StateGains(climb.kp, climb.kd, td.r_m, td.theta_deg), climb.min_rise_m))
         self._touchdown_gains = td
         self._radius, flight_theta_deg = checked_targets(robot, self._leg)
         self._limit = robot.servos.torque_limit_nm
@@ -312,10 +313,8 @@ class ControllerCore:
 
     def _landing_gains(self, jump: Jump) -> StateGains:
         """TOUCHDOWN's gains for the landing of ``jump``: the climb gains after a climb, else the state's."""
-        climb = self.robot.states.touchdown_climb
-        if self._climb_gains is not None and climb is not None and \
-                jump.z_land_m - jump.z_takeoff_m >= climb.min_rise_m:
-            return self._climb_gains
+        if self._climb is not None and jump.z_land_m - jump.z_takeoff_m >= self._climb[1]:
+            return self._climb[0]
         return self._gains[State.TOUCHDOWN]
 
     def _drifted(self, inp: Inputs) -> bool:
