@@ -83,6 +83,12 @@ services:
     environment: {<<: *bus, HOPPER_ZENOH_USER: motor_bridge}
     secrets: [{source: motor_bridge_password, target: motor_bridge.password}, {source: ca, target: ca.pem}]
 
+  tracker:                       # the obstacle tracker: the course's live source (a changing world, issue 18)
+    <<: *hopper
+    command: ["hopper-tracker", "--connect", "tls/router:7447", "--robot", "sim_rt"]
+    environment: {<<: *bus, HOPPER_ZENOH_USER: tracker}
+    secrets: [{source: tracker_password, target: tracker.password}, {source: ca, target: ca.pem}]
+
 # the deployment's credentials (hopper security init), one file each; none is in the repo
 secrets:
   router_password: {file: "${HOPPER_SECURITY_DIR:?run hopper security init and export HOPPER_SECURITY_DIR}/router.password"}
@@ -92,6 +98,7 @@ secrets:
   controller_password: {file: "${HOPPER_SECURITY_DIR:?run hopper security init and export HOPPER_SECURITY_DIR}/controller.password"}
   sim_password: {file: "${HOPPER_SECURITY_DIR:?run hopper security init and export HOPPER_SECURITY_DIR}/sim.password"}
   motor_bridge_password: {file: "${HOPPER_SECURITY_DIR:?run hopper security init and export HOPPER_SECURITY_DIR}/motor_bridge.password"}
+  tracker_password: {file: "${HOPPER_SECURITY_DIR:?run hopper security init and export HOPPER_SECURITY_DIR}/tracker.password"}
   router_users: {file: "${HOPPER_SECURITY_DIR:?run hopper security init and export HOPPER_SECURITY_DIR}/router.users"}
   ca: {file: "${HOPPER_SECURITY_DIR:?run hopper security init and export HOPPER_SECURITY_DIR}/ca.pem"}
   router_key: {file: "${HOPPER_SECURITY_DIR:?run hopper security init and export HOPPER_SECURITY_DIR}/router.key"}

@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "security": ("hopper_cli.security", "bus credentials and access-control policy: 'hopper security init'"),
     "servo": ("hopper_cli.servo", "bring-up: 'hopper servo check' (servos vs robot file), 'hopper servo watch'"),
     "stop": ("hopper_cli.stop", "the e-stop: publish a StopRequest to the running stack"),
+    "course": ("hopper_cli.course", "a changing world: 'hopper course move BOX X' moves a box in a live run"),
 }
 
 

@@ -25,6 +25,7 @@ SCRIPTS: dict[str, str] = {
     "router": "hopper-router",
     "recorder": "hopper-recorder",
     "sim": "hopper-sim",
+    "tracker": "hopper-tracker",
     "motor_bridge": "hopper-motor-bridge",
     "estimator": "hopper-estimator",
     "planner": "hopper-planner",

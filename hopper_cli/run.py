@@ -42,6 +42,7 @@ from shared.mcap_io import read_log, repair
 from shared.messages import ControllerEventName as Ev
 from shared.messages import ControllerState as State
 from shared.runtime import Service, query_status, setup_logging, wait_alive
+from shared.scenario import load_scenario, resolve_scenario_path
 from shared.service_cli import apply_overrides, describe_realtime, latency_hold
 from shared.zenoh_config import ZenohSettings, free_loopback_port
 
@@ -51,7 +52,14 @@ SERVICES_SIM = ("sim", "planner", "estimator", "controller")
 
 
 def build_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--course", default="seed_parkour", help="course name or TOML path (default %(default)s)")
+    p.add_argument("--course", default=None,
+                   help="course name or TOML path (default: the --scenario's course, else seed_parkour)")
+    p.add_argument("--scenario", default=None, metavar="NAME_OR_TOML",
+                   help="a changing world: the sim moves the course's boxes as this scenario file says "
+                        "(config/scenarios/), the obstacle tracker reports them, the planner replans around them")
+    p.add_argument("--dynamic", action="store_true",
+                   help="a changing world without a script: the tracker runs, and boxes move by hand "
+                        "(hopper course move BOX X)")
     p.add_argument("--robot", default=None,
                    help="robot config name or TOML path (default: sim_rt, the thesis leg tuned for the sim, one file "
                         "for lockstep and --realtime; with --hardware thesis_leg_v2, the rig as the thesis ran it)")
@@ -101,8 +109,12 @@ class Monitor:
     # the recent estimates (foot states arrive on their own subscription, in no fixed order with the events): a
     # touchdown is judged on the estimate of its tick (stamped as its event), or the first one after it
     _feet: collections.deque[m.FootState] = field(default_factory=lambda: collections.deque(maxlen=FOOT_HISTORY))
-    _pending: list[tuple[int, int]] = field(default_factory=list)  # (jump, event stamp): touchdowns awaiting it
-    _foot_came: threading.Event = field(default_factory=threading.Event)
+    _pending: list[tuple[int, int, float]] = field(default_factory=list)  # (jump, event stamp, received): touchdowns
+    _foot_came: threading.Event = field(default_factory=threading.Event)  # awaiting their estimate
+    # a changing world (issue 18): each box move the sim began and each lift-off, as received (monotonic s)
+    _moves: list[tuple[float, m.ObstacleMove]] = field(default_factory=list)
+    _liftoff_rx: dict[int, float] = field(default_factory=dict)
+    moved_in_flight: int = 0  # landings off their planned surface because a box moved during the flight
 
     def on_plan(self, plan: m.Plan) -> None:
         with self._lock:
@@ -125,8 +137,10 @@ class Monitor:
             return
         with self._lock:
             self.state, self.jump = ev.to_state, ev.jump
+            if ev.to_state == State.FLIGHT:
+                self._liftoff_rx[ev.jump - 1] = time.monotonic()
             if landing is not None:  # the plan it was launched on may have come after the launch: looked up now
-                self._pending.append((landing.k + 1, ev.stamp_ns))
+                self._pending.append((landing.k + 1, ev.stamp_ns, time.monotonic()))
                 self._judge_landings()
             # done once the last landing has settled (REPOSITION); the final alignment to the last staging
             # angle moves no further along the course (and never ends after a backflip)
@@ -142,8 +156,8 @@ class Monitor:
         """Judge each pending touchdown whose tick's estimate is in (an estimate stamped at or after its event
         arrived), in order (caller holds the lock)."""
         while self._pending and self._feet and self._feet[-1].stamp_ns >= self._pending[0][1]:
-            jump, stamp_ns = self._pending.pop(0)
-            self._touchdown(jump, self._foot_at(stamp_ns))
+            jump, stamp_ns, rx = self._pending.pop(0)
+            self._touchdown(jump, self._foot_at(stamp_ns), rx)
 
     def _foot_at(self, stamp_ns: int) -> m.FootState | None:
         """The estimate of the tick stamped ``stamp_ns`` (the controller stamps its events with the estimate it
@@ -167,17 +181,25 @@ class Monitor:
             self._foot_came.wait(min(0.05, max(0.0, deadline - time.monotonic())))
         with self._lock:
             while self._pending:
-                jump, stamp_ns = self._pending.pop(0)
-                self._touchdown(jump, self._foot_at(stamp_ns))
+                jump, stamp_ns, rx = self._pending.pop(0)
+                self._touchdown(jump, self._foot_at(stamp_ns), rx)
 
-    def _touchdown(self, jump: int, foot: m.FootState | None) -> None:
-        """Report the landing of ``jump`` (1-based) at estimate ``foot``; a landing off the planned surface ends the
-        run."""
+    def _touchdown(self, jump: int, foot: m.FootState | None, rx: float = math.inf) -> None:
+        """Report the landing of ``jump`` (1-based) at estimate ``foot`` (its event received at ``rx``); a landing off
+        the planned surface ends the run, unless a box moved during that flight (the world changed under it)."""
         x, z = (foot.foot_x_m, foot.foot_z_m) if foot is not None else (math.nan, math.nan)
         xp, zp = self.planned(jump - 1)
         self.say(f"jump {jump}/{self.n_jumps}: touchdown at x = {x:.3f} m, z = {z:+.3f} m "
                  f"(planned {xp:.3f} m, error {100 * (x - xp):+.1f} cm)")
         if self.surface_tol_m > 0.0 and not abs(z - zp) <= self.surface_tol_m:
+            lift = self._liftoff_rx.get(jump - 1, math.inf)
+            moves = [mv for t_rx, mv in self._moves if lift <= t_rx <= rx]
+            if moves:
+                self.moved_in_flight += 1
+                self.say(f"jump {jump} landed off its planned surface (z = {z:+.3f} m, planned {zp:.3f} m): "
+                         f"{'; '.join(f'box {mv.box} moved to {mv.x_m:.3f} m' for mv in moves)} during its flight; "
+                         "the replan from here says what changed")
+                return
             self.fail(f"jump {jump} missed its landing: foot at z = {z:+.3f} m, planned surface z = {zp:.3f} m "
                       f"(x = {x:.3f} m, planned {xp:.3f} m)")
 
@@ -188,6 +210,12 @@ class Monitor:
             if self._pending:
                 self._judge_landings()
         self._foot_came.set()
+
+    def on_moved(self, mv: m.ObstacleMove) -> None:
+        """A box move the sim began (scripted or by hand)."""
+        with self._lock:
+            self._moves.append((time.monotonic(), mv))
+        self.say(f"box {mv.box} moves to x = {mv.x_m:.3f} m ({mv.reason})")
 
     def on_bridge(self, ev: m.SafetyEvent) -> None:
         if ev.kind == "ready":
@@ -214,7 +242,7 @@ class Monitor:
 
 
 def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, overrides: list[str],
-                  realtime: bool, out: Path, rt_in_lockstep: bool = False) -> list[str]:
+                  realtime: bool, out: Path, rt_in_lockstep: bool = False, scenario: Path | None = None) -> list[str]:
     robot_args = ["--robot", str(robot_path)]
     for o in overrides:
         robot_args += ["--set", o]
@@ -228,6 +256,8 @@ def _service_args(name: str, ep: str, *, robot_path: Path, course_path: Path, ov
     args += robot_args
     if name in ("sim", "planner"):
         args += ["--course", str(course_path)]
+    if name == "sim" and scenario is not None:
+        args += ["--scenario", str(scenario)]
     if name in ("sim", "motor_bridge", "controller", "estimator"):  # lockstep: the loop runs on the sim's clock
         args += ["--time-mode", "realtime" if realtime else "lockstep"]
     return args
@@ -266,9 +296,17 @@ def run(args: argparse.Namespace) -> int:
     if rig is not None:
         args.overrides = [*args.overrides, *rig.overrides]
     robot_path = resolve_robot_path(args.robot or hardware.default_robot(args.hardware))
-    course_path = resolve_course_path(args.course)
+    scenario_path = resolve_scenario_path(args.scenario) if args.scenario else None
+    scenario = load_scenario(scenario_path) if scenario_path is not None else None
+    course_path = resolve_course_path(args.course or (scenario.course if scenario and scenario.course else
+                                                      "seed_parkour"))
     robot: RobotConfig = apply_overrides(load_robot(robot_path), args.overrides)
     course = load_course(course_path)
+    if scenario is not None:
+        if args.hardware:
+            raise ConfigError("--scenario", "moves the sim's boxes: not with --hardware (use --dynamic with a real "
+                              "tracker)", args.scenario, "cli")
+        scenario.check_course(course)
     if args.timeout_s <= 0:
         raise ConfigError("--timeout-s", "must be > 0", args.timeout_s, source="cli")
     if args.hardware:
@@ -289,20 +327,24 @@ def run(args: argparse.Namespace) -> int:
     say(f"hopper run: course {course.name} ({course_path}), robot {robot.name}, "
         f"{'real-time' if args.realtime else 'lockstep'}"
         f"{', hardware rehearsal (simulated fdcanusb)' if args.rehearsal else ', hardware' if args.hardware else ''}"
-        f"{'' if not args.hardware else f', transport {robot.servos.interface} {robot.servos.channel}'}; "
-        f"output {out}/; bus: {sec_note}")
+        f"{'' if not args.hardware else f', transport {robot.servos.interface} {robot.servos.channel}'}"
+        f"{f', scenario {scenario.name} ({len(scenario.move)} moves)' if scenario else ''}"
+        f"{', boxes tracked (hopper course move)' if args.dynamic else ''}; output {out}/; bus: {sec_note}")
     mon = Monitor(n_jumps=course.n_jumps or 0,
                   surface_tol_m=0.0 if args.keep_going else SURFACE_TOL_M)
     prog.mon = mon
     prog.start()  # planning time, then jumps done, sim time, ETA (a terminal only)
-    services = ("planner", "estimator", "controller") if args.hardware and not args.rehearsal else SERVICES_SIM
+    services: tuple[str, ...] = (("planner", "estimator", "controller") if args.hardware and not args.rehearsal
+                                 else SERVICES_SIM)
+    if scenario is not None or args.dynamic:
+        services = (*services, "tracker")
     say(describe_realtime(robot, ("router", "recorder", *services, "motor_bridge"), lockstep=not args.realtime))
     t0 = time.monotonic()
     with latency_hold(robot, "hopper run"), ProcessGroup(log_dir=out / "logs", security=sec) as pg:
         def start(name: str) -> None:
             pg.start(name, [*_service_args(name, ep, robot_path=robot_path, course_path=course_path,
                                            overrides=args.overrides, realtime=args.realtime, out=out,
-                                           rt_in_lockstep=robot.realtime.in_lockstep),
+                                           rt_in_lockstep=robot.realtime.in_lockstep, scenario=scenario_path),
                             *extra_args.get(name, [])])
 
         start("router")
@@ -312,6 +354,7 @@ def run(args: argparse.Namespace) -> int:
             svc.subscribe(t.CONTROLLER_EVENTS, mon.on_event)
             svc.subscribe(t.FOOT_STATE, mon.on_foot)
             svc.subscribe(t.BRIDGE_EVENTS, mon.on_bridge)
+            svc.subscribe(t.OBSTACLE_MOVED, mon.on_moved)
             start("recorder")
             _require_alive(svc, pg, {"recorder"}, 20.0)
             for name in services:

@@ -95,6 +95,8 @@ class RunSummary:
     loop_p99_ms: float = math.nan
     loop_p99_of: str = ""  # that loop ("service/loop")
     no_status: list[str] = field(default_factory=list)  # services started but silent at the end (figures unknown)
+    obstacle_moves: list[str] = field(default_factory=list)  # a changing world: each box move the sim began
+    world_rev: int = 0  # the tracked world's last revision a plan was made with
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -200,6 +202,7 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
                 s.n_planned = msg.first_jump + len(msg.jumps)  # a replan may change the number of jumps
             plan = msg
         if isinstance(msg, m.Plan):
+            s.world_rev = max(s.world_rev, msg.world_rev)
             for k in book.on_plan(msg):  # launched before its plan was logged
                 _launch(jumps, k, msg)
         elif isinstance(msg, m.FootState):
@@ -217,6 +220,8 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
             js.peak_tau_knee_nm = max(js.peak_tau_knee_nm, abs(tk))
         elif isinstance(msg, m.SafetyEvent):
             s.safety_events[msg.kind] = s.safety_events.get(msg.kind, 0) + 1
+        elif isinstance(msg, m.ObstacleMove) and topic is t.OBSTACLE_MOVED:
+            s.obstacle_moves.append(f"t = {msg.stamp_ns * 1e-9:.3f} s: box {msg.box} to {msg.x_m:.3f} m ({msg.reason})")
         elif isinstance(msg, m.ControllerEvent):
             landing = book.on_event(msg)
             if msg.event == Ev.TRANSITION and msg.to_state == State.EXERTION:
@@ -237,6 +242,8 @@ def summarize(records: Iterable[LogRecord], goal_x_m: float | None = None, goal_
                     touchdowns[msg.stamp_ns] = landing.k
                     _landed(js_opt, last_foot, surface_tol_m)  # until that estimate comes (none: the log ended)
     s.jumps = [jumps[k] for k in sorted(jumps)]
+    if book.n_jumps is not None:  # the jumps of the plan the controller flew last (not of a plan it ignored)
+        s.n_planned = book.n_jumps
     s.safe_state_events = s.safety_events.get("safe_state", 0)
     errors = [j.error_m for j in s.jumps if math.isfinite(j.error_m)]
     if errors:

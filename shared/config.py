@@ -508,6 +508,21 @@ class Sim:
 
 
 @dataclass(frozen=True)
+class Tracker:
+    """The obstacle tracker (issue 18): the course's live source, like MPPC's Vicon stream.  In a sim run the sim
+    shows its boxes at ``rate_hz`` and ``hopper-tracker`` republishes each view ``latency_s`` later with Gaussian
+    noise of ``noise_m`` on x (seeded: the same run gives the same noise)."""
+
+    rate_hz: float = field(default=100.0, metadata=_within(0.0, 1000.0, "Hz", gt=True))
+    latency_s: float = field(default=0.02, metadata=_within(0.0, 1.0, "s"))
+    noise_m: float = field(default=0.002, metadata=_within(0.0, 0.1, "m"))
+    seed: int = field(default=0, metadata={"min": 0})
+    # the planner takes a box as moved when the tracker puts it this far (m) from where it planned with it: the
+    # tracker's noise never replans, a hand's move does
+    deadband_m: float = field(default=0.01, metadata=_within(0.0, 1.0, "m", gt=True))
+
+
+@dataclass(frozen=True)
 class Realtime:
     """Scheduling of each service process (shared/realtime.py), applied by the service itself at start-up."""
 
@@ -523,6 +538,7 @@ class Realtime:
     controller: ProcessSettings = field(default_factory=ProcessSettings)
     planner: ProcessSettings = field(default_factory=ProcessSettings)
     recorder: ProcessSettings = field(default_factory=ProcessSettings)
+    tracker: ProcessSettings = field(default_factory=ProcessSettings)  # off the control path: the OS defaults
 
     def for_service(self, service: str) -> ProcessSettings | None:
         """The settings of ``service`` (None for a process without a table: viewers, tools)."""
@@ -577,6 +593,7 @@ class RobotConfig:
     sim: Sim
     realtime: Realtime = field(default_factory=Realtime)
     safety: Safety = field(default_factory=Safety)
+    tracker: Tracker = field(default_factory=Tracker)
 
     def validate(self) -> None:
         """The lockstep waits nest (the bridge waits longer for a controller that waits on a plan), the servo

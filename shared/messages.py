@@ -283,6 +283,10 @@ class Plan(Message):
     message: str
     request_id: int = -1  # the ReplanRequest this plan answers (-1: a plan of the course from its start)
     backflip: bool = False  # the last jump is a backflip (control.backflip of the planning robot; False: older logs)
+    # issue 18: the revision of the obstacle poses planned with (0: the course file's; each tracked move adds one).
+    # A plan re-answering a request after the world changed carries a higher revision (the controller adopts it
+    # before the launch), and ``message`` says what changed
+    world_rev: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -318,6 +322,39 @@ class CourseSpec(Message):
 
 
 @dataclass(frozen=True, slots=True)
+class ObstaclePose(Part):
+    """Where one box of the course is: ``box`` indexes the course's obstacles (the physical box, once per circle);
+    its centre at parkour x ``x_m`` (m), its size as measured (m)."""
+
+    box: int
+    x_m: float
+    height_m: float
+    width_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class ObstaclePoses(Message):
+    """The boxes as one observer sees them, all at once (``stamp_ns``: when they were seen, sim time in a sim run).
+
+    ``source`` names the observer: ``sim`` (ground truth, what the sim shows), ``tracker`` (the course's live source,
+    as MPPC's Vicon stream: noisy and late)."""
+
+    source: str
+    poses: tuple[ObstaclePose, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class ObstacleMove(Message):
+    """Move box ``box`` of the course to parkour x ``x_m`` (m) at ``speed_mps`` (0: at once): a hand on the box
+    (``hopper course move``) or a scenario step; the sim carries it out."""
+
+    box: int
+    x_m: float
+    speed_mps: float
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
 class ReplanRequest(Message):
     """Ask the planner for the rest of the course from a measured landing."""
 
@@ -325,6 +362,7 @@ class ReplanRequest(Message):
     x_m: float
     z_m: float
     next_jump: int
+    world_rev: int = 0  # the tracked world's revision of the plan the asker flies (issue 18; 0: older logs)
 
 
 # ----------------------------------------------------------------------------------- controller
@@ -395,7 +433,8 @@ class ServiceStatus(Message):
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (JointState, JointCommand, SafetyEvent, SimTruth, SimTick, SimControl, CanFrame, FootState, Plan,
-                CourseSpec, ReplanRequest, ControllerEvent, StopRequest, ServiceStatus, ArmRequest, CanCycle)
+                CourseSpec, ReplanRequest, ControllerEvent, StopRequest, ServiceStatus, ArmRequest, CanCycle,
+                ObstaclePoses, ObstacleMove)
 }
 
 

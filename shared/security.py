@@ -43,7 +43,7 @@ DEPLOYMENT_ROLES = tuple(r for r in t.ROLES if r != "replay")
 # the names a role's processes use for their {service} keys (status/<name>, alive/<name>): its own
 # name, and for the tools the names of their sessions
 SERVICE_NAMES: dict[str, tuple[str, ...]] = {
-    "operator": ("operator", "run", "probe", "stop", "arm"),
+    "operator": ("operator", "run", "probe", "stop", "arm", "course"),
     "viewer": ("viewer", "status", "echo", "foxglove"),
     "replay": ("replay", "replay-$*"),
 }

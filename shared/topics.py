@@ -71,6 +71,14 @@ PLAN = Topic("plan", "planner/plan", m.Plan, None, "event", priority="INTERACTIV
 COURSE = Topic("course", "planner/course", m.CourseSpec, None, "config", priority="INTERACTIVE_HIGH")
 REPLAN_REQUEST = Topic("replan_request", "planner/replan_request", m.ReplanRequest, None, "command",
                        priority="INTERACTIVE_HIGH")
+# issue 18, the changing world: the sim's boxes as they stand (ground truth), the tracker's view of them (the course's
+# live source, like MPPC's Vicon stream), and a hand (or a scenario) moving one in the sim
+SIM_OBSTACLES = Topic("sim_obstacles", "sim/obstacles", m.ObstaclePoses, 100.0, "state", priority="DATA_HIGH")
+OBSTACLES = Topic("obstacles", "tracker/obstacles", m.ObstaclePoses, 100.0, "state", priority="INTERACTIVE_HIGH")
+OBSTACLE_MOVE = Topic("obstacle_move", "sim/obstacle_move", m.ObstacleMove, None, "command",
+                      priority="INTERACTIVE_HIGH")
+OBSTACLE_MOVED = Topic("obstacle_moved", "sim/obstacle_moved", m.ObstacleMove, None, "event",
+                       priority="INTERACTIVE_HIGH")  # each move the sim began (scripted or by hand), stamped sim time
 STOP = Topic("stop", "control/stop", m.StopRequest, None, "command", priority="REAL_TIME", express=True)
 # the operator arms (or disarms) the motor bridge: it moves the servos only while armed (issue 16)
 ARM = Topic("arm", "bridge/arm", m.ArmRequest, None, "command", priority="REAL_TIME", express=True)
@@ -85,7 +93,8 @@ PLAN_WAIT = Topic("plan_wait", "lockstep/plan_wait/{service}", None, None, "live
 
 ALL: tuple[Topic, ...] = (JOINT_STATE, JOINT_COMMAND, FOOT_STATE, CAN_FRAMES, SIM_TICK, SIM_TRUTH, SIM_CONTROL,
                           BRIDGE_EVENTS, CONTROLLER_EVENTS, PLAN, COURSE, REPLAN_REQUEST, STOP, ARM, PLAN_QUERY,
-                          CONTROLLER_STATE_QUERY, STATUS, ALIVE, PLAN_WAIT, CAN_CYCLE)
+                          CONTROLLER_STATE_QUERY, STATUS, ALIVE, PLAN_WAIT, CAN_CYCLE, SIM_OBSTACLES, OBSTACLES,
+                          OBSTACLE_MOVE, OBSTACLE_MOVED)
 BY_NAME = {t.name: t for t in ALL}
 
 
@@ -112,7 +121,7 @@ def topic_for_key(key: str, namespace: str | None = None) -> Topic | None:
 # (shared/security.py), so a topic added above needs its row here (tests/test_security.py checks that).
 # Roles are the zenoh usernames of the services (``hopper security init`` makes one password per role).
 ROLES: tuple[str, ...] = ("router", "recorder", "sim", "motor_bridge", "estimator", "planner", "controller",
-                          "operator", "viewer", "replay")
+                          "operator", "viewer", "replay", "tracker")
 # may subscribe to / query / watch every key (they change nothing): the recorder and the operator's tools
 OBSERVERS: tuple[str, ...] = ("recorder", "operator", "viewer", "replay")
 
@@ -148,6 +157,10 @@ ACCESS: dict[str, Access] = {
     PLAN.name: Access(("planner", "replay"), ("controller", "estimator", "motor_bridge")),
     COURSE.name: Access(("operator", "replay"), ("planner", "sim")),  # only the operator changes the course
     REPLAN_REQUEST.name: Access(("controller", "replay"), ("planner",)),
+    SIM_OBSTACLES.name: Access(("sim", "replay"), ("tracker",)),  # what the sim shows; the tracker observes it
+    OBSTACLES.name: Access(("tracker", "replay"), ("planner",)),  # the course's live source
+    OBSTACLE_MOVE.name: Access(("operator",), ("sim",)),  # a hand on a box: the operator's (hopper course move)
+    OBSTACLE_MOVED.name: Access(("sim", "replay"), ()),  # for the log and the operator
     ARM.name: Access(("operator",), ("motor_bridge", "controller")),  # only the operator arms (hopper run does)
     STOP.name: Access(("operator", "replay"), ("controller", "motor_bridge", "sim", "planner", "estimator")),
     PLAN_QUERY.name: Access(("planner",), ("controller", "estimator")),

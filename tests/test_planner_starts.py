@@ -203,7 +203,7 @@ def test_the_sim_places_a_two_lap_courses_boxes_once_on_the_circle():
     robot = load_robot(resolve_robot_path("sim_tuned"))
     two = load_course(resolve_course_path("seed_parkour_2laps"))
     xml = build_mjcf(robot, two)
-    assert xml.count('name="obstacle') == len(two.obstacles) == 6
+    assert xml.count('mocap="true"') == len(two.obstacles) == 6  # one mocap body per box
     assert build_mjcf(robot, load_course(resolve_course_path("seed_parkour"))) == xml.replace(
         "seed_parkour_2laps", "seed_parkour")
     with pytest.raises(ConfigError) as err:

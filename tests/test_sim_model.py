@@ -112,7 +112,8 @@ def test_obstacles_sit_on_the_parkour_circle_with_their_width_along_the_arc() ->
     radius = ROBOT.geometry.parkour_radius_m
     for i, ob in enumerate(COURSE.obstacles):
         gid = m.geom(f"obstacle{i}").id
-        pos, half = m.geom_pos[gid], m.geom_size[gid]
+        assert m.body(f"obstacle{i}").mocapid[0] >= 0  # a mocap body: the sim can move it (issue 18)
+        pos, half = m.body_pos[m.body(f"obstacle{i}").id], m.geom_size[gid]
         assert math.remainder(math.atan2(pos[0], -pos[1]) - ob.x_m / radius, 2 * math.pi) == pytest.approx(0, abs=1e-7)
         assert math.hypot(pos[0], pos[1]) == pytest.approx(radius)
         assert 2.0 * math.atan2(half[0], radius) * radius == pytest.approx(ob.width_m)  # edges at front/back

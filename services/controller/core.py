@@ -199,7 +199,8 @@ class ControllerCore:
     # ------------------------------------------------------------------------------ plans
     def _offer_plan(self, plan: Plan, t_s: float) -> None:
         values = {"plan_id": float(plan.plan_id), "first_jump": float(plan.first_jump)}
-        verdict = self._plans.offer(plan, k=self.k, may_restart=self.k == 0 and self.state is State.STAGING)
+        verdict = self._plans.offer(plan, k=self.k, may_restart=self.k == 0 and self.state is State.STAGING,
+                                    launching=self.state is State.EXERTION)
         if verdict is Offer.ADOPTED:
             if self.state is not State.EXERTION and self.state is not State.FLIGHT:
                 self._set_target(self.state)

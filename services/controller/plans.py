@@ -3,7 +3,9 @@
 A plan from jump 0 is adopted when the core has none, and a course plan (``request_id`` -1) also while it has
 not launched yet; later a plan is adopted only when it answers the pending replan request (``first_jump`` = the
 requested jump, and its ``request_id`` unless that is -1) before ``control.replan_timeout_s``; then it replaces
-the jumps from there on.
+the jumps from there on.  A plan for a newer world (``world_rev`` above the adopted plan's: a box moved) that
+answers the request already answered is adopted too, while that jump has not launched: the planner re-answers the
+last landing when the tracker sees a box move.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ class ReplanAsk:
     x_m: float
     z_m: float
     next_jump: int
+    world_rev: int = 0  # the world revision of the plan flown (the planner says what changed since)
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +80,8 @@ class PlanBook:
         self._theta_f_rad = math.radians(flight_theta_deg)
         self.jumps: list[Jump] = []
         self.plan_id = -1
+        self.world_rev = 0  # the tracked world's revision of the adopted plan
+        self._answered = -1  # the request id the adopted plan answers (-1: a course plan)
         self.final_theta_s_deg = robot.states.final_staging_theta_deg
         self.pending: PendingReplan | None = None
         self._next_request = 0
@@ -86,9 +91,10 @@ class PlanBook:
         """Staging angle (deg) before jump ``k`` (the final staging angle after the last jump)."""
         return self.jumps[k].theta_s_deg if k < len(self.jumps) else self.final_theta_s_deg
 
-    def offer(self, plan: Plan, *, k: int, may_restart: bool) -> Offer:
-        """Adopt ``plan`` if it is usable and either fresh (``may_restart``: the core has not launched yet) or the
-        answer to the pending request for jump ``k``."""
+    def offer(self, plan: Plan, *, k: int, may_restart: bool, launching: bool = False) -> Offer:
+        """Adopt ``plan`` if it is usable and either fresh (``may_restart``: the core has not launched yet), the
+        answer to the pending request for jump ``k``, or the answer to the answered request for jump ``k`` in a newer
+        world while jump ``k`` is not ``launching``."""
         if not plan_usable(plan):
             return Offer.REJECTED
         fresh = plan.first_jump == 0 and (  # a replan's answer (or its certified copy) never restarts the course
@@ -96,10 +102,15 @@ class PlanBook:
         p = self.pending
         answers = (p is not None and plan.first_jump == p.jump == k
                    and plan.request_id in (-1, p.request_id))  # -1: a planner that does not say
-        if not (fresh or answers):
+        rewritten = (p is None and not launching and plan.world_rev > self.world_rev and self.plan_id >= 0
+                     and plan.request_id == self._answered and plan.first_jump == k
+                     and (k > 0 or plan.request_id >= 0))  # before any landing: a course plan, ``fresh`` above
+        if not (fresh or answers or rewritten):
             return Offer.IGNORED
-        self.jumps = self._build(plan, self.jumps if answers else [])
+        self.jumps = self._build(plan, self.jumps if (answers or rewritten) else [])
         self.plan_id = plan.plan_id
+        self.world_rev = plan.world_rev
+        self._answered = plan.request_id
         self.pending = None
         return Offer.ADOPTED
 
@@ -109,6 +120,8 @@ class PlanBook:
         built = self._build(plan, [])
         self.jumps = [built[0]] * plan.first_jump + built
         self.plan_id = plan.plan_id
+        self.world_rev = plan.world_rev
+        self._answered = plan.request_id
 
     def _build(self, plan: Plan, keep: list[Jump]) -> list[Jump]:
         c = self.robot.contact
@@ -142,7 +155,7 @@ class PlanBook:
         rid = self._next_request
         self._next_request += 1
         self.pending = PendingReplan(rid, k, t_s + self.robot.control.replan_timeout_s)
-        return ReplanAsk(rid, x_m, z_m, k)
+        return ReplanAsk(rid, x_m, z_m, k, self.world_rev)
 
     def drift_m(self, k: int, x_m: float, z_m: float) -> float | None:
         """The foot's distance (m) from jump ``k``'s take-off point when it is beyond ``control.replan_drift`` and

@@ -18,7 +18,7 @@ def command_message(cmd: Command, stamp_ns: int, seq: int, source_seq: int, sess
 
 def replan_message(r: ReplanAsk, stamp_ns: int, seq: int) -> m.ReplanRequest:
     return m.ReplanRequest(stamp_ns=stamp_ns, seq=seq, request_id=r.request_id, x_m=r.x_m, z_m=r.z_m,
-                           next_jump=r.next_jump)
+                           next_jump=r.next_jump, world_rev=r.world_rev)
 
 
 def event_message(ev: Event, stamp_ns: int, seq: int) -> m.ControllerEvent:

@@ -5,7 +5,11 @@
 - replans the rest of the course on every :class:`ReplanRequest` (sent by the controller after a
   landing) and publishes the result with ``first_jump`` set;
 - answers the ``topics.PLAN_QUERY`` queryable: a CourseSpec payload plans that course from its start,
-  a ReplanRequest payload replans the active course, no payload returns the active plan.
+  a ReplanRequest payload replans the active course, no payload returns the active plan;
+- plans with the boxes where the obstacle tracker sees them (``topics.OBSTACLES``, :mod:`.world`): a box moved
+  beyond ``tracker.deadband_m`` is a new world revision, and the last replan request is answered again for it
+  (the same ``request_id``, a higher ``world_rev``; the controller adopts it if that jump has not launched), or the
+  course re-planned from its start before the first landing.  A plan made after a change says what changed.
 
 One worker thread solves the jobs (:mod:`.jobs`); the newest course wins over queued ones. The active course keeps
 its :class:`~services.planner.core.Planner` (grid tables built once), so a replan takes milliseconds and reports the
@@ -31,6 +35,7 @@ from services.planner.bound import BoundCancelled
 from services.planner.core import Plan as CorePlan
 from services.planner.core import Planner, PlanOptions
 from services.planner.jobs import Job, query_job, replan_job, run_core, same_jumps, to_message
+from services.planner.world import World
 from shared import messages as m
 from shared import topics as t
 from shared.config import Course, RobotConfig, course_from_spec
@@ -46,6 +51,9 @@ class PlannerShell:
 
     def __init__(self, svc: Service, robot: RobotConfig, course: Course) -> None:
         self.svc, self.robot, self.course = svc, robot, course
+        self.world = World(course, robot.tracker.deadband_m)
+        self.last_request: m.ReplanRequest | None = None  # re-answered when the world changes
+        self.world_updates = 0
         self.active: m.Plan | None = None
         self._jobs: queue.Queue[Job] = queue.Queue()
         self._pub = svc.publisher(t.PLAN)
@@ -66,7 +74,29 @@ class PlannerShell:
             self.svc.log.warning("course rejected: %s", exc)
             return
         self.svc.log.info("new course %s", course.name)
-        self._jobs.put(Job(course, None, course.n_jumps, 0))
+        with self._lock:
+            rev = self.world.reset(course, f"new course {course.name}")
+            self.last_request = None
+        self._jobs.put(Job(course, None, course.n_jumps, 0, world_rev=rev))
+
+    def on_obstacles(self, view: m.ObstaclePoses) -> None:
+        """A tracker view: a box moved beyond the deadband is a new world; the last request is answered again."""
+        with self._lock:
+            try:
+                changes = self.world.update(view)
+            except ConfigError as exc:
+                self.svc.counters.bad(f"tracker view ignored: {exc}")
+                self.svc.log.warning("tracker view ignored: %s", exc)
+                return
+            if not changes:
+                return
+            self.world_updates += 1
+            course, rev, req = self.world.course, self.world.rev, self.last_request
+        self.svc.log.info("world rev %d (seen at %.3f s): %s", rev, view.stamp_ns * 1e-9, "; ".join(changes))
+        if req is not None:
+            self._jobs.put(replan_job(course, self.active, req, world_rev=rev))
+        else:
+            self._jobs.put(Job(course, None, course.n_jumps, 0, world_rev=rev))
 
     def on_replan(self, req: m.ReplanRequest) -> None:
         key = (req.request_id, req.stamp_ns, req.next_jump)
@@ -74,13 +104,18 @@ class PlannerShell:
             self.duplicate_requests += 1
             return
         self._seen_requests.append(key)
-        self._jobs.put(replan_job(self.course, self.active, req))
+        with self._lock:
+            self.last_request = req
+            course, rev = self.world.course, self.world.rev
+        self._jobs.put(replan_job(course, self.active, req, world_rev=rev))
 
     def on_query(self, query: zenoh.Query) -> m.Plan | None:
         if query.payload is None:
             return self.active
         reply: queue.Queue[m.Plan] = queue.Queue(1)
-        self._jobs.put(query_job(query.payload.to_bytes(), self.course, self.active, reply))
+        with self._lock:
+            course = self.world.course
+        self._jobs.put(query_job(query.payload.to_bytes(), course, self.active, reply))
         return reply.get(timeout=30.0)
 
     # worker -----------------------------------------------------------------------------------
@@ -94,7 +129,7 @@ class PlannerShell:
                 job = self._jobs.get(timeout=0.2)
             except queue.Empty:
                 continue
-            if job.course_start and self._newer_course_queued():
+            if (job.course_start and self._newer_course_queued()) or self._newer_world_queued(job):
                 continue
             try:
                 if job.certify is not None:
@@ -104,6 +139,13 @@ class PlannerShell:
             except Exception as exc:  # a solver bug must not stop the planner answering
                 self.svc.log.exception("planning job from jump %d failed", job.first_jump)
                 self.svc.counters.bad(f"planning failed: {type(exc).__name__}: {exc}")
+
+    def _newer_world_queued(self, job: Job) -> bool:
+        """A queued answer to the same request for a newer world makes this one moot."""
+        with self._jobs.mutex:
+            return job.replan and job.reply is None and any(
+                j.replan and j.request_id == job.request_id and j.world_rev > job.world_rev and j.certify is None
+                for j in self._jobs.queue)
 
     def _newer_course_queued(self) -> bool:
         with self._jobs.mutex:
@@ -169,12 +211,15 @@ class PlannerShell:
         """The bus message of a job's core result, with the next plan id."""
         with self._lock:
             self._ids += 1
+            before = job.known_rev if job.known_rev is not None else self.active.world_rev if self.active else 0
+            changed = self.world.changes_between(before, job.world_rev) if job.world_rev > before else ""
             return to_message(result, self._ids, job.first_jump, time.monotonic_ns(), job.request_id,
-                              backflip=self.robot.control.backflip)
+                              backflip=self.robot.control.backflip, world_rev=job.world_rev, changed=changed)
 
     def info(self) -> dict[str, Any]:
         a = self.active
         return {"plans": float(self._ids % PLAN_ID_EPOCH_SCALE), "duplicate_requests": float(self.duplicate_requests),
+                "world_rev": float(self.world.rev), "world_updates": float(self.world_updates),
                 "objective_s": a.objective_s if a else float("nan"),
                 "gap": a.gap if a else float("nan")}
 
@@ -193,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
         shell = PlannerShell(svc, common.robot, common.course)
         svc.subscribe(t.COURSE, shell.on_course)
         svc.subscribe(t.REPLAN_REQUEST, shell.on_replan)
+        svc.subscribe(t.OBSTACLES, shell.on_obstacles)
         svc.queryable(t.PLAN_QUERY, shell.on_query)
         shell.start()
         svc.wait()

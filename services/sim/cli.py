@@ -16,4 +16,7 @@ def build_parser(parser: argparse.ArgumentParser) -> None:
                                           "wall clock")
     parser.add_argument("--channel", default=None, help="CAN channel (default servos.channel)")
     parser.add_argument("--flat", action="store_true", help="no obstacles (ignore --course)")
+    parser.add_argument("--scenario", default=None, metavar="NAME_OR_TOML",
+                        help="move the course's boxes over the run as this scenario file says (config/scenarios/; "
+                             "shared/scenario.py)")
     fdcanusb_pty.add_args(parser)

@@ -36,6 +36,7 @@ from services.sim.servos import (
 from shared import messages as m
 from shared.config import Course, EncoderSource, RobotConfig
 from shared.joint_units import JointUnits
+from shared.scenario import Scenario, ScenarioPlayer, Started
 
 _ENCODER_REGS = {1: (int(Register.ENCODER_1_POSITION), int(Register.ENCODER_1_VELOCITY)),
                  2: (int(Register.ENCODER_2_POSITION), int(Register.ENCODER_2_VELOCITY))}
@@ -93,9 +94,11 @@ class SimCore:
     :param robot: robot config (geometry, masses, servos, ``[sim]``).
     :param course: obstacles to place on the parkour circle (None: flat floor).
     :param start: initial pose (default :func:`~services.sim.model.default_start_pose`).
+    :param scenario: obstacle moves to play over the run (the boxes are MuJoCo mocap bodies).
     """
 
-    def __init__(self, robot: RobotConfig, course: Course | None = None, start: mdl.Pose | None = None) -> None:
+    def __init__(self, robot: RobotConfig, course: Course | None = None, start: mdl.Pose | None = None,
+                 scenario: Scenario | None = None) -> None:
         self.robot = robot
         self.model = mujoco.MjModel.from_xml_string(mdl.build_mjcf(robot, course))
         self.data = mujoco.MjData(self.model)
@@ -117,6 +120,12 @@ class SimCore:
         self._foot_geom = self.model.geom(mdl.FOOT_GEOM).id
         self._foot_site = self.model.site(mdl.FOOT_GEOM).id
         self._hip_body = self.model.body("thigh").id
+        self.obstacles = list(course.obstacles) if course is not None else []
+        if scenario is not None and course is not None:
+            scenario.check_course(course)
+        self.player = ScenarioPlayer(self.obstacles, scenario)
+        self._mocap = [int(self.model.body(f"obstacle{i}").mocapid[0]) for i in range(len(self.obstacles))]
+        self.moves: list[Started] = []  # moves begun since the shell last took them (:meth:`take_moves`)
         self.set_pose(start or mdl.default_start_pose(robot))
 
     @staticmethod
@@ -189,9 +198,44 @@ class SimCore:
             out[vel_reg] = encoder_rev(rate, enc.sign, 0.0)
         return out
 
+    # ---------------------------------------------------------------------------------- boxes
+    def _place_boxes(self) -> None:
+        """Put each mocap box where the player has it (the physics sees it from the next step)."""
+        for i, x in enumerate(self.player.x_m):
+            pos, quat = mdl.obstacle_pose(self.robot, x, self.obstacles[i].height_m)
+            self.data.mocap_pos[self._mocap[i]] = pos
+            self.data.mocap_quat[self._mocap[i]] = quat
+
+    def _play(self) -> None:
+        """The scenario at the end of a tick: moves due now begin, moving boxes move."""
+        if not self.obstacles:
+            return
+        self.moves += self.player.step(self.time_s, self.foot_contact())
+        self._place_boxes()
+
+    def hand_move(self, box: int, x_m: float, speed_mps: float, why: str) -> Started:
+        """Move box ``box`` by hand from now.  :raises ConfigError: no such box, or a bad value."""
+        started = self.player.hand(box, x_m, speed_mps, self.time_s, why)
+        self.moves.append(started)
+        self._place_boxes()
+        return started
+
+    def take_moves(self) -> list[Started]:
+        """The moves begun since the last call."""
+        out, self.moves = self.moves, []
+        return out
+
+    def obstacle_poses(self, seq: int) -> m.ObstaclePoses:
+        """Where the boxes stand now (ground truth, stamped with sim time)."""
+        return m.ObstaclePoses(stamp_ns=self.time_ns, seq=seq, source="sim", poses=tuple(
+            m.ObstaclePose(i, x, o.height_m, o.width_m) for i, (x, o) in enumerate(zip(self.player.x_m,
+                                                                                   self.obstacles))))
+
     def status(self) -> dict[str, float]:
         """Tick, sim time and each servo's mode and fault, for the status queryable."""
         out = {"tick": float(self.tick), "sim_time_s": self.time_s}
+        if self.obstacles:
+            out |= {"scenario_moves_pending": float(self.player.pending)}
         for sid, servo in self.servos.items():
             out[f"servo{sid}_mode"] = float(servo.mode)
             out[f"servo{sid}_fault"] = float(servo.fault)
@@ -268,6 +312,7 @@ class SimCore:
         mujoco.mj_fwdPosition(m, d)  # positions and contacts of the new state (mj_step leaves those of its start)
         self.tick += 1
         self._pending.clear()
+        self._play()
 
     def step_substeps(self, n: int) -> bool:
         """Real time: advance ``n`` physics steps, at most to the end of the current tick; True if that tick ended.
@@ -291,4 +336,5 @@ class SimCore:
         self.substep_in_tick = 0
         self.tick += 1
         self._pending.clear()
+        self._play()
         return True

@@ -7,6 +7,10 @@ state at sim time t_k; when every servo has had its frame of the tick the sim ad
 without frames it runs on in real time as :mod:`.lockstep` says, so the servos' own watchdogs still fire.
 ``realtime``: the sim steps physics with the monotonic clock and answers frames from the state of now.
 ``SIM_CONTROL`` requests: ``inject_fault`` (servo id, fault code), ``pause``, ``resume``.
+
+The boxes (issue 18): the sim shows where they stand on ``SIM_OBSTACLES`` at ``tracker.rate_hz`` (sim time; the
+tracker observes that), plays ``--scenario``'s moves and carries out ``OBSTACLE_MOVE`` requests (a hand on a box,
+``hopper course move``); each move it begins goes out on ``OBSTACLE_MOVED``.
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ from services.sim.links import can_drops, open_servo_bus
 from services.sim.lockstep import FrameWatch
 from shared import messages as m
 from shared import topics as t
+from shared.errors import ConfigError
 from shared.runtime import Publisher, Service, setup_logging
+from shared.scenario import load_scenario
 from shared.service_cli import load_common, run_main
 
 log = logging.getLogger("hopper.sim")
@@ -44,12 +50,17 @@ class SimShell:
         self.lock = threading.Lock()
         self.paused = False
         self.counts = {"frames": 0, "replies": 0, "bad_frames": 0, "stalls": 0, "overruns": 0,
-                       "controls": 0, "bad_controls": 0}
+                       "controls": 0, "bad_controls": 0, "obstacle_moves": 0, "bad_moves": 0}
         self._bad_log_next = 0.0
         self._tick_pub: Publisher[m.SimTick] = svc.publisher(t.SIM_TICK)
         self._truth_pub: Publisher[m.SimTruth] = svc.publisher(t.SIM_TRUTH)
+        self._boxes_pub: Publisher[m.ObstaclePoses] = svc.publisher(t.SIM_OBSTACLES)
+        self._moved_pub: Publisher[m.ObstacleMove] = svc.publisher(t.OBSTACLE_MOVED)
+        # the boxes are shown every this many ticks (tracker.rate_hz of sim time, at most once a tick)
+        self._boxes_every = max(1, round(core.robot.sim.rate_hz / core.robot.tracker.rate_hz))
         self.watch = FrameWatch(BRIDGE)
         svc.subscribe(t.SIM_CONTROL, self.on_control)
+        svc.subscribe(t.OBSTACLE_MOVE, self.on_move)
         svc.watch_tokens(t.PLAN_WAIT, self.on_plan_wait)
         svc.watch_alive(self.on_alive)
 
@@ -90,6 +101,31 @@ class SimShell:
                 return
             self.counts["controls"] += 1
 
+    def on_move(self, msg: m.ObstacleMove) -> None:
+        """An ``OBSTACLE_MOVE`` request (a hand on a box; zenoh callback thread): begun at the current sim time."""
+        with self.lock:
+            try:
+                self.core.hand_move(msg.box, msg.x_m, msg.speed_mps, f"by hand: {msg.reason}" if msg.reason else
+                                    "by hand")
+            except ConfigError as exc:
+                self.counts["bad_moves"] += 1
+                log.warning("ignored obstacle move: %s", exc)
+                return
+            self._publish_moves()
+
+    def _publish_moves(self) -> None:
+        """Log and publish the moves begun since the last call (caller holds the lock)."""
+        for mv in self.core.take_moves():
+            self.counts["obstacle_moves"] += 1
+            log.info("t = %.3f s: box %d moves %.3f -> %.3f m (%s)", mv.t_s, mv.box, mv.from_m, mv.to_m, mv.why)
+            self._moved_pub.put(m.ObstacleMove(stamp_ns=round(mv.t_s * 1e9), seq=self._moved_pub.next_seq(),
+                                               box=mv.box, x_m=mv.to_m, speed_mps=mv.speed_mps, reason=mv.why))
+            self.publish_boxes()
+
+    def publish_boxes(self) -> None:
+        if self.core.obstacles:
+            self._boxes_pub.put(self.core.obstacle_poses(self._boxes_pub.next_seq()))
+
     def on_plan_wait(self, name: str, present: bool) -> None:
         with self.lock:
             self.watch.on_plan_wait(name, present)
@@ -115,6 +151,10 @@ class SimShell:
         tick, now_ns = self.core.tick, self.core.time_ns
         self._tick_pub.put(m.SimTick(stamp_ns=now_ns, seq=self._tick_pub.next_seq(), tick=tick, sim_time_ns=now_ns))
         self.publish_truth()
+        if self.core.moves:
+            self._publish_moves()
+        elif tick % self._boxes_every == 0:
+            self.publish_boxes()
 
     def publish_truth(self) -> None:
         self._truth_pub.put(self.core.truth().message(self._truth_pub.next_seq()))
@@ -204,7 +244,8 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("sim", args.log_level)
     common = load_common(args)
     robot = common.robot
-    core = SimCore(robot, None if args.flat else common.course)
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    core = SimCore(robot, None if args.flat else common.course, scenario=scenario)
     channel = args.channel or robot.servos.channel
     shell: SimShell | None = None
 
@@ -219,6 +260,7 @@ def run(args: argparse.Namespace) -> int:
             svc.add_drop_source(lambda: can_drops(bus) + shell.counts["bad_frames"])
             with shell.lock:
                 shell.publish_truth()
+                shell.publish_boxes()
             log.info("ready: %s mode, %.0f Hz x %d substeps, servos %s on %s", args.time_mode, robot.sim.rate_hz,
                      robot.sim.substeps, sorted(core.servo_ids), bus.channel_info)
             if args.time_mode == "lockstep":

@@ -163,7 +163,18 @@ def _leg(pitch: ET.Element, robot: RobotConfig) -> None:
     _sub(shank, "site", name="foot", pos=_fmt(0.0, 0.0, -g.shank_length_m))
 
 
+def obstacle_pose(robot: RobotConfig, x_m: float, height_m: float
+                  ) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    """World position and orientation (w, x, y, z) of the centre of a box at parkour x ``x_m`` (on the circle, its
+    long side along the arc)."""
+    radius = robot.geometry.parkour_radius_m
+    angle = x_m / radius
+    centre = (radius * math.sin(angle), -radius * math.cos(angle), height_m / 2.0 - robot.masses.foot_radius_m)
+    return centre, (math.cos(angle / 2.0), 0.0, 0.0, math.sin(angle / 2.0))
+
+
 def _obstacles(world: ET.Element, robot: RobotConfig, course: Course | None) -> None:
+    """Each box is a mocap body (``obstacle<i>``): fixed for the physics, moved by the sim between steps."""
     if course is None:
         return
     turn = robot.geometry.parkour_length_per_turn_m
@@ -171,16 +182,13 @@ def _obstacles(world: ET.Element, robot: RobotConfig, course: Course | None) -> 
         raise ConfigError("lap_m", f"must equal the rig's parkour length per turn ({turn} m) for a course with laps",
                           course.lap_m)
     radius = robot.geometry.parkour_radius_m
-    r_foot = robot.masses.foot_radius_m
     for i, ob in enumerate(course.obstacles):
-        angle = ob.x_m / radius
         half_width = radius * math.tan(ob.width_m / (2.0 * radius))
-        half_height = ob.height_m / 2.0
-        centre = (radius * math.sin(angle), -radius * math.cos(angle), half_height - r_foot)
-        _sub(world, "geom", name=f"obstacle{i}", type="box",
-             size=_fmt(half_width, robot.sim.obstacle_depth_m / 2.0, half_height),
-             pos=_fmt(*centre), euler=_fmt(0.0, 0.0, angle), friction=_fmt(robot.sim.friction),
-             rgba="0.8 0.5 0.2 1", **_WORLD)
+        pos, quat = obstacle_pose(robot, ob.x_m, ob.height_m)
+        body = _sub(world, "body", name=f"obstacle{i}", mocap="true", pos=_fmt(*pos), quat=_fmt(*quat))
+        _sub(body, "geom", name=f"obstacle{i}", type="box",
+             size=_fmt(half_width, robot.sim.obstacle_depth_m / 2.0, ob.height_m / 2.0),
+             friction=_fmt(robot.sim.friction), rgba="0.8 0.5 0.2 1", **_WORLD)
 
 
 def build_mjcf(robot: RobotConfig, course: Course | None = None) -> str:
