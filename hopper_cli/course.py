@@ -21,7 +21,8 @@ from shared.errors import ConfigError
 from shared.runtime import Service
 from shared.zenoh_config import add_zenoh_args, settings_from_args
 
-POLL_S = 0.02  # how often the subscriber match is re-checked while waiting
+POLL_S = 0.02  # how often the sim's liveliness is re-checked while waiting
+RESEND_S = 1.0  # an unconfirmed move request is sent again after this long (the sim's subscription may come late)
 
 
 def build_parser(parser: argparse.ArgumentParser) -> None:
@@ -56,21 +57,27 @@ def _check(args: argparse.Namespace) -> None:
 
 def move(svc: Service, box: int, x_m: float, *, speed_mps: float, reason: str, timeout_s: float
          ) -> m.ObstacleMove | None:
-    """Ask the sim to move ``box``; the sim's confirmation, or None if none came within ``timeout_s``."""
+    """Ask the sim to move ``box`` once it is up; the sim's confirmation, or None if none came within ``timeout_s``.
+    The request is sent again (the same message: the sim carries it out once) every ``RESEND_S`` until confirmed."""
     confirmed: queue.Queue[m.ObstacleMove] = svc.fifo(t.OBSTACLE_MOVED)
     pub = svc.publisher(t.OBSTACLE_MOVE)
     deadline = time.monotonic() + timeout_s
-    while not pub.has_subscribers() and time.monotonic() < deadline:
+    while "sim" not in svc.alive(timeout=min(1.0, max(0.05, deadline - time.monotonic()))):
+        if time.monotonic() >= deadline:
+            return None
         time.sleep(POLL_S)
-    pub.put(m.ObstacleMove(stamp_ns=time.monotonic_ns(), seq=pub.next_seq(), box=box, x_m=x_m, speed_mps=speed_mps,
-                           reason=reason))
+    ask = m.ObstacleMove(stamp_ns=time.monotonic_ns(), seq=pub.next_seq(), box=box, x_m=x_m, speed_mps=speed_mps,
+                         reason=reason)
     while (left := deadline - time.monotonic()) > 0:
-        try:
-            ans = confirmed.get(timeout=left)
-        except queue.Empty:
-            break
-        if ans.box == box and abs(ans.x_m - x_m) < 1e-9:
-            return ans
+        pub.put(ask)
+        resend = time.monotonic() + min(RESEND_S, left)
+        while (wait := resend - time.monotonic()) > 0:
+            try:
+                ans = confirmed.get(timeout=wait)
+            except queue.Empty:
+                break
+            if ans.box == box and abs(ans.x_m - x_m) < 1e-9:
+                return ans
     return None
 
 

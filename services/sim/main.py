@@ -31,13 +31,14 @@ from shared import messages as m
 from shared import topics as t
 from shared.errors import ConfigError
 from shared.runtime import Publisher, Service, setup_logging
-from shared.scenario import load_scenario
+from shared.scenario import Started, load_scenario
 from shared.service_cli import load_common, run_main
 
 log = logging.getLogger("hopper.sim")
 RECV_POLL_S = 0.05  # longest wait for a frame before checking the stop event
 BRIDGE = "motor_bridge"  # the service whose frames drive the lockstep clock
 BAD_LOG_INTERVAL_S = 1.0
+MOVES_REMEMBERED = 64  # hand-move requests kept to recognise one sent again
 
 
 class SimShell:
@@ -58,6 +59,7 @@ class SimShell:
         self._moved_pub: Publisher[m.ObstacleMove] = svc.publisher(t.OBSTACLE_MOVED)
         # the boxes are shown every this many ticks (tracker.rate_hz of sim time, at most once a tick)
         self._boxes_every = max(1, round(core.robot.sim.rate_hz / core.robot.tracker.rate_hz))
+        self._moves_done: dict[tuple[int, int], Started] = {}  # hand moves carried out, by request (stamp, seq)
         self.watch = FrameWatch(BRIDGE)
         svc.subscribe(t.SIM_CONTROL, self.on_control)
         svc.subscribe(t.OBSTACLE_MOVE, self.on_move)
@@ -104,13 +106,20 @@ class SimShell:
     def on_move(self, msg: m.ObstacleMove) -> None:
         """An ``OBSTACLE_MOVE`` request (a hand on a box; zenoh callback thread): begun at the current sim time."""
         with self.lock:
+            key = (msg.stamp_ns, msg.seq)
+            if key in self._moves_done:  # hopper course move sends its request again until confirmed
+                self._publish_moved(self._moves_done[key])
+                return
             try:
-                self.core.hand_move(msg.box, msg.x_m, msg.speed_mps, f"by hand: {msg.reason}" if msg.reason else
-                                    "by hand")
+                why = f"by hand: {msg.reason}" if msg.reason else "by hand"
+                started = self.core.hand_move(msg.box, msg.x_m, msg.speed_mps, why)
             except ConfigError as exc:
                 self.counts["bad_moves"] += 1
                 log.warning("ignored obstacle move: %s", exc)
                 return
+            self._moves_done[key] = started
+            while len(self._moves_done) > MOVES_REMEMBERED:
+                self._moves_done.pop(next(iter(self._moves_done)))
             self._publish_moves()
 
     def _publish_moves(self) -> None:
@@ -118,9 +127,12 @@ class SimShell:
         for mv in self.core.take_moves():
             self.counts["obstacle_moves"] += 1
             log.info("t = %.3f s: box %d moves %.3f -> %.3f m (%s)", mv.t_s, mv.box, mv.from_m, mv.to_m, mv.why)
-            self._moved_pub.put(m.ObstacleMove(stamp_ns=round(mv.t_s * 1e9), seq=self._moved_pub.next_seq(),
-                                               box=mv.box, x_m=mv.to_m, speed_mps=mv.speed_mps, reason=mv.why))
+            self._publish_moved(mv)
             self.publish_boxes()
+
+    def _publish_moved(self, mv: Started) -> None:
+        self._moved_pub.put(m.ObstacleMove(stamp_ns=round(mv.t_s * 1e9), seq=self._moved_pub.next_seq(), box=mv.box,
+                                           x_m=mv.to_m, speed_mps=mv.speed_mps, reason=mv.why))
 
     def publish_boxes(self) -> None:
         if self.core.obstacles:
