@@ -209,3 +209,27 @@ def test_the_arm_waits_for_the_first_plan_as_long_as_it_is_given_and_says_what_i
     else:
         raise AssertionError("armed without a plan")
     assert time.monotonic() - t0 >= 0.5  # waited the time it was given
+
+
+def test_a_landing_off_its_surface_after_a_box_moved_in_flight_is_no_failure() -> None:
+    """A changing world (issue 18): the box under the planned landing moved while the leg flew; it lands on the floor,
+    the run says why and goes on (the replan from there says what changed).  Without a move it is a failure."""
+    mon = Monitor(n_jumps=2)
+    plan = dataclasses.replace(_plan(1, 0, [0.9, 1.6]), jumps=tuple(
+        dataclasses.replace(j, z_land_m=0.3 if k == 0 else 0.0) for k, j in enumerate(_plan(1, 0, [0.9, 1.6]).jumps)))
+    _adopt(mon, plan, 0)
+    mon.on_event(_ev("transition", "EXERTION", 0))
+    mon.on_event(_ev("transition", "FLIGHT", 1))
+    mon.on_moved(m.ObstacleMove(stamp_ns=0, seq=0, box=1, x_m=1.3, speed_mps=0.0, reason="by hand"))
+    mon.on_foot(_landed_foot(20_000, 0.9, 0.0))
+    mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 1), stamp_ns=20_000))
+    assert not mon.failure, mon.failure
+    assert mon.moved_in_flight == 1
+    assert any("landed off its planned surface" in ln and "box 1 moved to 1.300 m during its flight" in ln
+               for ln in mon.lines)
+    # the next jump: no move in its flight, so a landing off its surface ends the run
+    mon.on_event(_ev("transition", "EXERTION", 1))
+    mon.on_event(_ev("transition", "FLIGHT", 2))
+    mon.on_foot(_landed_foot(40_000, 1.6, 0.2))
+    mon.on_event(dataclasses.replace(_ev("transition", "TOUCHDOWN", 2), stamp_ns=40_000))
+    assert mon.failure.startswith("jump 2 missed its landing")
