@@ -109,7 +109,11 @@ def pct(ms: list[float]) -> str:
 def report(label: str, first: list[float], cert: list[float], plans: list[Plan]) -> None:
     n = len(plans)
     ok = sum(p.status == "optimal" for p in plans)
-    worst = max(p.gap for p in plans if p.status != "infeasible")
+    gaps = [p.gap for p in plans if p.status != "infeasible"]
+    if not gaps:
+        print(f"{label}: n={n}, nothing planned")
+        return
+    worst = max(gaps)
     print(f"{label}: n={n}, certified {ok}/{n}, worst gap {worst:.2e}")
     print(f"  first answer (wall): {pct(first)}")
     print(f"  certificate  (wall): {pct(cert)}    [{MPPC_MS}]")
