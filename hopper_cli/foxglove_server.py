@@ -10,6 +10,7 @@ Payloads that do not decode are dropped, counted (status queryable) and logged, 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import ipaddress
 import json
 import logging
@@ -38,6 +39,7 @@ DEFAULT_PORT = 8765
 DEFAULT_SCENE_RATE_HZ = 30.0
 SERVER_NAME = "hopper"
 COURSE_REPEAT_S = 1.0  # the course is re-sent this often (wall s) while estimates flow
+SCENE_MOVE_M = 0.005  # a box moved further than this (m) is redrawn
 _BAD_LOG_PERIOD_S = 1.0
 
 
@@ -72,6 +74,7 @@ class FoxgloveServer:
         # the course, re-sent every COURSE_REPEAT_S with the leg: a viewer that connects late still sees it
         self._course = course
         self._course_next = 0.0
+        self._tracked = False  # a tracker's box poses came: they move the scene's boxes (else the sim's)
         self._ctx = foxglove.Context()
         self._lock = threading.Lock()
         self._channels: dict[str, foxglove.Channel] = {}
@@ -156,6 +159,8 @@ class FoxgloveServer:
         if isinstance(msg, m.CourseSpec):
             self._course = msg
             self._course_next = 0.0
+        elif isinstance(msg, m.ObstaclePoses) and self._course is not None:
+            self._move_boxes(msg)
         elif isinstance(msg, m.FootState):
             update = self._scene.leg(msg)
             if update is not None:
@@ -164,6 +169,24 @@ class FoxgloveServer:
         if self._course is not None and now >= self._course_next:
             self._scene_channel.log(self._scene.course(self._course))
             self._course_next = now + COURSE_REPEAT_S
+
+
+    def _move_boxes(self, view: m.ObstaclePoses) -> None:
+        """A changing world: the scene's boxes where the tracker sees them (the sim's view until a tracker speaks)."""
+        if view.source == "tracker":
+            self._tracked = True
+        elif self._tracked:
+            return
+        assert self._course is not None
+        obst = list(self._course.obstacles)
+        moved = False
+        for p in view.poses:
+            if 0 <= p.box < len(obst) and abs(obst[p.box].x_m - p.x_m) > SCENE_MOVE_M:
+                obst[p.box] = dataclasses.replace(obst[p.box], x_m=p.x_m)
+                moved = True
+        if moved:
+            self._course = dataclasses.replace(self._course, obstacles=tuple(obst))
+            self._course_next = 0.0  # drawn at once
 
 
 # ----------------------------------------------------------------------------------- CLI

@@ -16,6 +16,7 @@ uses the recorder's log time (one clock for every message).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from collections.abc import Iterable, Sequence
@@ -50,7 +51,8 @@ from shared.messages import HOLD_LABEL
 from shared.messages import ControllerState as State
 
 FIGURES = ("trajectory.png", "torques.png", "foot_xz.png")
-WANTED = (t.JOINT_STATE, t.FOOT_STATE, t.JOINT_COMMAND, t.SIM_TRUTH, t.PLAN, t.COURSE, t.CONTROLLER_EVENTS)
+WANTED = (t.JOINT_STATE, t.FOOT_STATE, t.JOINT_COMMAND, t.SIM_TRUTH, t.PLAN, t.COURSE, t.CONTROLLER_EVENTS,
+          t.OBSTACLE_MOVED)
 STATE_COLOURS = {State.STAGING: "tab:blue", State.EXERTION: "tab:red", State.FLIGHT: "tab:green",
                  State.TOUCHDOWN: "tab:orange", State.REPOSITION: "tab:purple", HOLD_LABEL: "tab:gray"}
 SPARE_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
@@ -101,6 +103,20 @@ class CourseView:
     goal_x_m: float
     obstacles: list[tuple[float, float, float]]
     restricted: list[tuple[float, float]]
+    moved_from: list[tuple[float, float, float]] = field(default_factory=list)  # where moved boxes stood before
+
+    def with_moves(self, moves: list[m.ObstacleMove]) -> CourseView:
+        """The view after a changing world's box moves (logged in order): boxes where they ended, and where each moved
+        box stood at first."""
+        obst = list(self.obstacles)
+        first: dict[int, tuple[float, float, float]] = {}
+        for mv in moves:
+            if 0 <= mv.box < len(obst):
+                front, back, height = obst[mv.box]
+                first.setdefault(mv.box, (front, back, height))
+                half = (back - front) / 2.0
+                obst[mv.box] = (mv.x_m - half, mv.x_m + half, height)
+        return dataclasses.replace(self, obstacles=obst, moved_from=[first[b] for b in sorted(first)])
 
 
 @dataclass(frozen=True)
@@ -188,7 +204,7 @@ class _TimeBase:
 
 def _collect(path: Path) -> dict[type, _Stamped]:
     wanted = {tp.msg for tp in WANTED}
-    keys = [k for k in log_keys(path) if (s := split_key(k)) is not None and s[0].msg in wanted]
+    keys = [k for k in log_keys(path) if (s := split_key(k)) is not None and s[0] in WANTED]
     out: dict[type, _Stamped] = {}
     if not keys:
         return out
@@ -348,6 +364,8 @@ def load_run(path: str | Path, robot: RobotConfig, course: Course | None = None)
     touchdowns = _touchdowns(_touchdown_times(data, commands, base), foot)
     specs = data.get(m.CourseSpec, _Stamped()).msgs
     view = _course_view(course) if course is not None else (_course_view(specs[-1]) if specs else None)
+    if view is not None:
+        view = view.with_moves(data.get(m.ObstacleMove, _Stamped()).msgs)
     plans = data.get(m.Plan, _Stamped())
     return RunData(name=view.name if view else p.stem, foot=foot, truth=_truth_track(data, base), commands=commands,
                    measured_tau=_measured_tau(data, base), course=view,
@@ -408,6 +426,9 @@ def _draw_course(ax: Any, course: CourseView) -> None:
     for i, (front, back, height) in enumerate(course.obstacles):
         ax.add_patch(Rectangle((front, 0.0), back - front, height, facecolor="0.55", edgecolor="0.2", lw=0.8,
                                zorder=1, label="obstacle" if i == 0 else None))
+    for i, (front, back, height) in enumerate(course.moved_from):
+        ax.add_patch(Rectangle((front, 0.0), back - front, height, fill=False, edgecolor="0.4", ls="--", lw=0.8,
+                               zorder=1, label="box before it moved" if i == 0 else None))
     for i, (lo, hi) in enumerate(course.restricted):
         ax.axvspan(lo, hi, facecolor="tab:red", alpha=0.10, hatch="//", edgecolor="tab:red", lw=0, zorder=0,
                    label="restricted area (no landing)" if i == 0 else None)

@@ -273,3 +273,15 @@ def test_the_planner_re_answers_the_last_request_when_a_box_moves(router: ZenohS
         while not plans.empty():
             got.append(plans.get_nowait())
         assert any(p.plan_id == moved.plan_id for p in got)  # published on the bus
+
+
+def test_the_plot_draws_moved_boxes_where_they_ended_and_where_they_stood() -> None:
+    from hopper_cli.plot import CourseView
+
+    view = CourseView("c", 0.0, 3.6, [(0.8, 1.0, 0.2), (1.9, 2.1, 0.3)], [])
+    moves = [m.ObstacleMove(stamp_ns=k, seq=k, box=1, x_m=x, speed_mps=0.0, reason="scenario") for k, x in
+             enumerate((2.2, 2.3))] + [m.ObstacleMove(stamp_ns=9, seq=9, box=7, x_m=1.0, speed_mps=0.0, reason="x")]
+    after = view.with_moves(moves)
+    assert after.obstacles[0] == (0.8, 1.0, 0.2)
+    assert after.obstacles[1] == pytest.approx((2.2, 2.4, 0.3))
+    assert after.moved_from == [(1.9, 2.1, 0.3)]  # where it stood first, once

@@ -197,3 +197,23 @@ def test_a_late_viewer_gets_the_course_of_the_run(router: ZenohSettings) -> None
             while b"course" not in payload and time.monotonic() < deadline:
                 payload = _next_data(ws, 4, lambda: pub.put(_foot(next(seq))))
     assert b"course" in payload
+
+
+def test_the_scene_moves_a_box_where_the_tracker_sees_it(router: ZenohSettings) -> None:
+    """A changing world (issue 18): the scene's boxes follow the tracker (the sim's view only until a tracker
+    speaks); noise below 5 mm redraws nothing."""
+    from shared.config import course_to_spec, load_course, resolve_course_path
+
+    course = course_to_spec(load_course(resolve_course_path("course0")))
+
+    def view(source: str, x: float) -> m.ObstaclePoses:
+        return m.ObstaclePoses(stamp_ns=0, seq=0, source=source, poses=(m.ObstaclePose(0, x, 0.2, 0.1),))
+
+    with FoxgloveServer(router, port=0, scene=SceneBuilder(load_robot().geometry, 30.0), course=course) as srv:
+        srv._log_scene(view("sim", 0.702))
+        assert srv._course is not None and srv._course.obstacles[0].x_m == 0.7  # within 5 mm
+        srv._log_scene(view("sim", 0.9))
+        assert srv._course.obstacles[0].x_m == 0.9
+        srv._log_scene(view("tracker", 1.0))
+        srv._log_scene(view("sim", 1.2))  # a tracker spoke: the sim's view no longer moves the scene
+        assert srv._course.obstacles[0].x_m == 1.0
