@@ -79,3 +79,16 @@ def test_a_box_moved_by_hand_is_planned_around(tmp_path: Path) -> None:
     assert [(x.box, x.x_m) for x in moves] == [(1, 2.3)] and "test hand" in moves[0].reason
     assert summary["world_rev"] >= 1
     assert any(p.world_rev >= 1 for p in plans)
+
+
+def test_a_box_pulled_from_under_a_landing_in_flight_is_replanned_from_the_floor(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    rc, stdout, stderr = _finish(_start("course1", out, "--scenario", "course1_box_pulled"))
+    assert rc == 0, f"{stdout}\n{stderr}"  # not a failure: the world changed under that landing
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["reached_goal"], summary["failure"]
+    landed = summary["jumps"][1]
+    assert not landed["on_planned_surface"] and landed["z_measured"] < 0.05  # on the floor, not the box top
+    _, plans, _ = _log(out)
+    answer = [p for p in plans if p.first_jump == 2 and p.request_id >= 0]
+    assert answer and "world rev 1: box 0 moved 0.700 -> 3.0" in answer[0].message  # says what changed
