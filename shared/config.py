@@ -11,7 +11,7 @@ import itertools
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 from shared.errors import ConfigError
 from shared.messages import AreaSpec, CourseSpec, ObstacleSpec
@@ -45,6 +45,11 @@ WATCHDOG_FLOOR_S = 0.05  # ... so a dead bridge leaves torque on for at most 50 
 
 
 # --------------------------------------------------------------------------------------- robot
+# fields of older robot files that are gone (typed_config tells a file that sets one why, not "unknown field")
+LOCKSTEP_RETIRED = ("was retired: a lockstep wait ends on its answer or when the peer's liveliness token goes, not on "
+                    "a wall-clock guess (remove it; the protocol's one table is [lockstep], shared/lockstep.py)")
+
+
 @dataclass(frozen=True)
 class Geometry:
     """Leg and boom geometry (ROBOT_FACTS §2-3)."""
@@ -123,6 +128,8 @@ class EncoderSource:
 
 @dataclass(frozen=True)
 class Servos:
+    _retired: ClassVar[dict[str, str]] = {"lockstep_wait_s": LOCKSTEP_RETIRED,
+                                          "lockstep_answer_wait_s": LOCKSTEP_RETIRED}
     interface: str
     channel: str
     bus_id: int = field(metadata=_within(0, 255))
@@ -139,12 +146,6 @@ class Servos:
     knee: Servo
     pitch_encoder: EncoderSource
     yaw_encoder: EncoderSource
-    # lockstep: wall-time wait for the command answering the last joint state before ticking anyway
-    lockstep_wait_s: float = field(default=0.25, metadata=_within(0.0, 60.0, "s", gt=True))
-    # lockstep: the longest wall-time wait for the controller's answer to a joint state while the controller
-    # shows its plan-wait token (topics.PLAN_WAIT: it holds its answer until the planner's reply, at most
-    # control.lockstep_plan_wait_s); without the token the wait is lockstep_wait_s
-    lockstep_answer_wait_s: float = field(default=20.0, metadata=_within(0.0, 600.0, "s", gt=True))
     # where the controller's joint PD runs: "bridge" evaluates it on the last measured state once per
     # tick and sends pure torque; "servo" sends the targets with kp_scale / kd_scale and the servo runs the PD at
     # its own rate on its own measurement (moteus position mode), independent of the loop's rate and latency
@@ -392,6 +393,7 @@ class FlightPlacement:
 
 @dataclass(frozen=True)
 class Control:
+    _retired: ClassVar[dict[str, str]] = {"lockstep_plan_wait_s": LOCKSTEP_RETIRED}
     rate_hz: float = field(metadata={"gt": 0.0, "max": 10000.0, "unit": "Hz"})
     trigger: Literal["estimate", "rate"]
     feedback: Literal["thesis", "replan", "off"]
@@ -404,10 +406,6 @@ class Control:
     launch_table: LaunchTableConfig = field(default_factory=LaunchTableConfig)
     target_slew: TargetSlew = field(default_factory=TargetSlew)
     placement: FlightPlacement = field(default_factory=FlightPlacement)
-    # lockstep (hopper-controller --time-mode lockstep): before the tick after a replan request (and the first tick,
-    # before the first plan), wait up to this long (wall s) for the plan that answers it, so that the plan takes effect
-    # at the same sim time however long the planner takes.  On timeout the tick goes on (counted, logged)
-    lockstep_plan_wait_s: float = field(default=15.0, metadata=_within(0.0, 300.0, "s", gt=True))
     # a fresh (restarted) controller flies its first plan from the jump whose take-off point the foot is within this
     # distance of (m), and holds if none (services/controller/resume.py)
     resume_tol_m: float = field(default=0.15, metadata=_within(0.0, 1.0, "m", gt=True))
@@ -475,6 +473,7 @@ class PlannerModel:
 
 @dataclass(frozen=True)
 class Sim:
+    _retired: ClassVar[dict[str, str]] = {"lockstep_stall_s": LOCKSTEP_RETIRED}
     rate_hz: float = field(metadata={"gt": 0.0, "max": 10000.0, "unit": "Hz"})
     substeps: int = field(metadata={"min": 1, "max": 100})
     boom_inertia_kgm2: float = field(metadata={"min": 0.0})
@@ -498,13 +497,25 @@ class Sim:
     servo_no_load_speed_rps: float = field(default=1e6, metadata=_pos("rev/s"))
     start_theta_deg: float = field(default=115.0, metadata={"gt": 0.0, "max": 180.0, "unit": "deg"})
     obstacle_depth_m: float = field(default=0.4, metadata=_pos("m"))
-    lockstep_stall_s: float = field(default=1.0, metadata=_within(0.0, 600.0, "s"))
 
     def validate(self) -> None:
         for name in ("boom_damping_nms", "joint_damping_nms", "joint_frictionloss_nm", "armature_kgm2"):
             for i, v in enumerate(getattr(self, name)):
                 if v < 0:
                     raise ConfigError(f"{name}[{i}]", "must be >= 0", v)
+
+
+@dataclass(frozen=True)
+class Lockstep:
+    """The lockstep protocol's one settings table (shared/lockstep.py).  In lockstep every wait (the bridge for the
+    controller's answer, the controller for a plan, the sim for frames) ends on its answer, or when a peer it waits on
+    leaves the bus (its liveliness token: at once for a killed process, after its zenoh lease for a hung one)."""
+
+    # the last resort for a peer that is on the bus but never answers (a lost message, a bug): after this long (wall
+    # s) without progress, and while no peer shows a plan-wait token, the wait ends, counted and logged as stuck
+    stuck_s: float = field(default=600.0, metadata=_within(0.0, 3600.0, "s", gt=True))
+    # a replan request without an answer is sent again this often (wall s; the planner drops duplicates)
+    replan_resend_s: float = field(default=1.0, metadata=_within(0.0, 60.0, "s", gt=True))
 
 
 @dataclass(frozen=True)
@@ -594,15 +605,11 @@ class RobotConfig:
     realtime: Realtime = field(default_factory=Realtime)
     safety: Safety = field(default_factory=Safety)
     tracker: Tracker = field(default_factory=Tracker)
+    lockstep: Lockstep = field(default_factory=Lockstep)
 
     def validate(self) -> None:
-        """The lockstep waits nest (the bridge waits longer for a controller that waits on a plan), the servo
-        watchdog is a few periods of the realtime loop (``control.rate_hz``), and the planner models the controller's
-        take-off and flight radii."""
-        answer, plan_wait = self.servos.lockstep_answer_wait_s, self.control.lockstep_plan_wait_s
-        if answer <= plan_wait:
-            raise ConfigError("servos.lockstep_answer_wait_s",
-                              f"must exceed control.lockstep_plan_wait_s ({plan_wait} s)", answer)
+        """The servo watchdog is a few periods of the realtime loop (``control.rate_hz``), and the planner models the
+        controller's take-off and flight radii."""
         period_s = 1.0 / self.control.rate_hz
         lo, hi = WATCHDOG_MIN_PERIODS * period_s, max(WATCHDOG_MAX_PERIODS * period_s, WATCHDOG_FLOOR_S)
         wd = self.servos.watchdog_timeout_s

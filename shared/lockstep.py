@@ -1,15 +1,31 @@
-"""Lockstep plumbing the service shells share: the ``--time-mode`` flag, the peers that show a liveliness token,
-and the plan-wait token a loop shows while it holds the sim's clock.
+"""The lockstep protocol the service shells share: the ``--time-mode`` flag, the peers that show a liveliness token,
+the plan-wait token a loop shows while it holds the sim's clock, and the rule that ends every wait (:class:`PeerWait`).
 
 In lockstep the sim advances one period per bridge cycle, and the bridge, the controller and the sim wait for one
 another (``hopper run`` starts them so; results then do not depend on load).  ``realtime`` runs on the monotonic
-clock.  Which waits each loop makes is its shell's business; the vocabulary is here.
+clock.  The waits, one rule for all of them (settings: the robot file's ``[lockstep]`` table):
+
+=====================  ===========================================  ==============================================
+who waits              for                                          ends early when
+=====================  ===========================================  ==============================================
+motor bridge           the sim's next ``SIM_TICK``                  the sim's token goes
+motor bridge           the command answering its joint state        the controller's or the estimator's token goes
+controller             the plan answering its replan request        the planner's token goes
+sim                    the bridge's next frame                      the bridge's token goes (servos under command)
+=====================  ===========================================  ==============================================
+
+A killed process's token goes at once (its TCP link closes); a hung one's after its zenoh lease.  No wait ends on a
+guess of how long an answer takes.  The one wall-clock limit is the last resort ``lockstep.stuck_s`` for a peer that
+is on the bus but never answers (a lost message, a bug): it does not run while a peer shows its plan-wait token (it
+waits on a plan, which is no stall), and a stuck wait is counted and logged.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Iterable
+from enum import Enum
 
 import zenoh
 
@@ -50,6 +66,38 @@ class Peers:
 
     def __bool__(self) -> bool:
         return bool(self.names)
+
+
+class Verdict(Enum):
+    """How a lockstep wait stands."""
+
+    WAITING = "waiting"
+    ANSWERED = "answered"
+    PEER_GONE = "peer gone"  # a peer it waits on left the bus (its liveliness token went)
+    STUCK = "stuck"  # lockstep.stuck_s without progress while every peer is on the bus (the last resort)
+
+
+class PeerWait:
+    """One lockstep wait, begun at ``start_s`` (monotonic s): it ends on its answer, when a peer of ``needed`` that was
+    on the bus is gone from ``alive``, or after ``stuck_s`` without progress, which a change of ``holds`` (the plan-wait
+    tokens) counts as, and which does not run while any of them is shown.  A peer never seen does not end the wait
+    (it may still be starting); only ``stuck_s`` does.  Pure: the caller passes the clock."""
+
+    def __init__(self, alive: Peers, needed: Iterable[str], stuck_s: float, start_s: float,
+                 holds: Peers | None = None) -> None:
+        self.alive, self.needed, self.stuck_s, self.start_s, self.holds = alive, tuple(needed), stuck_s, start_s, holds
+        self._seen = {n for n in self.needed if n in alive}
+
+    def verdict(self, answered: bool, now_s: float) -> Verdict:
+        if answered:
+            return Verdict.ANSWERED
+        self._seen |= {n for n in self.needed if n in self.alive}
+        if any(n not in self.alive for n in self._seen):
+            return Verdict.PEER_GONE
+        if self.holds is not None and self.holds:
+            return Verdict.WAITING
+        since = max(self.start_s, self.holds.changed_s if self.holds is not None else 0.0)
+        return Verdict.STUCK if now_s - since >= self.stuck_s else Verdict.WAITING
 
 
 class WaitToken:

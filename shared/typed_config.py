@@ -105,6 +105,10 @@ def build(cls: type[T], data: typing.Mapping[str, Any], path: str = "") -> T:
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - set(fields))
+    retired: typing.Mapping[str, str] = getattr(cls, "_retired", {})  # fields a class dropped: say why
+    for name in unknown:
+        if name in retired:
+            raise ConfigError(_join(path, name), retired[name], data[name])
     if unknown:
         raise ConfigError(_join(path, unknown[0]), f"unknown field (known: {', '.join(sorted(fields))})",
                           data[unknown[0]])

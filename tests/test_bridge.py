@@ -33,8 +33,8 @@ STALE_NS = round(SERVOS.command_staleness_s * 1e9)
 WAIT_S = 60.0  # generous: process start-up on a loaded 2-core CI box
 HELD_NM = 0.2  # the static joint torque of the leg carrying the boom on the floor exceeds this
 F32_ANGLE_RAD = 2 * math.pi * 2.0**-23  # one float32 ulp of a position below 1 rev, in rad
-FAST_WAIT_S = 0.25  # a silent controller's ticks pass this fast (wall s each) in the lockstep staleness tests
-FAST_STALE = ("--set", f"servos.lockstep_wait_s={FAST_WAIT_S}")
+FAST_WAIT_S = 0.25  # a stuck (silent, on the bus) controller's ticks pass this fast (wall s each) in the lockstep
+FAST_STALE = ("--set", f"lockstep.stuck_s={FAST_WAIT_S}")  # staleness tests (the protocol's last resort)
 
 
 class Probe:
@@ -186,8 +186,9 @@ def test_bridge_reads_back_what_the_sim_simulates(stack: Stack, probe: Probe, wa
 
 def test_lockstep_waits_for_a_controller_that_waits_on_a_plan(stack: Stack, probe: Probe,
                                                               wait_until: Callable[..., Any]) -> None:
-    """A silent controller that shows its plan-wait token (topics.PLAN_WAIT) holds the lockstep loop: sim time stands
-    still and no safe state follows; once the token goes, the usual staleness puts the bridge in the safe state."""
+    """A silent controller that shows its plan-wait token (topics.PLAN_WAIT) holds the lockstep loop, even past
+    lockstep.stuck_s: sim time stands still and no safe state follows; once the token goes, the stuck clock runs and
+    the usual staleness puts the bridge in the safe state."""
     _, _, hold = stack.start("lockstep", *FAST_STALE, hold=start_pose_hold(hip_ff=1.0))
     stack.wait_active(40)
     token = probe.svc.session.liveliness().declare_token(topics.PLAN_WAIT.key(probe.svc.ns, service="controller"))
@@ -196,10 +197,9 @@ def test_lockstep_waits_for_a_controller_that_waits_on_a_plan(stack: Stack, prob
     n_ev = len(probe.events)
     hold.signal(signal.SIGSTOP)
     # an observation window, not a synchronisation: without the token the bridge would tick on after
-    # servos.lockstep_wait_s per state and be in the safe state after command_staleness_s of sim time
+    # lockstep.stuck_s per state and be in the safe state after command_staleness_s of sim time
     ticks_to_stale = math.ceil(STALE_NS / PERIOD_NS) + 1
     window_s = 2 * ticks_to_stale * FAST_WAIT_S
-    assert window_s < SERVOS.lockstep_answer_wait_s
     time.sleep(window_s)
     assert probe.event("safe_state", n_ev) is None
     assert probe.status("motor_bridge")["command_wait_timeouts"] == 0.0  # still waiting on the first state
@@ -383,3 +383,27 @@ def test_unreachable_router_exits_2(spawn: Any, free_port: int) -> None:
     proc = spawn("hopper-motor-bridge", "--connect", f"tcp/127.0.0.1:{free_port}")
     assert proc.wait(WAIT_S) == 2
     assert "Traceback" not in proc.stderr() and "error" in proc.stderr()
+
+
+def test_lockstep_holds_for_a_hung_controller_until_it_leaves_the_bus(stack: Stack, probe: Probe,
+                                                                     wait_until: Callable[..., Any]) -> None:
+    """The lockstep protocol (shared/lockstep.py): a controller that stops answering but stays on the bus holds the
+    loop -- no wall-clock guess ends the wait, so sim time stands still and nothing goes stale -- and the wait ends
+    when its liveliness token goes (killed here; a hung one after its zenoh lease): then the safe state follows
+    within the staleness, in sim time."""
+    _, _, hold = stack.start("lockstep", hold=start_pose_hold(hip_ff=1.0))
+    stack.wait_active(40)
+    n_ev = len(probe.events)
+    hold.signal(signal.SIGSTOP)
+    wait_until(lambda: probe.status("motor_bridge").get("command_wait_timeouts") is not None, WAIT_S,
+               what="the bridge's status")
+    frozen = probe.status("sim")["tick"]
+    time.sleep(3.0)  # an observation window (the old wall-clock answer wait was 1 s), not a synchronisation
+    assert probe.status("sim")["tick"] == frozen  # the clock stood
+    assert probe.event("safe_state", n_ev) is None
+    assert probe.status("motor_bridge")["command_wait_timeouts"] == 0.0
+    hold.signal(signal.SIGKILL)
+    wait_until(lambda: probe.event("safe_state", n_ev), WAIT_S, what="safe state once the controller is gone")
+    ev = probe.event("safe_state", n_ev)
+    assert ev is not None and "liveliness" in ev.reason
+    assert 0 < ev.stamp_ns - last_answered_stamp(probe, ev.stamp_ns) <= STALE_NS, ev.reason

@@ -273,10 +273,11 @@ def test_lockstep_holds_each_answer_until_its_plan_arrives(router: ZenohSettings
         wait_until(lambda: "controller" not in plan_wait_tokens(t.svc), what="the token gone")
 
 
-def test_lockstep_plan_wait_times_out_and_ticks_on(router: ZenohSettings, wait_until: Callable[..., Any]) -> None:
-    """No planner: the first tick waits control.lockstep_plan_wait_s once, counts it, then holds (no_plan) and
-    answers every later estimate at once."""
-    robot = robot_with(lockstep_plan_wait_s=0.2)
+def test_lockstep_plan_wait_is_stuck_without_a_planner_and_ticks_on(router: ZenohSettings,
+                                                                   wait_until: Callable[..., Any]) -> None:
+    """No planner ever on the bus: the first tick waits (a planner may still be starting) until lockstep.stuck_s,
+    counts it, then holds (no_plan) and answers every later estimate at once."""
+    robot = dataclasses.replace(ROBOT, lockstep=dataclasses.replace(ROBOT.lockstep, stuck_s=0.2))
     with running(router, wait_until, robot, with_plan=False, time_mode="lockstep") as (ctl, t):
         cmd = t.step(STAGED)
         assert cmd.state == HOLD_LABEL and ctl.plans.wait_timeouts == 1

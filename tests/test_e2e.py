@@ -37,12 +37,8 @@ RUN_TIMEOUT_S = 240.0  # hopper run's own wall-clock limit (the seed course take
 PUBLISHED = (t.JOINT_STATE, t.JOINT_COMMAND, t.FOOT_STATE, t.SIM_TICK, t.SIM_TRUTH, t.BRIDGE_EVENTS,
              t.CONTROLLER_EVENTS, t.PLAN)
 
-# A lockstep run waits (wall time) for the planner's answers: at most 15 s for a plan, 20 s in the bridge for the
-# controller waiting on it (robot defaults).  The seed course's first plan took 31.6 s beside another test on the
-# second core (scripts/test.sh runs two at once) and the run flew on without it; these runs wait for the planner
-# however long it takes, within the run's own limit, so the flight never depends on the planner's wall time.
-LOCKSTEP_WAITS = ("--set", "control.lockstep_plan_wait_s=100", "--set", "servos.lockstep_answer_wait_s=110")
-
+# (a lockstep run waits for the planner's answers as long as the planner is on the bus, shared/lockstep.py: the
+# flight never depends on the planner's wall time; the seed course's first plan took 31.6 s beside another test)
 pytestmark = pytest.mark.slow
 
 
@@ -56,7 +52,7 @@ def _free_port() -> int:
 
 def _start(course: str, out: Path, *extra: str) -> subprocess.Popen[str]:
     argv = [HOPPER, "run", "--course", course, "--out", str(out), "--no-plots", "--quiet",
-            "--port", str(_free_port()), "--timeout-s", str(RUN_TIMEOUT_S), *LOCKSTEP_WAITS, *extra]
+            "--port", str(_free_port()), "--timeout-s", str(RUN_TIMEOUT_S), *extra]
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
                             start_new_session=True)
 

@@ -1,5 +1,5 @@
 """Lost replan requests are re-sent (issue 16): a lockstep controller waiting for the answer to its ReplanRequest
-(the planner was down when it went out) sends the same request again every REPLAN_RESEND_S until it is answered;
+(the planner was down when it went out) sends the same request again every lockstep.replan_resend_s until answered;
 the planner takes a request only once.  Also: ``hopper run`` fails on a latched bridge, but leaves a vanished
 controller to its liveliness watch (which names the dead service)."""
 
@@ -11,9 +11,11 @@ from typing import Any
 from test_controller_service import CYCLE, LAUNCH, STAGED, TIMEOUT, plan, robot_with, running
 
 from hopper_cli.run import Monitor
-from services.controller.inbox import REPLAN_RESEND_S
 from shared import messages as m
+from shared.config import load_robot
 from shared.zenoh_config import ZenohSettings
+
+REPLAN_RESEND_S = load_robot().lockstep.replan_resend_s
 
 
 def test_an_unanswered_replan_request_is_sent_again(router: ZenohSettings, wait_until: Callable[..., Any]) -> None:

@@ -177,7 +177,7 @@ def test_two_lockstep_runs_are_identical(spawn: Any, client: Service, router_end
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_servos_time_out_on_their_own_when_the_commander_dies(spawn: Any, client: Service, router_endpoint: str,
                                                               wait_until: Any, mode: str) -> None:
-    start_sim(spawn, client, router_endpoint, "--time-mode", mode, "--set", "sim.lockstep_stall_s=0.2")
+    start_sim(spawn, client, router_endpoint, "--time-mode", mode, "--set", "lockstep.stuck_s=0.2")
     drive = spawn.module("services.sim.drive", "--connect", router_endpoint, "--knee-torque", "0.5",
                          "--time-mode", mode, "--log-level", "WARNING")
     modes = (f"servo{HIP_ID}_mode", f"servo{KNEE_ID}_mode")

@@ -3,8 +3,9 @@ and its side of the plan exchange (:class:`PlanInbox`: the plans not yet handed 
 sent, and the lockstep wait for a request's answer).
 
 In lockstep, before the tick after a replan request (and the first tick, before the first plan) the controller
-waits up to ``control.lockstep_plan_wait_s`` (wall) for the plan that answers it, showing its plan-wait token
-meanwhile, so the plan takes effect at the same sim time however long the planner takes, and a run is repeatable.
+waits for the plan that answers it while the planner is on the bus (:class:`shared.lockstep.PeerWait`; the request is
+sent again every ``lockstep.replan_resend_s``), showing its plan-wait token meanwhile, so the plan takes effect at the
+same sim time however long the planner takes, and a run is repeatable.
 """
 
 from __future__ import annotations
@@ -17,12 +18,13 @@ import time
 from collections.abc import Callable
 
 from shared import messages as m
-from shared.lockstep import WaitToken
+from shared.config import Lockstep
+from shared.lockstep import Peers, PeerWait, Verdict, WaitToken
 from shared.runtime import Publisher
 
 FIRST_PLAN = -1  # the lockstep wait key of the first plan (replan request ids count from 0)
-REPLAN_RESEND_S = 1.0  # lockstep: a replan request without an answer is sent again after this long (wall s)
-STOP_POLL_S = 0.1  # lockstep waits check the stop event this often
+STOP_POLL_S = 0.1  # lockstep waits check the stop event (and the planner's token) this often
+PLANNER = "planner"  # the peer a plan wait waits on
 
 
 class EstimateInbox:
@@ -60,8 +62,10 @@ class PlanInbox:
     """Plans in arrival order, for the core's next tick (:meth:`wait_for` puts the awaited one first), and the
     replan requests out (:meth:`request`, on ``requests`` once the session is open)."""
 
-    def __init__(self, stop: threading.Event, wait_s: float, log: logging.Logger, token: WaitToken) -> None:
-        self._stop, self._wait_s, self._log, self.token = stop, wait_s, log, token
+    def __init__(self, stop: threading.Event, settings: Lockstep, log: logging.Logger, token: WaitToken,
+                 alive: Peers | None = None) -> None:
+        self._stop, self._settings, self._log, self.token = stop, settings, log, token
+        self.alive = alive if alive is not None else Peers()  # the services on the bus (fed by the shell)
         self.requests: Publisher[m.ReplanRequest] | None = None
         self.last_request: m.ReplanRequest | None = None  # re-sent while its answer does not come (lockstep)
         self.resends = 0
@@ -108,8 +112,9 @@ class PlanInbox:
             self.token.end()
 
     def wait_for(self, key: int) -> bool:
-        """Wait up to ``wait_s`` for the plan answering replan request ``key`` (FIRST_PLAN: any plan) and queue it
-        first; while it does not come, ask ``resend(key)`` every ``REPLAN_RESEND_S``.  False on a timeout."""
+        """Wait for the plan answering replan request ``key`` (FIRST_PLAN: any plan) while the planner is on the bus,
+        and queue it first; while it does not come, send the request again every ``lockstep.replan_resend_s``.  False
+        when the wait ended without it (the planner left the bus, or ``lockstep.stuck_s``)."""
 
         def answer() -> m.Plan | None:  # what the core would adopt: any plan first, then the reply
             for p in self._plans:
@@ -119,15 +124,18 @@ class PlanInbox:
 
         self.waited_for = key
         self.waits += 1
-        deadline = time.monotonic() + self._wait_s
-        resend_at = time.monotonic() + REPLAN_RESEND_S
+        t0 = time.monotonic()
+        wait = PeerWait(self.alive, (PLANNER,), self._settings.stuck_s, t0)
+        resend_at = t0 + self._settings.replan_resend_s
         with self._cond:
             found = answer()
-            while found is None and not self._stop.is_set() and time.monotonic() < deadline:
-                self._cond.wait(min(STOP_POLL_S, max(0.0, deadline - time.monotonic())))
+            verdict = wait.verdict(found is not None, t0)
+            while verdict is Verdict.WAITING and not self._stop.is_set():
+                self._cond.wait(STOP_POLL_S)
                 found = answer()
+                verdict = wait.verdict(found is not None, time.monotonic())
                 if found is None and time.monotonic() >= resend_at:  # lost while the planner was down: ask again
-                    resend_at = time.monotonic() + REPLAN_RESEND_S
+                    resend_at = time.monotonic() + self._settings.replan_resend_s
                     self._resend(key)
             if found is not None:
                 self._plans.remove(found)
@@ -136,5 +144,7 @@ class PlanInbox:
         if not self._stop.is_set():
             self.wait_timeouts += 1
             what = "the first plan" if key == FIRST_PLAN else f"the answer to replan request {key}"
-            self._log.warning("lockstep: no %s after %.1f s; ticking on without it", what, self._wait_s)
+            why = ("the planner left the bus" if verdict is Verdict.PEER_GONE else
+                   f"stuck for {self._settings.stuck_s:.0f} s with the planner on the bus")
+            self._log.warning("lockstep: no %s (%s); ticking on without it", what, why)
         return False

@@ -53,8 +53,7 @@ class ControllerService:
         self._tick_lock = threading.Lock()
         self._last_tick_ns = 0
         # lockstep: the plan-wait token is shown while the loop waits on a plan
-        self.plans = PlanInbox(self.svc.stop_event, robot.control.lockstep_plan_wait_s, self.svc.log,
-                               WaitToken(self.svc))
+        self.plans = PlanInbox(self.svc.stop_event, robot.lockstep, self.svc.log, WaitToken(self.svc))
         self._stop_requested = threading.Event()
         self._recent: collections.deque[m.ControllerEvent] = collections.deque(maxlen=RECENT_EVENTS)
         self._commands = 0
@@ -72,6 +71,7 @@ class ControllerService:
             self.plans.requests = svc.publisher(topics.REPLAN_REQUEST)
             svc.subscribe(topics.FOOT_STATE, self._on_estimate)
             svc.subscribe(topics.PLAN, self.plans.put)
+            svc.watch_alive(self.plans.alive.update)  # a lockstep plan wait ends when the planner leaves the bus
             svc.subscribe(topics.STOP, self._on_stop)
             svc.queryable(topics.CONTROLLER_STATE_QUERY, self._on_state_query)
         except BaseException:

@@ -2,15 +2,17 @@
 
 The sim advances one period per bridge cycle and publishes ``SIM_TICK``; joint states are stamped with sim time.
 Each tick the bridge waits for that ``SIM_TICK`` (while the sim's liveliness token is there), then for the command
-answering the state it just published (``servos.lockstep_wait_s``, or up to ``servos.lockstep_answer_wait_s``
-while the controller shows its plan-wait token: a lockstep controller holds its answer while a replan is solved),
-then, while disarmed, for the operator's arm.  Command age is measured in sim time.  (``realtime``: the bridge
-ticks at ``control.rate_hz`` on the monotonic clock, and none of this applies.)
+answering the state it just published (while the controller and the estimator are on the bus: a lockstep controller
+holds its answer while a replan is solved, and shows its plan-wait token meanwhile), then, while disarmed, for the
+operator's arm.  Every wait ends as :mod:`shared.lockstep` says: on its answer or when the peer leaves the bus
+(``lockstep.stuck_s`` is the last resort).  Command age is measured in sim time.  (``realtime``: the bridge ticks
+at ``control.rate_hz`` on the monotonic clock, and none of this applies.)
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import threading
 import time
@@ -19,12 +21,13 @@ from typing import Any
 
 from services.motor_bridge.core import BridgeCore, BridgeState
 from shared import messages as m
-from shared.config import Servos
+from shared.config import Lockstep as LockstepSettings
 from shared.errors import HopperError
-from shared.lockstep import Peers, WaitToken
+from shared.lockstep import Peers, PeerWait, Verdict, WaitToken
 from shared.stats import Windows
 
-STOP_POLL_S = 0.1  # a long wait checks the stop event this often
+STOP_POLL_S = 0.1  # a long wait checks the stop event (and the stuck clock) this often
+log = logging.getLogger("hopper.motor_bridge")
 
 
 class Waker:
@@ -62,16 +65,17 @@ class Waker:
 class Lockstep:
     """The sim's clock as the bridge sees it (its last ``SIM_TICK``) and the waits of a lockstep tick."""
 
-    def __init__(self, core: BridgeCore, servos: Servos, waker: Waker, token: WaitToken, timings: Windows, *,
-                 controller: str, sim: str) -> None:
-        self.core, self.servos, self.waker, self.token, self.timings = core, servos, waker, token, timings
-        self.controller, self.sim = controller, sim
+    def __init__(self, core: BridgeCore, settings: LockstepSettings, waker: Waker, token: WaitToken,
+                 timings: Windows, *, controller: str, sim: str, estimator: str = "estimator") -> None:
+        self.core, self.settings, self.waker, self.token, self.timings = core, settings, waker, token, timings
+        self.controller, self.sim, self.estimator = controller, sim, estimator
         self.alive = Peers()
         self.plan_waits = Peers()  # services showing their plan-wait token (topics.PLAN_WAIT)
         self.tick = -1
         self.time_ns = 0
         self.tick_wait_timeouts = 0
-        self.command_wait_timeouts = 0
+        self.command_wait_timeouts = 0  # answer waits ended without the answer (a peer gone, or stuck)
+        self.command_waits_stuck = 0
 
     @property
     def sim_alive(self) -> bool:
@@ -80,6 +84,7 @@ class Lockstep:
     def info(self) -> dict[str, float]:
         return {"tick_wait_timeouts": float(self.tick_wait_timeouts),
                 "command_wait_timeouts": float(self.command_wait_timeouts),
+                "command_waits_stuck": float(self.command_waits_stuck),
                 "controller_plan_wait": float(self.controller in self.plan_waits)}
 
     async def await_sim_on_bus(self, timeout_s: float) -> None:
@@ -124,19 +129,28 @@ class Lockstep:
             await self.await_arm()
 
     async def await_answer(self, seq: int) -> bool:
-        """Wait ``servos.lockstep_wait_s`` for the command answering joint state ``seq``; while the controller shows
-        its plan-wait token, keep waiting (at most ``servos.lockstep_answer_wait_s``), and once the token goes,
-        ``lockstep_wait_s`` more for the answer it then sends.  False (counted) on a timeout."""
+        """Wait for the command answering joint state ``seq`` while the controller and the estimator are on the bus
+        (:class:`~shared.lockstep.PeerWait`; a controller waiting on a plan shows its plan-wait token, which stops the
+        ``lockstep.stuck_s`` clock).  False (counted) when it ended without the answer."""
         t0 = time.perf_counter_ns()
         answered = self._answered(seq)
-        ok = await self.waker.wait_for(answered, self.servos.lockstep_wait_s)
-        deadline = time.monotonic() + self.servos.lockstep_answer_wait_s
-        while not ok and self.controller in self.plan_waits and time.monotonic() < deadline:
-            await self.waker.wait_for(lambda: answered() or self.controller not in self.plan_waits,
-                                      deadline - time.monotonic())
-            ok = await self.waker.wait_for(answered, self.servos.lockstep_wait_s)
+        wait = PeerWait(self.alive, (self.controller, self.estimator), self.settings.stuck_s, time.monotonic(),
+                        holds=self.plan_waits)
+        verdict = Verdict.WAITING
+
+        def over() -> bool:
+            nonlocal verdict
+            verdict = wait.verdict(answered(), time.monotonic())
+            return verdict is not Verdict.WAITING
+
+        await self.waker.wait_for(over, math.inf)
         self.timings.add("command_wait", time.perf_counter_ns() - t0)
+        ok = verdict is Verdict.ANSWERED
         self.command_wait_timeouts += not ok
+        if verdict is Verdict.STUCK:
+            self.command_waits_stuck += 1
+            log.warning("lockstep: no answer to joint state %d after %.0f s with the controller on the bus (stuck): "
+                        "ticking on", seq, self.settings.stuck_s)
         return ok
 
     def _answered(self, seq: int) -> Callable[[], bool]:

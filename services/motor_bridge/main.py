@@ -69,7 +69,7 @@ class BridgeService:
         # wall time per phase of a tick: the CAN cycle, and in lockstep the waits for SIM_TICK and the command
         self.timings = Windows(("cycle", "tick_wait", "command_wait"), TIMING_WINDOW)
         self.waker = Waker(self.svc.stop_event)
-        self.ls = Lockstep(self.core, self.servos, self.waker, WaitToken(self.svc), self.timings,
+        self.ls = Lockstep(self.core, robot.lockstep, self.waker, WaitToken(self.svc), self.timings,
                            controller=controller, sim=sim)
         self._loop: asyncio.AbstractEventLoop | None = None
         self.link: st.ServoTransport | None = None

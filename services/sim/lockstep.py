@@ -1,8 +1,9 @@
-"""When the lockstep sim stops waiting for frames and runs on in real time (``sim.lockstep_stall_s``): the bridge
-sent none for that long while no lockstep loop showed its plan-wait token (``topics.PLAN_WAIT``: it waits on the
-planner, which is no stall), or the bridge's liveliness token went while a servo is under command (killed, or its
-router gone) -- then at once, so that the servos' own watchdogs end the torque ``servos.watchdog_timeout_s`` of sim
-time after the last frame.  Fed from the zenoh callback threads; call under the sim shell's lock."""
+"""When the lockstep sim stops waiting for frames and runs on in real time (:mod:`shared.lockstep`): when the
+bridge's liveliness token went while a servo is under command (killed, hung past its lease, or its router gone) --
+at once, so that the servos' own watchdogs end the torque ``servos.watchdog_timeout_s`` of sim time after the last
+frame -- or, as the last resort, after ``lockstep.stuck_s`` without a frame while no lockstep loop showed its
+plan-wait token (``topics.PLAN_WAIT``: it waits on the planner, which is no stall).  Fed from the zenoh callback
+threads; call under the sim shell's lock."""
 
 from __future__ import annotations
 

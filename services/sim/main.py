@@ -179,8 +179,9 @@ class SimShell:
 
     # ---------------------------------------------------------------------------------- loops
     def run_lockstep(self, stop: threading.Event, stall_s: float) -> None:
-        """Advance when every servo had its frame.  Once frames have flowed, ``stall_s`` (wall) without one
-        means the bridge is gone: run on in real time until frames come back (0 disables)."""
+        """Advance when every servo had its frame.  Once frames have flowed, the bridge's token gone with a servo under
+        command, or ``stall_s`` (wall, ``lockstep.stuck_s``: the last resort) without a frame or a plan wait, runs the
+        clock on in real time until frames come back."""
         period_s = self.core.period_ns * 1e-9
         last_frame: float | None = None
         next_free: float | None = None
@@ -276,7 +277,7 @@ def run(args: argparse.Namespace) -> int:
             log.info("ready: %s mode, %.0f Hz x %d substeps, servos %s on %s", args.time_mode, robot.sim.rate_hz,
                      robot.sim.substeps, sorted(core.servo_ids), bus.channel_info)
             if args.time_mode == "lockstep":
-                shell.run_lockstep(svc.stop_event, robot.sim.lockstep_stall_s)
+                shell.run_lockstep(svc.stop_event, robot.lockstep.stuck_s)
             else:
                 shell.run_realtime(svc.stop_event)
     finally:
