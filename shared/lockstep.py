@@ -23,6 +23,7 @@ waits on a plan, which is no stall), and a stuck wait is counted and logged.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from collections.abc import Iterable
 from enum import Enum
@@ -56,10 +57,14 @@ class Peers:
     def __init__(self) -> None:
         self.names: set[str] = set()
         self.changed_s = 0.0
+        self.since_s: dict[str, float] = {}  # name -> monotonic s its token (last) appeared
 
     def update(self, name: str, present: bool) -> None:
+        now = time.monotonic()
+        if present and name not in self.names:
+            self.since_s[name] = now
         (self.names.add if present else self.names.discard)(name)
-        self.changed_s = time.monotonic()
+        self.changed_s = now
 
     def __contains__(self, name: object) -> bool:
         return name in self.names
@@ -83,9 +88,12 @@ class PeerWait:
     tokens) counts as, and which does not run while any of them is shown.  A peer never seen does not end the wait
     (it may still be starting); only ``stuck_s`` does.  Pure: the caller passes the clock."""
 
-    def __init__(self, alive: Peers, needed: Iterable[str], stuck_s: float, start_s: float,
-                 holds: Peers | None = None) -> None:
+    def __init__(self, alive: Peers, needed: Iterable[str], stuck_s: float, start_s: float, *,
+                 holds: Peers | None = None, asked_s: float | None = None) -> None:
+        """``asked_s``: when what is awaited went out (monotonic s); a peer whose token appeared only after it never
+        saw it, and ends the wait as one gone (None: the asker sends it again itself)."""
         self.alive, self.needed, self.stuck_s, self.start_s, self.holds = alive, tuple(needed), stuck_s, start_s, holds
+        self.asked_s = asked_s
         self._seen = {n for n in self.needed if n in alive}
 
     def verdict(self, answered: bool, now_s: float) -> Verdict:
@@ -94,6 +102,8 @@ class PeerWait:
         self._seen |= {n for n in self.needed if n in self.alive}
         if any(n not in self.alive for n in self._seen):
             return Verdict.PEER_GONE
+        if self.asked_s is not None and any(self.alive.since_s.get(n, -math.inf) > self.asked_s for n in self._seen):
+            return Verdict.PEER_GONE  # (re)joined after the question went out: it cannot answer it
         if self.holds is not None and self.holds:
             return Verdict.WAITING
         since = max(self.start_s, self.holds.changed_s if self.holds is not None else 0.0)

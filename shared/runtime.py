@@ -196,8 +196,13 @@ class Service:
             svc.wait()
     """
 
-    def __init__(self, name: str, settings: ZenohSettings, info: Callable[[], dict[str, float]] | None = None) -> None:
+    def __init__(self, name: str, settings: ZenohSettings, info: Callable[[], dict[str, float]] | None = None, *,
+                 announce: bool = True) -> None:
+        """``announce`` False: the liveliness token waits for :meth:`announce` (a lockstep peer declares it once its
+        subscriptions are up, so that whoever sees it may count on it hearing what is published next)."""
         self.name = name
+        self._announce = announce
+        self._token: zenoh.LivelinessToken | None = None
         self.settings = settings
         self.ns = settings.namespace
         self.counters = Counters()
@@ -228,7 +233,8 @@ class Service:
         self._session = open_session(self.settings, self.name)  # on a secure bus: its role by default
         self._declared.append(self.session.declare_queryable(t.STATUS.key(self.ns, service=self.name),
                                                              self._on_status))
-        self._token = self.session.liveliness().declare_token(t.ALIVE.key(self.ns, service=self.name))
+        if self._announce:
+            self.announce()
         self.log.info("up (zenoh %s, connect=%s listen=%s)", self.settings.mode,
                       ",".join(self.settings.connect), ",".join(self.settings.listen))
         m.warm_up()  # no first-use codec builds inside the loop
@@ -237,6 +243,11 @@ class Service:
 
     def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
         self.close()
+
+    def announce(self) -> None:
+        """Declare this service's liveliness token (``hopper/alive/<name>``), once."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(t.ALIVE.key(self.ns, service=self.name))
 
     def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
         """Undeclare everything and close the session (idempotent); True if zenoh finished within ``timeout_s``.
@@ -247,7 +258,7 @@ class Service:
         if self._session is None:
             return True
         session, declared, token = self._session, list(reversed(self._declared)), self._token
-        self._session = None
+        self._session, self._token = None, None
         self._declared.clear()
 
         def teardown() -> None:
@@ -257,7 +268,8 @@ class Service:
                 except Exception as exc:  # already gone with the session
                     self.log.debug("undeclare failed: %s", exc)
             try:
-                token.undeclare()
+                if token is not None:
+                    token.undeclare()
             except Exception as exc:
                 self.log.debug("token undeclare failed: %s", exc)
             try:

@@ -66,3 +66,18 @@ def test_an_old_wall_clock_wait_in_a_robot_file_is_refused_with_the_reason(tmp_p
 def test_the_robot_files_carry_the_one_lockstep_table() -> None:
     robot = load_robot()
     assert robot.lockstep.stuck_s == 600.0 and robot.lockstep.replan_resend_s == 1.0
+
+
+def test_a_peer_that_joined_after_the_question_went_out_cannot_answer_it() -> None:
+    """A restarted controller never heard the joint state its predecessor was asked: the wait ends (the next state
+    goes to it) instead of holding the clock for an answer that cannot come."""
+    alive = Peers()
+    alive.update("controller", True)
+    asked = alive.since_s["controller"] + 1.0  # the state went out after the controller came
+    assert PeerWait(alive, ("controller",), 10.0, asked, asked_s=asked).verdict(False, asked) is Verdict.WAITING
+    alive.update("controller", False)
+    alive.update("controller", True)  # restarted: a new token
+    alive.since_s["controller"] = asked + 0.5
+    w = PeerWait(alive, ("controller",), 10.0, asked + 0.6, asked_s=asked)
+    assert w.verdict(False, asked + 0.6) is Verdict.PEER_GONE
+    assert PeerWait(alive, ("controller",), 10.0, asked + 0.6).verdict(False, asked + 0.6) is Verdict.WAITING

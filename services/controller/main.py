@@ -47,7 +47,8 @@ class ControllerService:
         self.lockstep = check_time_mode(time_mode)
         self.robot = robot
         self.core = ControllerCore(robot)
-        self.svc = Service("controller", settings, info=self._info)
+        # its liveliness token once it subscribes: a lockstep bridge that sees it counts on it hearing the next estimate
+        self.svc = Service("controller", settings, info=self._info, announce=False)
         self._inbox = EstimateInbox()
         self._on_arrival = robot.control.trigger == "estimate" and not self.lockstep
         self._tick_lock = threading.Lock()
@@ -72,6 +73,7 @@ class ControllerService:
             svc.subscribe(topics.FOOT_STATE, self._on_estimate)
             svc.subscribe(topics.PLAN, self.plans.put)
             svc.watch_alive(self.plans.alive.update)  # a lockstep plan wait ends when the planner leaves the bus
+            svc.announce()
             svc.subscribe(topics.STOP, self._on_stop)
             svc.queryable(topics.CONTROLLER_STATE_QUERY, self._on_state_query)
         except BaseException:

@@ -40,7 +40,8 @@ class EstimatorService:
     def __init__(self, robot: RobotConfig, settings: ZenohSettings, *, deadlines: bool = True) -> None:
         self.core = EstimatorCore(robot)
         self.staleness_s = robot.estimator.input_staleness_s
-        self.svc = Service("estimator", settings, info=self._info)
+        # its liveliness token once it subscribes: a lockstep bridge that sees it counts on it hearing the next state
+        self.svc = Service("estimator", settings, info=self._info, announce=False)
         # each estimate within one control period (real time only: in lockstep the loop waits for every stage)
         self.deadlines = DeadlineStats(1.0 / robot.control.rate_hz) if deadlines else None
         if self.deadlines is not None:
@@ -57,6 +58,7 @@ class EstimatorService:
             self._pub = svc.publisher(topics.FOOT_STATE)
             svc.subscribe(topics.PLAN, self._on_plan)
             svc.subscribe(topics.JOINT_STATE, self._on_state)
+            svc.announce()
             fetch_plan(svc, self._on_plan)  # once: no planner, no reply, no wait
         except BaseException:
             svc.close()

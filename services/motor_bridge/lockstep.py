@@ -120,22 +120,23 @@ class Lockstep:
         self.tick_wait_timeouts += not ok
         return ok
 
-    async def after_tick(self, tick: int, state: m.JointState | None) -> None:
-        """The waits after the bridge's tick ``tick`` published ``state``: the sim's next tick, then (a state out, a
-        live controller, no fault) the controller's answer and, while disarmed, the arm."""
+    async def after_tick(self, tick: int, state: m.JointState | None, published_s: float) -> None:
+        """The waits after the bridge's tick ``tick`` published ``state`` at ``published_s`` (monotonic s): the sim's
+        next tick, then (a state out, a live controller, no fault) the controller's answer and, while disarmed, the
+        arm."""
         await self.await_sim(tick)
         if state is not None and self.core.controller_alive and self.core.state is not BridgeState.FAULTED:
-            await self.await_answer(state.seq)
+            await self.await_answer(state.seq, published_s)
             await self.await_arm()
 
-    async def await_answer(self, seq: int) -> bool:
+    async def await_answer(self, seq: int, published_s: float | None = None) -> bool:
         """Wait for the command answering joint state ``seq`` while the controller and the estimator are on the bus
         (:class:`~shared.lockstep.PeerWait`; a controller waiting on a plan shows its plan-wait token, which stops the
         ``lockstep.stuck_s`` clock).  False (counted) when it ended without the answer."""
         t0 = time.perf_counter_ns()
         answered = self._answered(seq)
         wait = PeerWait(self.alive, (self.controller, self.estimator), self.settings.stuck_s, time.monotonic(),
-                        holds=self.plan_waits)
+                        holds=self.plan_waits, asked_s=published_s)  # a controller (re)started since never heard it
         verdict = Verdict.WAITING
 
         def over() -> bool:

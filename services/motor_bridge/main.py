@@ -160,7 +160,8 @@ class BridgeService:
     async def _run_lockstep(self) -> None:
         while not self.svc.stop_event.is_set():
             tick = self.ls.tick
-            await self.ls.after_tick(tick, await self._tick(self.ls.time_ns))
+            state = await self._tick(self.ls.time_ns)
+            await self.ls.after_tick(tick, state, time.monotonic())
 
     async def _run_realtime(self) -> None:
         """One tick per slot of ``control.rate_hz`` (shared.realtime.RateKeeper: missed slots are counted and
