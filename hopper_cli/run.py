@@ -316,7 +316,8 @@ def run(args: argparse.Namespace) -> int:
     mode = ("hardware rehearsal" if args.rehearsal else "hardware" if args.hardware
             else "sim real-time" if args.realtime else "sim lockstep")
     run_info.write_description(run_info.describe(robot, course, robot_file=robot_path, course_file=course_path,
-                                                 overrides=args.overrides, mode=mode), out / "run_info.json")
+                                                 overrides=args.overrides, mode=mode, scenario=scenario,
+                                                 scenario_file=scenario_path or ""), out / "run_info.json")
     extra_args = {name: list(a) for name, a in (rig.extra_args.items() if rig is not None else ())}
     extra_args.setdefault("recorder", []).extend(["--describe", str(out / "run_info.json")])  # what ran, in run.mcap
     port = args.port or free_loopback_port()

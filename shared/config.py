@@ -790,20 +790,23 @@ def load_course(path: str | Path = DEFAULT_COURSE) -> Course:
     return load_toml(Course, path)
 
 
-def resolve_robot_path(name_or_path: str | Path) -> Path:
-    """``thesis_leg_v2`` or a path -> the TOML path."""
+def resolve_config_path(folder: str, name_or_path: str | Path) -> Path:
+    """A file name in ``config/<folder>/`` (``seed_parkour`` -> config/courses/seed_parkour.toml) or a path as it is
+    (a ``.toml`` name, or any file that exists)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p
-    return CONFIG_DIR / "robots" / f"{name_or_path}.toml"
+    return CONFIG_DIR / folder / f"{name_or_path}.toml"
+
+
+def resolve_robot_path(name_or_path: str | Path) -> Path:
+    """``thesis_leg_v2`` or a path -> the TOML path."""
+    return resolve_config_path("robots", name_or_path)
 
 
 def resolve_course_path(name_or_path: str | Path) -> Path:
     """``seed_parkour`` or a path -> the TOML path."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        return p
-    return CONFIG_DIR / "courses" / f"{name_or_path}.toml"
+    return resolve_config_path("courses", name_or_path)
 
 
 # --------------------------------------------------------------------------------------- bus form

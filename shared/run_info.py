@@ -33,6 +33,7 @@ RUN_META = "hopper.run"
 VERSIONS_META = "hopper.versions"
 ROBOT_ATTACHMENT = "robot.json"
 COURSE_ATTACHMENT = "course.json"
+SCENARIO_ATTACHMENT = "scenario.json"  # a changing world's scenario (hopper run --scenario)
 PACKAGES = ("hopper", "eclipse-zenoh", "moteus", "mujoco", "cvxpy", "numpy", "scipy", "mcap", "msgpack",
             "python-can", "pyscipopt", "highspy", "foxglove-sdk")
 
@@ -58,14 +59,18 @@ def package_versions() -> dict[str, str]:
 
 
 def describe(robot: RobotConfig, course: Course, *, robot_file: Path | str, course_file: Path | str,
-             overrides: list[str], mode: str) -> dict[str, Any]:
-    """The description of a run (a JSON-able dict: metadata maps and attachment texts)."""
+             overrides: list[str], mode: str, scenario: Any = None, scenario_file: Path | str = "") -> dict[str, Any]:
+    """The description of a run (a JSON-able dict: metadata maps and attachment texts); a changing world's
+    ``scenario`` (shared.scenario.Scenario) is named in the metadata and attached."""
     run = {"robot": robot.name, "robot_file": str(robot_file), "course": course.name, "course_file": str(course_file),
            "overrides": json.dumps(overrides), "mode": mode, "code_version": code_version(),
            "started_utc": datetime.now(UTC).isoformat(timespec="seconds")}
-    return {"metadata": {RUN_META: run, VERSIONS_META: package_versions()},
-            "attachments": {ROBOT_ATTACHMENT: json.dumps(to_dict(robot), indent=1),
-                            COURSE_ATTACHMENT: json.dumps(to_dict(course), indent=1)}}
+    attachments = {ROBOT_ATTACHMENT: json.dumps(to_dict(robot), indent=1),
+                   COURSE_ATTACHMENT: json.dumps(to_dict(course), indent=1)}
+    if scenario is not None:
+        run |= {"scenario": scenario.name, "scenario_file": str(scenario_file)}
+        attachments[SCENARIO_ATTACHMENT] = json.dumps(to_dict(scenario), indent=1)
+    return {"metadata": {RUN_META: run, VERSIONS_META: package_versions()}, "attachments": attachments}
 
 
 def write_description(desc: dict[str, Any], path: Path) -> None:
@@ -114,3 +119,10 @@ def course_from_log(log: str | Path) -> Course | None:
     """The course the run used, from its log (None: the log carries none)."""
     course: Course | None = _from_log(log, COURSE_ATTACHMENT, Course)
     return course
+
+
+def scenario_from_log(log: str | Path) -> Any:
+    """The changing world's scenario a run played (``shared.scenario.Scenario``), or None."""
+    from shared.scenario import Scenario  # late: shared.scenario needs shared.config, which is all this module needs
+
+    return _from_log(log, SCENARIO_ATTACHMENT, Scenario)

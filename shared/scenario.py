@@ -28,7 +28,7 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from shared.config import CONFIG_DIR, MAX_COURSE_X_M, Course, Obstacle
+from shared.config import MAX_COURSE_X_M, Course, Obstacle, resolve_config_path
 from shared.errors import ConfigError
 from shared.landings import MIN_AIRBORNE_S
 from shared.typed_config import load_toml
@@ -99,10 +99,7 @@ def moved(course: Course, box: int, x_m: float) -> Course:
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
     """``mppc_dynamic`` or a path -> the TOML path (config/scenarios/)."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        return p
-    return CONFIG_DIR / "scenarios" / f"{name_or_path}.toml"
+    return resolve_config_path("scenarios", name_or_path)
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:

@@ -12,8 +12,10 @@ from pathlib import Path
 import pytest
 
 from shared import messages as m
+from shared import run_info
 from shared import topics as t
 from shared.mcap_io import read_log
+from shared.scenario import load_scenario
 from tests.conftest import poll_until
 from tests.test_e2e import ERROR_MAX_M, HOPPER, RMS_MAX_M, _finish, _free_port, _start
 
@@ -59,6 +61,9 @@ def test_the_mppc_like_scenario_reaches_the_goal_around_moving_boxes(tmp_path: P
     assert said and all(p.world_rev > 0 for p in said)  # the replan that answered the move says what changed
     # box 0 came back in the way after jump 3: a later jump lands on it or beyond it, never where it was
     assert summary["jumps"][-1]["x_measured"] == pytest.approx(3.6, abs=0.05)
+    # the log says which scenario ran, and carries it
+    assert run_info.run_metadata(out / "run.mcap")["scenario"] == "mppc_dynamic"
+    assert run_info.scenario_from_log(out / "run.mcap") == load_scenario("mppc_dynamic")
 
 
 def test_a_box_moved_by_hand_is_planned_around(tmp_path: Path) -> None:
