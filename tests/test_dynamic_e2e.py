@@ -5,6 +5,7 @@ on the surface planned at its take-off; the log holds each move and a plan that 
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 from pathlib import Path
@@ -96,4 +97,5 @@ def test_a_box_pulled_from_under_a_landing_in_flight_is_replanned_from_the_floor
     assert not landed["on_planned_surface"] and landed["z_measured"] < 0.05  # on the floor, not the box top
     _, plans, _ = _log(out)
     answer = [p for p in plans if p.first_jump == 2 and p.request_id >= 0]
-    assert answer and "world rev 1: box 0 moved 0.700 -> 3.0" in answer[0].message  # says what changed
+    # says what changed (the tracker's noisy median: 3 m within a few mm)
+    assert answer and re.search(r"world rev 1: box 0 moved 0\.700 -> (2\.99\d|3\.00\d) m", answer[0].message), answer

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from services.controller.plans import Offer, PlanBook
-from services.planner.world import World
+from services.planner.world import MEDIAN_VIEWS, World
 from services.sim.core import SimCore
 from services.tracker.core import TrackerCore
 from shared import messages as m
@@ -145,23 +145,46 @@ def test_the_tracker_drops_views_out_of_order_or_not_finite() -> None:
 
 
 # ------------------------------------------------------------------------------------------------ planner's world
+def _hold(w: World, t0: float, xs: list[float], n: int = MEDIAN_VIEWS) -> list[list[str]]:
+    """``n`` views 10 ms apart of the boxes at ``xs``; the changes each made."""
+    return [w.update(_view(t0 + 0.01 * k, xs)) for k in range(n)]
+
+
 def test_the_world_moves_a_box_beyond_the_deadband_only() -> None:
     w = World(COURSE, deadband_m=0.01)
-    assert w.update(_view(0.0, [0.905, 2.0])) == [] and w.rev == 0  # tracker noise
-    assert w.update(_view(0.1, [0.9, 2.05])) == ["box 1 moved 2.000 -> 2.050 m"]
+    assert _hold(w, 0.0, [0.905, 2.0]) == [[]] * MEDIAN_VIEWS and w.rev == 0  # within the deadband
+    changes = _hold(w, 0.1, [0.9, 2.05])
+    assert changes[: MEDIAN_VIEWS // 2] == [[]] * (MEDIAN_VIEWS // 2)  # the median moves after half the window
+    assert changes[MEDIAN_VIEWS // 2] == ["box 1 moved 2.000 -> 2.050 m"] and not any(changes[MEDIAN_VIEWS // 2 + 1:])
     assert w.rev == 1 and w.course.obstacles[1].x_m == 2.05
+    # a tracked box is known within the deadband: the margins take it in, once
+    assert w.course.edge_margin_m == pytest.approx(COURSE.edge_margin_m + 0.01)
+    assert w.course.clearance_margin_m == pytest.approx(COURSE.clearance_margin_m + 0.01)
     for k, x in enumerate((2.1, 2.2, 2.3)):  # a slide: many revisions, one move when told
-        w.update(_view(0.2 + k * 0.1, [0.9, x]))
+        _hold(w, 0.2 + k * 0.1, [0.9, x])
     assert w.rev == 4
     assert w.changes_between(0, 4) == "box 1 moved 2.000 -> 2.300 m"
     assert w.changes_between(2, 4) == "box 1 moved 2.100 -> 2.300 m"
     assert w.changes_between(4, 4) == ""
+    assert w.course.edge_margin_m == pytest.approx(COURSE.edge_margin_m + 0.01)
+
+
+def test_single_noisy_views_never_move_a_box() -> None:
+    """A box at rest 4 mm from where the planner took it (stopped mid-slide), and every fifth view 9 mm further out
+    (beyond the 1 cm deadband alone): the median of the views stays within it, so no revision (real time: ten
+    noise revisions in 60 s before the median)."""
+    w = World(COURSE, deadband_m=0.01)
+    _hold(w, 0.0, [0.9, 2.296])  # taken there (2.000 -> 2.296: one revision)
+    assert w.rev == 1
+    for k in range(200):
+        w.update(_view(1.0 + 0.01 * k, [0.9, 2.309 if k % 5 == 0 else 2.300]))
+    assert w.rev == 1 and w.course.obstacles[1].x_m == 2.296
 
 
 def test_a_view_that_breaks_the_course_is_refused_and_the_course_stays() -> None:
     w = World(COURSE, deadband_m=0.01)
     with pytest.raises(ConfigError) as err:
-        w.update(_view(0.0, [1.95, 2.0]))  # box 0 onto box 1
+        _hold(w, 0.0, [1.95, 2.0])  # box 0 onto box 1
     assert "overlaps" in str(err.value) and "box 0 moved" in str(err.value)
     assert w.rev == 0 and w.course is COURSE
     with pytest.raises(ConfigError) as err:
@@ -255,8 +278,10 @@ def test_the_planner_re_answers_the_last_request_when_a_box_moves(router: ZenohS
         answer = poll_until(lambda: shell.active if shell.active.request_id == 4 else None, timeout=60.0,
                             what="the answer")
         assert answer.world_rev == 0 and "world rev" not in answer.message
-        shell.on_obstacles(_view(1.0, [0.9, 2.003]))  # noise: nothing
-        shell.on_obstacles(replace(_view(1.1, [0.9, 2.3]), source="tracker"))
+        for k in range(MEDIAN_VIEWS):  # within the deadband: nothing
+            shell.on_obstacles(_view(1.0 + 0.01 * k, [0.9, 2.003]))
+        for k in range(MEDIAN_VIEWS):
+            shell.on_obstacles(replace(_view(1.1 + 0.01 * k, [0.9, 2.3]), source="tracker"))
         moved = poll_until(lambda: shell.active if shell.active.world_rev == 1 else None, timeout=60.0,
                            what="the re-answer")
         assert (moved.request_id, moved.first_jump) == (4, 1)
