@@ -191,6 +191,11 @@ class ScenarioPlayer:
         return s
 
     @property
+    def idle(self) -> bool:
+        """No move waits and none is under way: :meth:`step` would change nothing."""
+        return not self._waiting and not self._active
+
+    @property
     def pending(self) -> int:
         """Scripted moves not started yet."""
         return len(self._waiting)

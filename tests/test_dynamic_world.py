@@ -101,6 +101,8 @@ def test_a_box_slides_at_its_speed_and_stops_where_it_goes() -> None:
     assert p.x_m[1] == pytest.approx(2.1)
     p.step(2.0, True)
     assert p.x_m[1] == 2.3
+    assert p.idle  # nothing waits or moves: the sim's tick skips the player (and the mocap writes) from here
+    assert not ScenarioPlayer(COURSE.obstacles, Scenario("s", move=[Move(box=0, x_m=1.5, at_s=9.0)])).idle
 
 
 def test_a_hand_move_checks_its_box_and_values() -> None:

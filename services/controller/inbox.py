@@ -62,10 +62,9 @@ class PlanInbox:
     """Plans in arrival order, for the core's next tick (:meth:`wait_for` puts the awaited one first), and the
     replan requests out (:meth:`request`, on ``requests`` once the session is open)."""
 
-    def __init__(self, stop: threading.Event, settings: Lockstep, log: logging.Logger, token: WaitToken,
-                 alive: Peers | None = None) -> None:
+    def __init__(self, stop: threading.Event, settings: Lockstep, log: logging.Logger, token: WaitToken) -> None:
         self._stop, self._settings, self._log, self.token = stop, settings, log, token
-        self.alive = alive if alive is not None else Peers()  # the services on the bus (fed by the shell)
+        self.alive = Peers()  # the services on the bus (the shell feeds it from its liveliness watch)
         self.requests: Publisher[m.ReplanRequest] | None = None
         self.last_request: m.ReplanRequest | None = None  # re-sent while its answer does not come (lockstep)
         self.resends = 0

@@ -207,8 +207,9 @@ class SimCore:
             self.data.mocap_quat[self._mocap[i]] = quat
 
     def _play(self) -> None:
-        """The scenario at the end of a tick: moves due now begin, moving boxes move."""
-        if not self.obstacles:
+        """The scenario at the end of a tick: moves due now begin, moving boxes move (nothing to do, no work: this
+        runs in every tick of the loop)."""
+        if not self.obstacles or self.player.idle:
             return
         self.moves += self.player.step(self.time_s, self.foot_contact())
         self._place_boxes()

@@ -8,9 +8,10 @@ without frames it runs on in real time as :mod:`.lockstep` says, so the servos' 
 ``realtime``: the sim steps physics with the monotonic clock and answers frames from the state of now.
 ``SIM_CONTROL`` requests: ``inject_fault`` (servo id, fault code), ``pause``, ``resume``.
 
-The boxes (issue 18): the sim shows where they stand on ``SIM_OBSTACLES`` at ``tracker.rate_hz`` (sim time; the
-tracker observes that), plays ``--scenario``'s moves and carries out ``OBSTACLE_MOVE`` requests (a hand on a box,
-``hopper course move``); each move it begins goes out on ``OBSTACLE_MOVED``.
+The boxes (issue 18): the sim shows where they stand on ``SIM_OBSTACLES`` at start, on every move and, while a
+tracker is on the bus, at ``tracker.rate_hz`` (sim time; the tracker observes that), plays ``--scenario``'s moves
+and carries out ``OBSTACLE_MOVE`` requests (a hand on a box, ``hopper course move``); each move it begins goes out
+on ``OBSTACLE_MOVED``.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from shared.service_cli import load_common, run_main
 log = logging.getLogger("hopper.sim")
 RECV_POLL_S = 0.05  # longest wait for a frame before checking the stop event
 BRIDGE = "motor_bridge"  # the service whose frames drive the lockstep clock
+TRACKER = "tracker"  # the boxes are shown at tracker.rate_hz while it is on the bus
 BAD_LOG_INTERVAL_S = 1.0
 MOVES_REMEMBERED = 64  # hand-move requests kept to recognise one sent again
 
@@ -60,6 +62,7 @@ class SimShell:
         # the boxes are shown every this many ticks (tracker.rate_hz of sim time, at most once a tick)
         self._boxes_every = max(1, round(core.robot.sim.rate_hz / core.robot.tracker.rate_hz))
         self._moves_done: dict[tuple[int, int], Started] = {}  # hand moves carried out, by request (stamp, seq)
+        self.tracker_on = False  # a tracker is on the bus: show the boxes at its rate (else at start and on moves)
         self.watch = FrameWatch(BRIDGE)
         svc.subscribe(t.SIM_CONTROL, self.on_control)
         svc.subscribe(t.OBSTACLE_MOVE, self.on_move)
@@ -145,6 +148,8 @@ class SimShell:
     def on_alive(self, name: str, alive: bool) -> None:
         with self.lock:
             self.watch.on_alive(name, alive)
+            if name == TRACKER:
+                self.tracker_on = alive
 
     def _log_modes(self) -> None:
         """One line per servo mode change, with sim time (caller holds the lock); a watchdog timeout says how long
@@ -165,7 +170,7 @@ class SimShell:
         self.publish_truth()
         if self.core.moves:
             self._publish_moves()
-        elif tick % self._boxes_every == 0:
+        elif self.tracker_on and tick % self._boxes_every == 0:
             self.publish_boxes()
 
     def publish_truth(self) -> None:
